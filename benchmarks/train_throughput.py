@@ -1,0 +1,225 @@
+"""Diffusion-QL training throughput: gradient steps per second and the FLOP rate they reach.
+
+Measured in one process, on random data with HalfCheetah's dimensions (|S| = 17, |A| = 6, batch 256):
+
+* ``reference`` — a literal re-statement of the public reference's formulation, written here from its
+  description (anchors §1): separate ``nn.Sequential`` Q heads, ``nn.Mish``, the concatenated denoiser
+  input, the time MLP run per sample, a backward pass that also computes the critic's weight gradients
+  during the actor step, default (per-parameter) Adam and gradient clipping.
+* ``rff`` — :class:`rff_core.agents.DiffusionQL`, the same mathematics (tested for equality of function
+  in ``tests/core``) with batched twin heads, fused Mish, split first layers and fused Adam.
+* ``matmul`` — plain ``torch.mm`` on the step's own GEMM shapes, the achievable FLOP rate of this CPU.
+
+The step's FLOPs are counted analytically from the GEMMs (forward = 2·m·n·k, backward = 2 × forward for
+layers needing input and weight gradients), so "fraction of matmul rate" = (step FLOPs / step time) /
+(matmul FLOP/s). Output: a table on stdout and ``benchmarks/results/train_throughput.json``.
+
+    python benchmarks/train_throughput.py [--steps 60] [--warmup 15] [--threads 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig
+from rff_core.data.sampler import TransitionBatch
+from rff_core.diffusion import DiffusionSchedule
+from rff_core.reporting import format_table, write_json
+
+STATE_DIM, ACTION_DIM, BATCH, HIDDEN, N_STEPS = 17, 6, 256, 256, 5
+
+
+# --------------------------------------------------------------------------- the reference formulation
+class _SinusoidalPosEmb(nn.Module):
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = 8
+        freqs = torch.exp(torch.arange(half, dtype=torch.float32) * -(math.log(10000.0) / (half - 1)))
+        angles = t.float()[:, None] * freqs[None, :]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class _RefDenoiser(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.time_mlp = nn.Sequential(_SinusoidalPosEmb(), nn.Linear(16, 32), nn.Mish(), nn.Linear(32, 16))
+        self.mid = nn.Sequential(
+            nn.Linear(ACTION_DIM + 16 + STATE_DIM, HIDDEN), nn.Mish(),
+            nn.Linear(HIDDEN, HIDDEN), nn.Mish(), nn.Linear(HIDDEN, HIDDEN), nn.Mish(),
+        )
+        self.final = nn.Linear(HIDDEN, ACTION_DIM)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return self.final(self.mid(torch.cat([x, self.time_mlp(t), s], dim=1)))
+
+
+def _q_head() -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(STATE_DIM + ACTION_DIM, HIDDEN), nn.Mish(), nn.Linear(HIDDEN, HIDDEN), nn.Mish(),
+        nn.Linear(HIDDEN, HIDDEN), nn.Mish(), nn.Linear(HIDDEN, 1),
+    )
+
+
+class ReferenceStep:
+    """One Diffusion-QL gradient step in the reference's formulation (the baseline of this benchmark)."""
+
+    def __init__(self) -> None:
+        torch.manual_seed(0)
+        self.actor, self.ema = _RefDenoiser(), _RefDenoiser()
+        self.ema.load_state_dict(self.actor.state_dict())
+        self.q1, self.q2 = _q_head(), _q_head()
+        self.q1_t, self.q2_t = _q_head(), _q_head()
+        self.q1_t.load_state_dict(self.q1.state_dict())
+        self.q2_t.load_state_dict(self.q2.state_dict())
+        self.s = DiffusionSchedule.create("vp", N_STEPS)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.critic_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=3e-4)
+        self.step_count = 0
+
+    def _sample(self, model: _RefDenoiser, state: torch.Tensor) -> torch.Tensor:
+        s, b = self.s, state.shape[0]
+        x = torch.randn(b, ACTION_DIM)
+        for i in reversed(range(N_STEPS)):
+            t = torch.full((b,), i, dtype=torch.long)
+            eps = model(x, t, state)
+            x0 = (s.sqrt_recip_alphas_cumprod[t, None] * x - s.sqrt_recipm1_alphas_cumprod[t, None] * eps).clamp(-1, 1)
+            mean = s.posterior_mean_coef1[t, None] * x0 + s.posterior_mean_coef2[t, None] * x
+            noise = torch.randn_like(x)
+            x = mean + (1.0 - (t == 0).float())[:, None] * s.posterior_std[t, None] * noise
+        return x.clamp(-1, 1)
+
+    def update(self, batch: TransitionBatch) -> None:
+        st, a, r, ns, nd = (batch.observations, batch.actions, batch.rewards, batch.next_observations,
+                            batch.not_dones)
+        c1, c2 = self.q1(torch.cat([st, a], 1)), self.q2(torch.cat([st, a], 1))
+        na = self._sample(self.ema, ns)
+        tq = torch.min(self.q1_t(torch.cat([ns, na], 1)), self.q2_t(torch.cat([ns, na], 1)))
+        target = (r + nd * 0.99 * tq).detach()
+        critic_loss = F.mse_loss(c1, target) + F.mse_loss(c2, target)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_([*self.q1.parameters(), *self.q2.parameters()], 7.0)
+        self.critic_opt.step()
+
+        t = torch.randint(0, N_STEPS, (st.shape[0],))
+        noise = torch.randn_like(a)
+        noisy = self.s.sqrt_alphas_cumprod[t, None] * a + self.s.sqrt_one_minus_alphas_cumprod[t, None] * noise
+        bc = F.mse_loss(self.actor(noisy, t, st), noise)
+        new_a = self._sample(self.actor, st)
+        q1n, q2n = self.q1(torch.cat([st, new_a], 1)), self.q2(torch.cat([st, new_a], 1))
+        q_loss = -q1n.mean() / q2n.abs().mean().detach()
+        actor_loss = bc + q_loss
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), 7.0)
+        self.actor_opt.step()
+        with torch.no_grad():
+            for tp, p in zip([*self.q1_t.parameters(), *self.q2_t.parameters()],
+                             [*self.q1.parameters(), *self.q2.parameters()], strict=True):
+                tp.mul_(0.995).add_(p, alpha=0.005)
+        self.step_count += 1
+
+
+# --------------------------------------------------------------------------- FLOP accounting
+def _gemms() -> list[tuple[int, int, int, float]]:
+    """(m, k, n, multiplicity) of every GEMM in one step, multiplicity counting fwd=1, fwd+bwd=3."""
+    d_in = ACTION_DIM + 16 + STATE_DIM
+    denoiser = [(BATCH, d_in, HIDDEN), (BATCH, HIDDEN, HIDDEN), (BATCH, HIDDEN, HIDDEN), (BATCH, HIDDEN, ACTION_DIM)]
+    q_head = [(BATCH, STATE_DIM + ACTION_DIM, HIDDEN), (BATCH, HIDDEN, HIDDEN), (BATCH, HIDDEN, HIDDEN),
+              (BATCH, HIDDEN, 1)]
+    out: list[tuple[int, int, int, float]] = []
+    out += [(*g, 5.0) for g in denoiser]            # EMA actor chain for the TD target (no grad)
+    out += [(*g, 2.0) for g in q_head]              # two target heads, forward
+    out += [(*g, 2.0 * 3.0) for g in q_head]        # two online heads, forward + backward (critic step)
+    out += [(*g, 3.0) for g in denoiser]            # BC term, forward + backward
+    out += [(*g, 5.0 * 3.0) for g in denoiser]      # differentiable chain, forward + backward
+    out += [(*g, 2.0 * 2.0) for g in q_head]        # online heads on new actions: forward + input grads
+    return out
+
+
+def step_flops() -> float:
+    return sum(2.0 * m * k * n * mult for m, k, n, mult in _gemms())
+
+
+def matmul_rate(repeats: int = 30) -> float:
+    """FLOP/s of plain torch.mm over the step's GEMM shapes (forward orientation), in one timed loop."""
+    shapes = {(m, k, n) for m, k, n, _ in _gemms()}
+    mats = [(torch.randn(m, k), torch.randn(k, n)) for m, k, n in shapes]
+    flops = sum(2.0 * m * k * n for m, k, n in shapes)
+    for a, b in mats:
+        torch.mm(a, b)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        for a, b in mats:
+            torch.mm(a, b)
+    return flops * repeats / (time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------- timing
+def _batch(gen: torch.Generator) -> TransitionBatch:
+    return TransitionBatch(
+        observations=torch.randn(BATCH, STATE_DIM, generator=gen),
+        actions=torch.rand(BATCH, ACTION_DIM, generator=gen) * 2 - 1,
+        rewards=torch.randn(BATCH, 1, generator=gen),
+        next_observations=torch.randn(BATCH, STATE_DIM, generator=gen),
+        not_dones=torch.ones(BATCH, 1),
+    )
+
+
+def time_steps(update, steps: int, warmup: int) -> float:
+    gen = torch.Generator().manual_seed(0)
+    batches = [_batch(gen) for _ in range(8)]
+    for i in range(warmup):
+        update(batches[i % 8])
+    t0 = time.perf_counter()
+    for i in range(steps):
+        update(batches[i % 8])
+    return (time.perf_counter() - t0) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--warmup", type=int, default=15)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_throughput.json"))
+    args = parser.parse_args()
+
+    flops = step_flops()
+    rows = []
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        rate = matmul_rate()
+        reference = ReferenceStep()
+        ref_s = time_steps(reference.update, args.steps, args.warmup)
+        agent = DiffusionQL(
+            DiffusionQLConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, normalize_observations=False),
+            device="cpu",
+        )
+        ours_s = time_steps(agent.update, args.steps, args.warmup)
+        for name, sec in (("reference", ref_s), ("rff", ours_s)):
+            rows.append({
+                "impl": name, "threads": threads, "ms/step": sec * 1e3, "steps/s": 1.0 / sec,
+                "GFLOP/s": flops / sec / 1e9, "matmul GFLOP/s": rate / 1e9,
+                "frac of matmul": flops / sec / rate, "speedup vs reference": ref_s / sec,
+            })
+    print(format_table(rows, title=f"Diffusion-QL step, batch {BATCH}, |S|={STATE_DIM}, |A|={ACTION_DIM}, "
+                                   f"{flops / 1e9:.2f} GFLOP/step"))
+    payload = {
+        "benchmark": "train_throughput",
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "torch": torch.__version__, "cpu_count": torch.get_num_threads()},
+        "step_gflop": flops / 1e9, "steps_timed": args.steps, "warmup": args.warmup, "rows": rows,
+    }
+    print(f"written {write_json(args.out, payload)}")
+
+
+if __name__ == "__main__":
+    main()
