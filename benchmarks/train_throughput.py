@@ -8,13 +8,14 @@ Measured in one process, on random data with HalfCheetah's dimensions (|S| = 17,
   during the actor step, default (per-parameter) Adam and gradient clipping.
 * ``rff`` — :class:`rff_core.agents.DiffusionQL`, the same mathematics (tested for equality of function
   in ``tests/core``) with batched twin heads, fused Mish, split first layers and fused Adam.
-* ``matmul`` — plain ``torch.mm`` on the step's own GEMM shapes, the achievable FLOP rate of this CPU.
+* ``matmul`` — plain ``torch.mm`` on the step's own GEMM shapes and counts (what a perfect implementation
+  would spend), and ``mm256`` — one square 256³ ``torch.mm``, the best case at these widths.
 
 The step's FLOPs are counted analytically from the GEMMs (forward = 2·m·n·k, backward = 2 × forward for
 layers needing input and weight gradients), so "fraction of matmul rate" = (step FLOPs / step time) /
 (matmul FLOP/s). Output: a table on stdout and ``benchmarks/results/train_throughput.json``.
 
-    python benchmarks/train_throughput.py [--steps 60] [--warmup 15] [--threads 1 2]
+    python benchmarks/train_throughput.py [--steps 20] [--rounds 7] [--warmup 10] [--threads 1 2]
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import math
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from torch import nn
 from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig
 from rff_core.data.sampler import TransitionBatch
 from rff_core.diffusion import DiffusionSchedule
+from rff_core.nn.native import native_kernels_available
 from rff_core.reporting import format_table, write_json
 
 STATE_DIM, ACTION_DIM, BATCH, HIDDEN, N_STEPS = 17, 6, 256, 256, 5
@@ -148,18 +151,32 @@ def step_flops() -> float:
     return sum(2.0 * m * k * n * mult for m, k, n, mult in _gemms())
 
 
-def matmul_rate(repeats: int = 30) -> float:
-    """FLOP/s of plain torch.mm over the step's GEMM shapes (forward orientation), in one timed loop."""
-    shapes = {(m, k, n) for m, k, n, _ in _gemms()}
-    mats = [(torch.randn(m, k), torch.randn(k, n)) for m, k, n in shapes]
-    flops = sum(2.0 * m * k * n for m, k, n in shapes)
-    for a, b in mats:
+def square_matmul_rate(size: int = HIDDEN, repeats: int = 200) -> float:
+    """FLOP/s of one square ``size``³ ``torch.mm``, the best case for this CPU at these widths."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(10):
         torch.mm(a, b)
     t0 = time.perf_counter()
     for _ in range(repeats):
-        for a, b in mats:
-            torch.mm(a, b)
-    return flops * repeats / (time.perf_counter() - t0)
+        torch.mm(a, b)
+    return 2.0 * size**3 * repeats / (time.perf_counter() - t0)
+
+
+def matmul_rate(repeats: int = 20) -> float:
+    """FLOP/s of plain ``torch.mm`` running exactly the step's GEMMs (shapes and multiplicities)."""
+    gemms = _gemms()
+    mats = [(torch.randn(m, k), torch.randn(k, n), max(1, round(mult))) for m, k, n, mult in gemms]
+    flops = sum(2.0 * a.shape[0] * a.shape[1] * b.shape[1] * count for a, b, count in mats)
+    for a, b, _ in mats:
+        torch.mm(a, b)
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for a, b, count in mats:
+            for _ in range(count):
+                torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return flops / best
 
 
 # --------------------------------------------------------------------------- timing
@@ -173,21 +190,32 @@ def _batch(gen: torch.Generator) -> TransitionBatch:
     )
 
 
-def time_steps(update, steps: int, warmup: int) -> float:
+def time_rounds(updates: dict[str, object], steps: int, warmup: int, rounds: int) -> dict[str, float]:
+    """Median seconds per step of each implementation over ``rounds`` interleaved rounds.
+
+    Interleaving (A, B, A, B, …) and taking medians keeps a burst of load from another process on this
+    shared machine from landing on one implementation only.
+    """
     gen = torch.Generator().manual_seed(0)
     batches = [_batch(gen) for _ in range(8)]
-    for i in range(warmup):
-        update(batches[i % 8])
-    t0 = time.perf_counter()
-    for i in range(steps):
-        update(batches[i % 8])
-    return (time.perf_counter() - t0) / steps
+    for update in updates.values():
+        for i in range(warmup):
+            update(batches[i % 8])  # type: ignore[operator]
+    samples: dict[str, list[float]] = {name: [] for name in updates}
+    for _ in range(rounds):
+        for name, update in updates.items():
+            t0 = time.perf_counter()
+            for i in range(steps):
+                update(batches[i % 8])  # type: ignore[operator]
+            samples[name].append((time.perf_counter() - t0) / steps)
+    return {name: statistics.median(values) for name, values in samples.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--warmup", type=int, default=15)
+    parser.add_argument("--steps", type=int, default=20, help="steps per round")
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "train_throughput.json"))
     args = parser.parse_args()
@@ -197,18 +225,21 @@ def main() -> None:
     for threads in args.threads:
         torch.set_num_threads(threads)
         rate = matmul_rate()
+        square = square_matmul_rate()
         reference = ReferenceStep()
-        ref_s = time_steps(reference.update, args.steps, args.warmup)
         agent = DiffusionQL(
             DiffusionQLConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, normalize_observations=False),
             device="cpu",
         )
-        ours_s = time_steps(agent.update, args.steps, args.warmup)
+        medians = time_rounds({"reference": reference.update, "rff": agent.update}, args.steps, args.warmup,
+                              args.rounds)
+        ref_s, ours_s = medians["reference"], medians["rff"]
         for name, sec in (("reference", ref_s), ("rff", ours_s)):
             rows.append({
                 "impl": name, "threads": threads, "ms/step": sec * 1e3, "steps/s": 1.0 / sec,
-                "GFLOP/s": flops / sec / 1e9, "matmul GFLOP/s": rate / 1e9,
-                "frac of matmul": flops / sec / rate, "speedup vs reference": ref_s / sec,
+                "GFLOP/s": flops / sec / 1e9, "matmul GFLOP/s": rate / 1e9, "mm256 GFLOP/s": square / 1e9,
+                "frac of matmul": flops / sec / rate, "frac of mm256": flops / sec / square,
+                "speedup vs reference": ref_s / sec,
             })
     print(format_table(rows, title=f"Diffusion-QL step, batch {BATCH}, |S|={STATE_DIM}, |A|={ACTION_DIM}, "
                                    f"{flops / 1e9:.2f} GFLOP/step"))
@@ -216,7 +247,8 @@ def main() -> None:
         "benchmark": "train_throughput",
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
                     "torch": torch.__version__, "cpu_count": torch.get_num_threads()},
-        "step_gflop": flops / 1e9, "steps_timed": args.steps, "warmup": args.warmup, "rows": rows,
+        "step_gflop": flops / 1e9, "steps_per_round": args.steps, "rounds": args.rounds, "warmup": args.warmup,
+        "native_kernels": native_kernels_available(), "rows": rows,
     }
     print(f"written {write_json(args.out, payload)}")
 

@@ -7,12 +7,13 @@
 The sinusoidal embedding takes 8 frequencies exp(−log(10⁴)·k/7), k = 0..7, times the integer step and
 concatenates [sin, cos].
 
-Speed without changing the function: the first trunk layer's weight over the concatenated input is kept as
-one ``Linear`` (same parameters as the reference), but applied as three column blocks,
-W·[a, e, s] + b = W_a·a + W_e·e + (W_s·s + b). There are only N distinct steps, so the time branch is
-evaluated once per call on the N×16 table, and the state block is computed once per state batch and reused
-by every step of the reverse chain (:meth:`NoiseMLP.state_features`). Mish is the fused kernel of
-:mod:`rff_core.nn.activations`.
+Speed without changing the function: the first trunk layer's weight over the concatenated input is held as
+its three column blocks, W·[a, e, s] + b = W_a·a + W_e·e + (W_s·s + b) (``in_action``, ``in_time``,
+``in_state``, ``in_bias``; initialised as one ``nn.Linear`` over the concatenation would be, i.e. with the
+full fan-in). There are only N distinct steps, so the time branch is evaluated once per call on the N×16
+table, and the state block is computed once per state batch and reused by every step of the reverse chain
+(:meth:`NoiseMLP.state_features`); the action block is one ``addmm`` onto their sum. Mish is the fused
+kernel of :mod:`rff_core.nn.activations`.
 """
 
 from __future__ import annotations
@@ -51,7 +52,13 @@ class NoiseMLP(nn.Module):
         self.t_dim = t_dim
         self.time_in = nn.Linear(t_dim, 2 * t_dim)
         self.time_out = nn.Linear(2 * t_dim, t_dim)
-        self.layer1 = nn.Linear(action_dim + t_dim + state_dim, hidden_dim)
+        self.in_action = nn.Parameter(torch.empty(hidden_dim, action_dim))
+        self.in_time = nn.Parameter(torch.empty(hidden_dim, t_dim))
+        self.in_state = nn.Parameter(torch.empty(hidden_dim, state_dim))
+        self.in_bias = nn.Parameter(torch.empty(hidden_dim))
+        bound = 1.0 / math.sqrt(action_dim + t_dim + state_dim)  # nn.Linear's init over the concatenation
+        for p in (self.in_action, self.in_time, self.in_state, self.in_bias):
+            nn.init.uniform_(p, -bound, bound)
         self.layer2 = nn.Linear(hidden_dim, hidden_dim)
         self.layer3 = nn.Linear(hidden_dim, hidden_dim)
         self.final = nn.Linear(hidden_dim, action_dim)
@@ -62,13 +69,11 @@ class NoiseMLP(nn.Module):
     def time_features(self) -> torch.Tensor:
         """W_e · t_emb(t) for every t: [n_steps, hidden]."""
         emb = self.time_out(mish(self.time_in(self._step_embedding)))
-        w_time = self.layer1.weight[:, self.action_dim : self.action_dim + self.t_dim]
-        return F.linear(emb, w_time)
+        return F.linear(emb, self.in_time)
 
     def state_features(self, state: torch.Tensor) -> torch.Tensor:
         """W_s · s + b: [B, hidden]; reusable across the steps of one reverse chain."""
-        w_state = self.layer1.weight[:, self.action_dim + self.t_dim :]
-        return F.linear(state, w_state, self.layer1.bias)
+        return F.linear(state, self.in_state, self.in_bias)
 
     def forward_features(
         self,
@@ -78,12 +83,19 @@ class NoiseMLP(nn.Module):
         time_features: torch.Tensor,
     ) -> torch.Tensor:
         """ε̂ from precomputed state and time features; ``steps`` is an int (shared) or a [B] index tensor."""
-        w_action = self.layer1.weight[:, : self.action_dim]
-        h = F.linear(noisy_action, w_action) + state_features + time_features[steps]
-        h = mish(h)
+        if isinstance(steps, int):
+            base = state_features + time_features[steps]
+        else:
+            # one-hot matmul rather than indexing: the backward of advanced indexing is a slow index_put
+            base = torch.addmm(state_features, F.one_hot(steps, self.n_steps).to(time_features.dtype), time_features)
+        h = mish(torch.addmm(base, noisy_action, self.in_action.t()))
         h = mish(self.layer2(h))
         h = mish(self.layer3(h))
         return self.final(h)
+
+    def first_layer_weight(self) -> torch.Tensor:
+        """W of the reference's ``Linear(|A| + 16 + |S| → hidden)`` over concat[aᵗ, t_emb, s]."""
+        return torch.cat([self.in_action, self.in_time, self.in_state], dim=1)
 
     def forward(self, noisy_action: torch.Tensor, steps: torch.Tensor | int, state: torch.Tensor) -> torch.Tensor:
         return self.forward_features(noisy_action, steps, self.state_features(state), self.time_features())

@@ -78,13 +78,14 @@ def _reverse_step(
     max_action: float,
     generator: torch.Generator | None,
 ) -> torch.Tensor:
+    c = schedule.scalars(t)  # Python floats: no 0-dim tensor arithmetic on the hot path
     eps = model.forward_features(x, t, state_features, time_features)
-    x0 = schedule.sqrt_recip_alphas_cumprod[t] * x - schedule.sqrt_recipm1_alphas_cumprod[t] * eps
+    x0 = torch.sub(x * c.sqrt_recip_alphas_cumprod, eps, alpha=c.sqrt_recipm1_alphas_cumprod)
     x0 = x0.clamp(-max_action, max_action)
-    mean = schedule.posterior_mean_coef1[t] * x0 + schedule.posterior_mean_coef2[t] * x
+    mean = torch.add(x0 * c.posterior_mean_coef1, x, alpha=c.posterior_mean_coef2)
     if t == 0:
         return mean
-    return mean + schedule.posterior_std[t] * _randn(tuple(x.shape), x, generator)
+    return mean.add_(_randn(tuple(x.shape), x, generator), alpha=c.posterior_std)
 
 
 def _sample(

@@ -24,7 +24,7 @@ import torch
 
 ScheduleKind = Literal["vp", "linear", "cosine"]
 
-__all__ = ["DiffusionSchedule", "ScheduleKind", "make_betas"]
+__all__ = ["DiffusionSchedule", "ScheduleKind", "StepCoefficients", "make_betas"]
 
 
 def make_betas(kind: ScheduleKind, n_steps: int) -> np.ndarray:
@@ -48,6 +48,17 @@ def make_betas(kind: ScheduleKind, n_steps: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class StepCoefficients:
+    """The reverse-step coefficients of one step t as Python floats (from the float64 schedule)."""
+
+    sqrt_recip_alphas_cumprod: float
+    sqrt_recipm1_alphas_cumprod: float
+    posterior_mean_coef1: float
+    posterior_mean_coef2: float
+    posterior_std: float
+
+
+@dataclass(frozen=True)
 class DiffusionSchedule:
     """All per-step coefficients as 1-D tensors of length N (float32 by default, on one device)."""
 
@@ -62,9 +73,15 @@ class DiffusionSchedule:
     posterior_mean_coef2: torch.Tensor
     posterior_std: torch.Tensor
 
+    step_coefficients: tuple[StepCoefficients, ...] = ()
+
     @property
     def n_steps(self) -> int:
         return int(self.betas.shape[0])
+
+    def scalars(self, t: int) -> StepCoefficients:
+        """Coefficients of step ``t`` as floats, for scalar-times-tensor arithmetic in the sampler."""
+        return self.step_coefficients[t]
 
     @classmethod
     def create(
@@ -94,8 +111,13 @@ class DiffusionSchedule:
             "posterior_std": posterior_std,
         }
         tensors = {k: torch.as_tensor(v, dtype=dtype, device=device) for k, v in values.items()}
-        return cls(kind=kind, **tensors)
+        scalars = tuple(
+            StepCoefficients(*(float(values[name][t]) for name in StepCoefficients.__dataclass_fields__))
+            for t in range(n_steps)
+        )
+        return cls(kind=kind, step_coefficients=scalars, **tensors)
 
     def to(self, device: torch.device | str) -> DiffusionSchedule:
-        fields = {k: getattr(self, k).to(device) for k in self.__dataclass_fields__ if k != "kind"}
-        return DiffusionSchedule(kind=self.kind, **fields)
+        skip = ("kind", "step_coefficients")
+        fields = {k: getattr(self, k).to(device) for k in self.__dataclass_fields__ if k not in skip}
+        return DiffusionSchedule(kind=self.kind, step_coefficients=self.step_coefficients, **fields)

@@ -7,10 +7,13 @@ single ``exp``; the derivative
 
     d mish / dx = tanh(softplus(x)) + x · (1 − tanh²(softplus(x))) · sigmoid(x)
 
-is computed in the same pass and saved, so the backward pass is one multiply. Measured on this machine
-(2 cores, 256×256 activations), forward+backward takes ~0.32 ms against ~0.88 ms for the native kernel
-with one thread. The value agrees with ``F.mish`` to float32 rounding (tested), so swapping it in does
-not change the mathematics of Diffusion-QL. exp is clamped at x = 20, where tanh(softplus(x)) == 1 in float32.
+is computed in the same pass and saved, so the backward pass is one multiply. On contiguous float32 CPU
+tensors both passes use the single-loop C kernels of :mod:`rff_core.nn.native` when a C compiler is
+available; elsewhere (GPU, other dtypes, no compiler) the same formulas run as torch ops. Measured on this
+machine (one thread, 256×256 activations), forward+backward takes ~0.08 ms (C) / ~0.29 ms (torch ops)
+against ~0.63–0.88 ms for ``F.mish``. Values agree with ``F.mish`` to float32 rounding (tested), so the
+swap does not change the mathematics of Diffusion-QL. exp is clamped at x = 20, where
+tanh(softplus(x)) == 1 in float32.
 """
 
 from __future__ import annotations
@@ -18,10 +21,15 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from rff_core.nn import native
+
 _EXP_CLAMP = 20.0
 
 
 def _mish_value(x: torch.Tensor) -> torch.Tensor:
+    fast = native.mish_forward(x)
+    if fast is not None:
+        return fast
     n = torch.clamp(x, max=_EXP_CLAMP).exp_()
     n.mul_(n + 2.0)
     return n.div_(n + 2.0).mul_(x)
@@ -30,6 +38,11 @@ def _mish_value(x: torch.Tensor) -> torch.Tensor:
 class _FusedMish(torch.autograd.Function):
     @staticmethod
     def forward(ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        fast = native.mish_forward_derivative(x)
+        if fast is not None:
+            y, derivative = fast
+            ctx.save_for_backward(derivative)
+            return y
         e = torch.clamp(x, max=_EXP_CLAMP).exp_()
         sigmoid = e / (e + 1.0)
         tsp = e.mul_(e + 2.0)

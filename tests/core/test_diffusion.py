@@ -88,7 +88,7 @@ def _reference_forward(model: NoiseMLP, x: torch.Tensor, t: torch.Tensor, s: tor
     emb = sinusoidal_embedding(t, 16)
     temb = model.time_out(F.mish(model.time_in(emb)))
     h = torch.cat([x, temb, s], dim=-1)
-    h = F.mish(model.layer1(h))
+    h = F.mish(F.linear(h, model.first_layer_weight(), model.in_bias))
     h = F.mish(model.layer2(h))
     h = F.mish(model.layer3(h))
     return model.final(h)
@@ -173,3 +173,26 @@ def test_denoising_loss_decreases_with_training_on_fixed_data() -> None:
         opt.step()
     last = float(denoising_loss(model, sched, actions, states, torch.Generator().manual_seed(9)))
     assert last < 0.7 * first
+
+
+def test_native_and_torch_mish_paths_agree_with_f_mish() -> None:
+    from rff_core.nn import native
+
+    x = (torch.randn(300, 257) * 6).requires_grad_()
+    assert native.native_kernels_available(), "the C kernel should compile on this machine (gcc is present)"
+    y, d = native.mish_forward_derivative(x.detach())  # type: ignore[misc]
+    expected = F.mish(x)
+    (grad,) = torch.autograd.grad(expected.sum(), x)
+    torch.testing.assert_close(y, expected.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(d, grad, rtol=1e-4, atol=1e-5)
+    # A transposed (non-contiguous) input takes the pure-torch path; it must agree as well.
+    xt = x.detach().t().requires_grad_()
+    assert native.mish_forward(xt) is None
+    yt = mish(xt)
+    (gt,) = torch.autograd.grad(yt.sum(), xt)
+    torch.testing.assert_close(yt.detach(), expected.detach().t(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(gt, grad.t(), rtol=1e-4, atol=1e-5)
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        torch.testing.assert_close(native.mish_forward(x.detach()), expected.detach(), rtol=1e-5, atol=1e-5)
+    torch.set_num_threads(1)
