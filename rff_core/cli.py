@@ -7,7 +7,7 @@
     rff demo                                                            the end-to-end demo (make demo)
 
 Other packages add commands through the ``rff.cli`` entry-point group: each entry point is a callable
-``register(subparsers) -> None`` that adds its sub-parsers with ``set_defaults(handler=fn)``, ``fn(args)
+``register(subparsers) -> None`` that adds its sub-parsers with ``set_defaults(func=fn)``, ``fn(args)
 -> int``. That keeps ``rff_core`` free of service imports while one ``rff`` binary serves everything.
 """
 
@@ -91,7 +91,7 @@ def _add_core_commands(sub: argparse._SubParsersAction) -> None:
     add_collect_command(data_sub)
     info = data_sub.add_parser("info", help="summarise a native dataset directory")
     info.add_argument("path")
-    info.set_defaults(handler=_cmd_data_info)
+    info.set_defaults(func=_cmd_data_info)
 
     tr = sub.add_parser("train", help="train (or resume) a Diffusion-QL agent on a dataset")
     tr.add_argument("--data", required=True, help="native dataset directory")
@@ -106,7 +106,7 @@ def _add_core_commands(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a DiffusionQLConfig field, e.g. --set eta=0.5")
     tr.add_argument("--no-progress", action="store_true")
-    tr.set_defaults(handler=_cmd_train)
+    tr.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("eval", help="evaluate a run's latest checkpoint")
     ev.add_argument("--run", required=True)
@@ -115,13 +115,13 @@ def _add_core_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--device", default="auto")
     ev.add_argument("--threads", type=int, default=0)
     ev.add_argument("--json", help="also write the summary here")
-    ev.set_defaults(handler=_cmd_eval)
+    ev.set_defaults(func=_cmd_eval)
 
     demo = sub.add_parser("demo", help="collect a small dataset, train, evaluate, print a table")
     demo.add_argument("--out", default="runs/demo")
     demo.add_argument("--steps", type=int, default=3000)
     demo.add_argument("--episodes", type=int, default=5)
-    demo.set_defaults(handler=_cmd_demo)
+    demo.set_defaults(func=_cmd_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return int(args.handler(args))
+        return int(args.func(args))
     except (ValueError, FileNotFoundError, KeyError) as exc:
         print(f"rff: error: {exc}", file=sys.stderr)
         return 2

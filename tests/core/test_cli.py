@@ -1,0 +1,72 @@
+"""The ``rff`` command line: train (with hold-out and resume), eval, data info, and error reporting."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rff_core.cli import main
+from rff_core.data import Episode, TrajectoryDataset
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    rng = np.random.default_rng(0)
+    episodes = []
+    for k in range(10):
+        obs = rng.normal(size=(31, 17)).astype(np.float32)
+        episodes.append(Episode(
+            observations=obs[:-1], actions=np.tanh(rng.normal(size=(30, 6))).astype(np.float32),
+            rewards=rng.normal(size=30).astype(np.float32), next_observations=obs[1:],
+            terminals=np.zeros(30, bool), timeouts=np.arange(30) == 29, source="sac-expert",
+        ))
+    ds = TrajectoryDataset.from_episodes("hc", "HalfCheetah-v5", episodes, metadata={"kind": "medium-expert"})
+    path = tmp_path_factory.mktemp("data") / "dataset"
+    ds.save(path)
+    return path
+
+
+def test_train_holds_out_the_tail_and_resumes(dataset_dir: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    common = ["train", "--data", str(dataset_dir), "--out", str(run), "--no-progress", "--threads", "1",
+              "--checkpoint-every", "10", "--log-every", "5", "--set", "hidden_dim=32", "--set", "batch_size=32"]
+    assert main([*common, "--steps", "10"]) == 0
+    info = json.loads((run / "run.json").read_text())
+    assert info["holdout_ids"] == ["hc/00009"]  # 10 % of 10 trajectories, the last one
+    assert info["train_transitions"] == 270
+    assert info["config"]["grad_norm"] == 7.0 and info["config"]["hidden_dim"] == 32
+    assert main([*common, "--steps", "15"]) == 0
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["resumed_from"] == 10 and summary["steps"] == 15
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [5, 10, 15]
+
+
+def test_eval_reports_d4rl_normalised_scores(dataset_dir: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(dataset_dir), "--out", str(run), "--steps", "2", "--no-progress",
+                 "--set", "hidden_dim=16", "--set", "batch_size=16", "--set", "eval_candidates=4"]) == 0
+    out = tmp_path / "eval.json"
+    assert main(["eval", "--run", str(run), "--episodes", "1", "--threads", "1", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    (episode,) = result["episodes"]
+    assert episode["length"] == 1000 and episode["seed"] == 100
+    expected = (episode["episode_return"] + 280.178953) / (12135.0 + 280.178953) * 100
+    assert episode["normalized_score"] == pytest.approx(expected)
+    assert result["mean_normalized"] == pytest.approx(expected)
+
+
+def test_data_info_and_errors_are_reported(dataset_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["data", "info", str(dataset_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "10 trajectories, 300 transitions" in out and "behaviour:sac-expert" in out
+    code = main(["train", "--data", str(dataset_dir), "--out", str(tmp_path / "r"), "--steps", "1",
+                 "--set", "learning_rate=0.1"])
+    assert code == 2
+    assert "learning_rate" in capsys.readouterr().err
