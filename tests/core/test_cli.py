@@ -19,7 +19,7 @@ torch.set_num_threads(1)
 def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rng = np.random.default_rng(0)
     episodes = []
-    for k in range(10):
+    for _ in range(10):
         obs = rng.normal(size=(31, 17)).astype(np.float32)
         episodes.append(Episode(
             observations=obs[:-1], actions=np.tanh(rng.normal(size=(30, 6))).astype(np.float32),
