@@ -52,6 +52,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             log_every=args.log_every,
             overrides=parse_overrides(args.set),
             progress=not args.no_progress,
+            eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes,
         )
     )
     row = {"run": str(args.out), "steps": result.steps, "resumed_from": result.resumed_from,
@@ -105,6 +107,8 @@ def _add_core_commands(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--log-every", type=int, default=1000)
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a DiffusionQLConfig field, e.g. --set eta=0.5")
+    tr.add_argument("--eval-every", type=int, default=0, help="evaluate every N steps (0: never) → evals.jsonl")
+    tr.add_argument("--eval-episodes", type=int, default=5)
     tr.add_argument("--no-progress", action="store_true")
     tr.set_defaults(func=_cmd_train)
 

@@ -14,14 +14,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from rff_core.agents.checkpoint import load_agent
+from rff_core.agents.checkpoint import checkpoint_config, checkpoint_step, load_agent
 from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig, grad_norm_for
-from rff_core.agents.training import CHECKPOINT_DIR, RUN_FILE, TrainingResult, build_agent, train
+from rff_core.agents.training import CHECKPOINT_DIR, RUN_FILE, TrainingResult, build_agent, train, truncate_jsonl
 from rff_core.data.dataset import TrajectoryDataset
 from rff_core.envs import TaskReturnRange, get_suite
 from rff_core.evaluation import EvaluationResult, evaluate_policy
 from rff_core.reporting import format_table, write_json
+
+EVALS_FILE = "evals.jsonl"
 
 __all__ = [
     "TrainRequest",
@@ -47,6 +50,9 @@ class TrainRequest:
     log_every: int = 1000
     overrides: tuple[tuple[str, Any], ...] = ()
     progress: bool = True
+    eval_every: int = 0
+    """Evaluate every this many steps (0: never) with ``eval_episodes`` seeded episodes; appended to evals.jsonl."""
+    eval_episodes: int = 5
 
 
 def parse_overrides(pairs: list[str]) -> tuple[tuple[str, Any], ...]:
@@ -84,9 +90,19 @@ def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[
     split = dataset.split_holdout(request.holdout)
     run_dir = Path(request.out)
     agent = None
-    if not (run_dir / CHECKPOINT_DIR).exists():
+    if (run_dir / CHECKPOINT_DIR).exists():
+        saved = checkpoint_config(run_dir / CHECKPOINT_DIR).to_dict()
+        clashes = [f"{k}={v!r} (run has {saved.get(k)!r})" for k, v in request.overrides if saved.get(k) != v]
+        if clashes:
+            raise ValueError(f"{run_dir} resumes a run trained with another config: {', '.join(clashes)}; "
+                             "use a new --out directory")
+        truncate_jsonl(run_dir / EVALS_FILE, checkpoint_step(run_dir / CHECKPOINT_DIR))
+    else:
         config = config_for_dataset(dataset, request.overrides)
         agent = build_agent(split.train, config, seed=request.seed, device=request.device)
+    periodic = ()
+    if request.eval_every > 0:
+        periodic = ((request.eval_every, _periodic_evaluation(dataset, run_dir, request.eval_episodes)),)
     agent, result = train(
         split.train,
         run_dir,
@@ -97,6 +113,7 @@ def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[
         checkpoint_every=request.checkpoint_every,
         log_every=request.log_every,
         progress=request.progress,
+        periodic=periodic,
     )
     info = json.loads((run_dir / RUN_FILE).read_text())
     info.update(
@@ -119,6 +136,34 @@ def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[
     }
     write_json(run_dir / "train_summary.json", summary)
     return agent, result, summary
+
+
+def _periodic_evaluation(dataset: TrajectoryDataset, run_dir: Path, episodes: int) -> Any:
+    """An in-training evaluation hook; it acts with its own generator so training RNG streams are untouched."""
+    suite = get_suite(dataset.env_id)
+    return_range = _return_range(dataset) if suite.multi_task else None
+
+    def evaluate(agent: DiffusionQL) -> None:
+        generator = torch.Generator(device=agent.device).manual_seed(agent.step)
+        t0 = time.perf_counter()
+        result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
+                                 return_range=return_range)
+        row = {"step": agent.step, "mean_return": result.mean_return, "std_return": result.std_return,
+               "mean_normalized": result.mean_normalized, "per_task": {str(k): v for k, v in result.per_task.items()},
+               "wall_time_s": time.perf_counter() - t0}
+        with (Path(run_dir) / EVALS_FILE).open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+
+    return evaluate
+
+
+def _return_range(dataset: TrajectoryDataset) -> TaskReturnRange:
+    ranges = sorted((int(k), v) for k, v in dataset.task_return_ranges().items())
+    return TaskReturnRange(
+        tasks=tuple(k for k, _ in ranges),
+        min_returns=tuple(float(lo) for _, (lo, _) in ranges),
+        max_returns=tuple(float(hi) for _, (_, hi) in ranges),
+    )
 
 
 def behaviour_summary(dataset: TrajectoryDataset) -> list[dict[str, Any]]:
@@ -149,13 +194,7 @@ def evaluate_run(
     suite = get_suite(info["env_id"])
     return_range = None
     if suite.multi_task and "dataset_path" in info:
-        dataset = TrajectoryDataset.load(info["dataset_path"])
-        ranges = sorted((int(k), v) for k, v in dataset.task_return_ranges().items())
-        return_range = TaskReturnRange(
-            tasks=tuple(k for k, _ in ranges),
-            min_returns=tuple(float(lo) for _, (lo, _) in ranges),
-            max_returns=tuple(float(hi) for _, (_, hi) in ranges),
-        )
+        return_range = _return_range(TrajectoryDataset.load(info["dataset_path"]))
     t0 = time.perf_counter()
     result = evaluate_policy(
         agent.act, suite.name, episodes=episodes, seed=seed, record_positions=record_positions,

@@ -32,6 +32,8 @@ from rff_core.data.normalizer import ObservationNormalizer
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CheckpointError",
+    "checkpoint_config",
+    "checkpoint_step",
     "load_agent",
     "read_extra",
     "save_agent",
@@ -154,6 +156,16 @@ def _read_state(path: Path) -> dict[str, Any]:
     if state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: unsupported checkpoint format {state.get('format')!r}")
     return state
+
+
+def checkpoint_step(path: str | Path) -> int:
+    """The gradient step a checkpoint was saved at."""
+    return int(_read_state(Path(path))["step"])
+
+
+def checkpoint_config(path: str | Path) -> DiffusionQLConfig:
+    """The resolved config a checkpoint was trained with."""
+    return DiffusionQLConfig.from_dict(_read_state(Path(path))["config"])
 
 
 def read_extra(path: str | Path) -> dict[str, Any]:

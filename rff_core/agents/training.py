@@ -29,7 +29,7 @@ from rff_core.data.dataset import TrajectoryDataset
 from rff_core.data.normalizer import ObservationNormalizer
 from rff_core.data.sampler import TransitionSampler
 
-__all__ = ["TrainingResult", "build_agent", "train"]
+__all__ = ["TrainingResult", "build_agent", "train", "truncate_jsonl"]
 
 CHECKPOINT_DIR = "checkpoint"
 METRICS_FILE = "metrics.jsonl"
@@ -77,7 +77,8 @@ def _mean_metrics(window: list[UpdateMetrics]) -> dict[str, float]:
     return out
 
 
-def _truncate_metrics(path: Path, upto_step: int) -> None:
+def truncate_jsonl(path: Path, upto_step: int) -> None:
+    """Drop the lines of a JSONL step log written after ``upto_step`` (used when a run resumes)."""
     if not path.exists():
         return
     kept = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= upto_step]
@@ -96,9 +97,15 @@ def train(
     log_every: int = 1000,
     progress: bool = True,
     on_log: Callable[[dict[str, float]], None] | None = None,
+    periodic: tuple[tuple[int, Callable[[DiffusionQL], None]], ...] = (),
     stop_after: int | None = None,
 ) -> tuple[DiffusionQL, TrainingResult]:
-    """Train (or resume) to ``total_steps`` gradient steps; ``stop_after`` ends early (for tests/interrupts)."""
+    """Train (or resume) to ``total_steps`` gradient steps; ``stop_after`` ends early (for tests/interrupts).
+
+    ``periodic`` holds ``(every, fn)`` pairs: ``fn(agent)`` runs whenever the step count is a multiple of
+    ``every`` (e.g. an evaluation). Such hooks must not draw from the agent's own generators, or a resumed
+    run would no longer match an uninterrupted one.
+    """
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
     ckpt = run / CHECKPOINT_DIR
@@ -106,7 +113,7 @@ def train(
     if ckpt.exists():
         agent, _, extra_tensors = load_agent(ckpt, device=device)
         sampler_state = extra_tensors["sampler_rng"]
-        _truncate_metrics(metrics_path, agent.step)
+        truncate_jsonl(metrics_path, agent.step)
     else:
         if agent is None:
             agent = build_agent(dataset, seed=seed, device=device)
@@ -145,6 +152,9 @@ def train(
                 bar.set_postfix(critic=f"{last['critic_loss']:.3g}", bc=f"{last['bc_loss']:.3g}")
                 if on_log is not None:
                     on_log(last)
+            for every, hook in periodic:
+                if agent.step % every == 0:
+                    hook(agent)
             if agent.step % checkpoint_every == 0 or agent.step == end_step:
                 log.flush()
                 save_agent(agent, ckpt, extra={"run": run_info},

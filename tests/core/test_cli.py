@@ -41,7 +41,11 @@ def test_train_holds_out_the_tail_and_resumes(dataset_dir: Path, tmp_path: Path)
     assert info["holdout_ids"] == ["hc/00009"]  # 10 % of 10 trajectories, the last one
     assert info["train_transitions"] == 270
     assert info["config"]["grad_norm"] == 7.0 and info["config"]["hidden_dim"] == 32
-    assert main([*common, "--steps", "15"]) == 0
+    assert main([*common, "--steps", "15", "--set", "eta=0.5"]) == 2  # resuming with another config is refused
+    assert main([*common, "--steps", "15", "--eval-every", "15", "--eval-episodes", "1"]) == 0
+    (row,) = [json.loads(line) for line in (run / "evals.jsonl").read_text().splitlines()]
+    assert row["step"] == 15 and row["mean_normalized"] == pytest.approx(
+        (row["mean_return"] + 280.178953) / (12135.0 + 280.178953) * 100)
     summary = json.loads((run / "train_summary.json").read_text())
     assert summary["resumed_from"] == 10 and summary["steps"] == 15
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
