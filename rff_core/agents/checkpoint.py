@@ -197,8 +197,12 @@ def load_agent(
     training = load_file(str(root / _TRAINING), device=str(agent.device))
     for name, optimizer in agent.optimizers().items():
         _optimizer_from_parts(name, optimizer, training, state["optimizers"][name])
+    saved_schedulers = state["schedulers"]
+    if not saved_schedulers:
+        # saved without LR schedules (e.g. an unlearning clone, which runs at a constant rate): keep it so
+        agent.actor_scheduler = agent.critic_scheduler = None
     for name, scheduler in agent.schedulers().items():
-        scheduler.load_state_dict(state["schedulers"][name])
+        scheduler.load_state_dict(saved_schedulers[name])
     for name, generator in agent.generators().items():
         generator.set_state(training[f"rng.{name}"].cpu())
     agent.step = state["step"]

@@ -287,3 +287,17 @@ def test_build_agent_rejects_mismatched_config() -> None:
         build_agent(ds, config)
     ok = build_agent(ds, replace(config, state_dim=5), device="cpu")
     assert ok.config.state_dim == 5
+
+
+def test_clone_without_lr_schedule_round_trips(tmp_path: Path) -> None:
+    from rff_core.unlearning import clone_agent
+
+    ds = _dataset()
+    agent = _agent(ds, lr_decay=True, lr_decay_steps=10)
+    clone = clone_agent(agent, seed=1)
+    assert clone.schedulers() == {}
+    loaded, _, _ = load_agent(save_agent(clone, tmp_path / "c"), device="cpu")
+    assert loaded.schedulers() == {}
+    lr = loaded.actor_optimizer.param_groups[0]["lr"]
+    loaded.update(_batch(ds))
+    assert loaded.actor_optimizer.param_groups[0]["lr"] == lr
