@@ -3,6 +3,7 @@
 from rff_core.diffusion.denoiser import NoiseMLP, sinusoidal_embedding
 from rff_core.diffusion.process import (
     denoise_from,
+    denoise_from_noise,
     denoising_loss,
     noise_actions,
     sample_differentiable,
@@ -15,6 +16,7 @@ __all__ = [
     "NoiseMLP",
     "ScheduleKind",
     "denoise_from",
+    "denoise_from_noise",
     "denoising_loss",
     "make_betas",
     "noise_actions",

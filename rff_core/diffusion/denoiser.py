@@ -87,7 +87,9 @@ class NoiseMLP(nn.Module):
             base = state_features + time_features[steps]
         else:
             # one-hot matmul rather than indexing: the backward of advanced indexing is a slow index_put
-            base = torch.addmm(state_features, F.one_hot(steps, self.n_steps).to(time_features.dtype), time_features)
+            # (comparison rather than F.one_hot, which validates with .item(): a GPU sync, and no vmap)
+            one_hot = (steps[:, None] == torch.arange(self.n_steps, device=steps.device)).to(time_features.dtype)
+            base = torch.addmm(state_features, one_hot, time_features)
         h = mish(torch.addmm(base, noisy_action, self.in_action.t()))
         h = mish(self.layer2(h))
         h = mish(self.layer3(h))

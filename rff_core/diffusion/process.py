@@ -26,6 +26,7 @@ from rff_core.diffusion.schedule import DiffusionSchedule
 
 __all__ = [
     "denoise_from",
+    "denoise_from_noise",
     "denoising_loss",
     "noise_actions",
     "sample_differentiable",
@@ -77,7 +78,9 @@ def _reverse_step(
     time_features: torch.Tensor,
     max_action: float,
     generator: torch.Generator | None,
+    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
+    """One reverse step; z is drawn from ``generator`` unless pre-drawn ``noise`` (shape of ``x``) is given."""
     c = schedule.scalars(t)  # Python floats: no 0-dim tensor arithmetic on the hot path
     eps = model.forward_features(x, t, state_features, time_features)
     x0 = torch.sub(x * c.sqrt_recip_alphas_cumprod, eps, alpha=c.sqrt_recipm1_alphas_cumprod)
@@ -85,7 +88,8 @@ def _reverse_step(
     mean = torch.add(x0 * c.posterior_mean_coef1, x, alpha=c.posterior_mean_coef2)
     if t == 0:
         return mean
-    return mean.add_(_randn(tuple(x.shape), x, generator), alpha=c.posterior_std)
+    z = _randn(tuple(x.shape), x, generator) if noise is None else noise
+    return mean.add_(z, alpha=c.posterior_std)
 
 
 def _sample(
@@ -146,6 +150,32 @@ def denoise_from(
     top = int(start_steps.max().item())
     for t in range(top, -1, -1):
         stepped = _reverse_step(model, schedule, x, t, sf, tf, max_action, generator)
+        active = (start_steps >= t)[:, None]
+        x = torch.where(active, stepped, x)
+    return x.clamp(-max_action, max_action)
+
+
+def denoise_from_noise(
+    model: NoiseMLP,
+    schedule: DiffusionSchedule,
+    noisy_actions: torch.Tensor,
+    start_steps: torch.Tensor,
+    states: torch.Tensor,
+    max_action: float,
+    chain_noise: torch.Tensor,
+) -> torch.Tensor:
+    """:func:`denoise_from` with pre-drawn reverse-step noise ``chain_noise[b, t]`` (``[B, N, A]``).
+
+    Every row runs through all N steps (rows whose start step is below t are carried unchanged), so the
+    work does not depend on the data: no ``.item()``, no in-place RNG, which makes this the path to use under
+    ``torch.func.vmap`` / ``grad`` (per-sample gradients for the Fisher diagonal, :mod:`rff_core.fisher`).
+    Row b's result depends only on its own noise, whatever the batch or chunk it is evaluated in.
+    """
+    sf = model.state_features(states)
+    tf = model.time_features()
+    x = noisy_actions
+    for t in range(schedule.n_steps - 1, -1, -1):
+        stepped = _reverse_step(model, schedule, x, t, sf, tf, max_action, None, noise=chain_noise[:, t])
         active = (start_steps >= t)[:, None]
         x = torch.where(active, stepped, x)
     return x.clamp(-max_action, max_action)

@@ -19,6 +19,7 @@ tanh(softplus(x)) == 1 in float32.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from rff_core.nn import native
@@ -59,7 +60,14 @@ class _FusedMish(torch.autograd.Function):
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish; takes the cheap value-only path when no gradient is needed."""
+    """Mish; takes the cheap value-only path when no gradient is needed.
+
+    Inside ``torch.func`` transforms (vmap / grad, e.g. the per-sample gradients of :mod:`rff_core.fisher`)
+    the fused kernel cannot run — it reads raw data pointers and its autograd.Function has no functorch
+    rules — so wrapped tensors take ``F.mish`` (the same function to float32 rounding).
+    """
+    if torch._C._functorch.is_functorch_wrapped_tensor(x):
+        return F.mish(x)
     if torch.is_grad_enabled() and x.requires_grad:
         return _FusedMish.apply(x)
     return _mish_value(x)

@@ -116,7 +116,9 @@ class ProgressReporter:
         """
         self.steps += gradient_steps
         label = phase or self._phase or "update"
-        self.history.append({"step": self.steps, "phase": label, **{k: float(v) for k, v in metrics.items()}})
+        # a record with gradient_steps=0 belongs to the step in progress (e.g. the actor half of an iteration)
+        step = self.steps if gradient_steps > 0 else self.steps + 1
+        self.history.append({"step": step, "phase": label, **{k: float(v) for k, v in metrics.items()}})
         if self.callback is not None:
             self.callback(ProgressEvent(self.method, label, self.steps, self.total_steps, dict(metrics)))
 

@@ -1,0 +1,399 @@
+"""Diagonal Fisher information of RFF's per-sample actor loss, as pure functions (paper §3.1).
+
+Per-sample loss (Eq. 1's integrand), for a dataset pair (s, a), a diffusion step i and noises ε, z:
+
+    aⁱ  = √ᾱ_i · a + √(1 − ᾱ_i) · ε                         (forward noising of the dataset action)
+    â⁰  = reverse chain from aⁱ at step i down to 0          (differentiable; pre-drawn z per step)
+    ℓ_θ = ‖ε − ε_θ(aⁱ, s, i)‖² − α · Q(s, â⁰),               α = η / mean_batch |Q(s, â⁰)|  (detached)
+
+Diagonal Fisher over θ (the actor ε_θ's parameters only; the critic is a constant here):
+
+    F_j = E_{(s,a), i, ε, z} [ (∂ℓ_θ / ∂θ_j)² ]
+
+estimated from per-sample gradients (``torch.func.vmap`` over ``torch.func.grad``, in chunks to bound memory),
+with ``n_diffusion_samples`` draws of (i, ε, z) per (s, a), averaged within a minibatch and across minibatches
+with a bias-corrected exponential moving average (:func:`ema_update`). The forget gradient g_f of Eq. 1 is the
+Monte-Carlo mean gradient of ℓ over D_f batches, one ordinary backward of the batch-mean loss
+(:func:`forget_gradient`).
+
+Randomness: every draw (i, ε, the chain's z) is made up front from an explicit ``torch.Generator`` by
+:func:`draw_loss_inputs`, never inside a transform, so per-sample gradients, the chunking, and a brute-force
+loop all see exactly the same noise, and a run is a function of the generator's state.
+
+Choices this module makes (each a :class:`ForgetLossConfig` field):
+
+1. Q is ``min`` of the twin heads by default (as in TD targets and acting), ``mean`` optionally. Diffusion-QL's
+   actor uses one random head normalised by the other; a random head would add noise to a per-sample Fisher.
+2. α = η / mean|Q(s, â⁰)| over the rows of the minibatch (all its diffusion draws), detached, with η the agent's
+   own Diffusion-QL ``eta`` unless overridden — the weight the actor was trained with.
+3. ‖·‖² is averaged over action dimensions by default (``mean``, Diffusion-QL's L_bc per sample, the loss the
+   agent was trained on); ``sum`` is the paper's literal squared norm.
+4. States are normalised with ``agent.normalize`` (the batches handed in are raw).
+
+Under ``vmap`` two things of the fast training path cannot be traced, so ℓ avoids them: ε_θ(aⁱ, s, i) is
+evaluated through ``NoiseMLP``'s feature methods with a one-hot built by comparison (``F.one_hot`` checks its
+input with ``.item()``), and the fused Mish kernel falls back to ``F.mish`` on functorch-wrapped tensors
+(:func:`rff_core.nn.mish`). The reverse chain is :func:`rff_core.diffusion.denoise_from_noise`, which runs all
+N steps for every row (masked) so its work does not depend on the data. Cost on one CPU core at the reference
+sizes (hidden 256, N = 5): about 5 ms per per-sample gradient, against ~0.15 ms per row for the batched g_f.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torch import nn
+from torch.func import functional_call, grad, vmap
+
+from rff_core.agents.diffusion_ql import DiffusionQL
+from rff_core.data.sampler import TransitionBatch
+from rff_core.diffusion import denoise_from_noise, noise_actions
+
+__all__ = [
+    "ForgetGradient",
+    "ForgetLossConfig",
+    "LossInputs",
+    "actor_parameters",
+    "draw_loss_inputs",
+    "ema_update",
+    "fisher_diagonal",
+    "fisher_from_inputs",
+    "fisher_summary",
+    "forget_gradient",
+    "loss_alpha",
+    "per_row_loss",
+    "per_sample_grads",
+]
+
+Params = dict[str, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class ForgetLossConfig:
+    """How ℓ_θ is evaluated and how its Fisher diagonal is estimated."""
+
+    n_diffusion_samples: int = 1
+    """Draws of (i, ε, z) per (s, a) (Eq. 1 / the Fisher's expectation over i and ε; the paper's "subsampled
+    diffusion steps")."""
+    chunk_size: int = 256
+    """Samples per vmap chunk of per-sample gradients: memory is chunk_size × |θ| floats."""
+    ema_decay: float = 0.9
+    """Decay of the bias-corrected EMA of minibatch Fisher estimates, in [0, 1); 0 keeps the last batch."""
+    q_head: Literal["min", "mean"] = "min"
+    """Which critic value enters ℓ: min or mean of the twin heads (choice 1 in the module docstring)."""
+    q_weight: float | None = None
+    """η in α = η / mean|Q|; None uses the agent's Diffusion-QL ``eta`` (choice 2)."""
+    denoise_reduction: Literal["mean", "sum"] = "mean"
+    """‖ε − ε_θ‖² over action dims: ``mean`` (Diffusion-QL's L_bc) or ``sum`` (the paper's norm) (choice 3)."""
+
+    def __post_init__(self) -> None:
+        if self.n_diffusion_samples < 1:
+            raise ValueError(f"n_diffusion_samples must be ≥ 1, got {self.n_diffusion_samples}")
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be ≥ 1, got {self.chunk_size}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
+        if self.q_head not in ("min", "mean"):
+            raise ValueError(f"q_head must be 'min' or 'mean', got {self.q_head!r}")
+        if self.denoise_reduction not in ("mean", "sum"):
+            raise ValueError(f"denoise_reduction must be 'mean' or 'sum', got {self.denoise_reduction!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class LossInputs:
+    """The rows ℓ is evaluated on, with all their randomness pre-drawn (R = batch × n_diffusion_samples)."""
+
+    states: torch.Tensor  # [R, S], normalised
+    noisy_actions: torch.Tensor  # [R, A], aⁱ
+    steps: torch.Tensor  # [R] int64, i in code indexing 0..N−1
+    noise: torch.Tensor  # [R, A], ε
+    chain_noise: torch.Tensor  # [R, N, A], z of every reverse step
+
+    def __len__(self) -> int:
+        return int(self.steps.shape[0])
+
+    def rows(self, start: int, stop: int) -> LossInputs:
+        return LossInputs(*(t[start:stop] for t in self._fields()))
+
+    def _fields(self) -> tuple[torch.Tensor, ...]:
+        return (self.states, self.noisy_actions, self.steps, self.noise, self.chain_noise)
+
+
+def actor_parameters(agent: DiffusionQL) -> Params:
+    """θ: the actor's named parameters (the tensors themselves, not copies)."""
+    return dict(agent.actor.named_parameters())
+
+
+def draw_loss_inputs(
+    agent: DiffusionQL, batch: TransitionBatch, generator: torch.Generator, n_diffusion_samples: int = 1
+) -> LossInputs:
+    """Normalise ``batch`` (raw) and draw i, ε, z for each of its rows ``n_diffusion_samples`` times.
+
+    Draw order (part of the contract, so a run is reproducible): i ``[R]``, then ε ``[R, A]``, then z ``[R, N, A]``.
+    Rows are grouped by transition: row r belongs to transition r // n_diffusion_samples.
+    """
+    schedule = agent.schedule
+    states = agent.normalize(batch.observations)
+    actions = batch.actions
+    if n_diffusion_samples > 1:
+        states = states.repeat_interleave(n_diffusion_samples, dim=0)
+        actions = actions.repeat_interleave(n_diffusion_samples, dim=0)
+    rows, act_dim = actions.shape
+    device = actions.device
+    steps = torch.randint(0, schedule.n_steps, (rows,), generator=generator, device=device)
+    noise = torch.randn((rows, act_dim), generator=generator, device=device, dtype=actions.dtype)
+    chain = torch.randn((rows, schedule.n_steps, act_dim), generator=generator, device=device, dtype=actions.dtype)
+    noisy = noise_actions(schedule, actions, steps, noise)
+    return LossInputs(states, noisy, steps, noise, chain)
+
+
+class _Loss(nn.Module):
+    """ℓ_θ per row, as a module over the agent's actor and critic so ``functional_call`` can swap θ in."""
+
+    def __init__(self, agent: DiffusionQL, config: ForgetLossConfig) -> None:
+        super().__init__()
+        self.actor = agent.actor
+        self.critic = agent.critic
+        self.schedule = agent.schedule
+        self.max_action = agent.config.max_action
+        self.q_head = config.q_head
+        self.reduction = config.denoise_reduction
+        n_steps, hidden = agent.schedule.n_steps, agent.actor.in_bias.shape[0]
+        device = agent.actor.in_bias.device
+        self.register_buffer("step_ids", torch.arange(n_steps, device=device), persistent=False)
+        self.register_buffer("no_time", torch.zeros(1, hidden, device=device), persistent=False)
+
+    def q_of(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        q = self.critic(states, actions)  # [2, R, 1]
+        q = q.min(dim=0).values if self.q_head == "min" else q.mean(dim=0)
+        return q.squeeze(-1)
+
+    def denoised(self, states: torch.Tensor, noisy: torch.Tensor, steps: torch.Tensor, chain: torch.Tensor
+                 ) -> torch.Tensor:
+        """â⁰: the reverse chain from each row's aⁱ at its step i, with its pre-drawn z."""
+        return denoise_from_noise(self.actor, self.schedule, noisy, steps, states, self.max_action, chain)
+
+    def forward(
+        self,
+        states: torch.Tensor,
+        noisy: torch.Tensor,
+        steps: torch.Tensor,
+        noise: torch.Tensor,
+        chain: torch.Tensor,
+        alpha: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        # ε_θ(aⁱ, s, i) as NoiseMLP.forward computes it, with the step's one-hot built by comparison:
+        # F.one_hot validates its input with .item(), which vmap cannot trace.
+        onehot = (steps[:, None] == self.step_ids).to(noise.dtype)
+        base = torch.addmm(self.actor.state_features(states), onehot, self.actor.time_features())
+        predicted = self.actor.forward_features(noisy, 0, base, self.no_time)
+        err = (predicted - noise).pow(2)
+        denoise = err.mean(dim=-1) if self.reduction == "mean" else err.sum(dim=-1)
+        q = self.q_of(states, self.denoised(states, noisy, steps, chain))
+        return denoise - alpha * q, denoise, q
+
+
+def _critic_constants(agent: DiffusionQL) -> Params:
+    return {f"critic.{k}": v.detach() for k, v in agent.critic.named_parameters()}
+
+
+def _swap(actor_params: Mapping[str, torch.Tensor], critic_constants: Params) -> Params:
+    return {**{f"actor.{k}": v for k, v in actor_params.items()}, **critic_constants}
+
+
+def loss_alpha(agent: DiffusionQL, inputs: LossInputs, config: ForgetLossConfig) -> torch.Tensor:
+    """α = η / mean|Q(s, â⁰)| over all rows of ``inputs`` (no gradient; a 0-dim tensor)."""
+    eta = agent.config.eta if config.q_weight is None else config.q_weight
+    module = _Loss(agent, config)
+    with torch.no_grad():
+        x = inputs
+        q = module.q_of(x.states, module.denoised(x.states, x.noisy_actions, x.steps, x.chain_noise))
+        return eta / q.abs().mean().clamp_min(1e-12)
+
+
+def per_row_loss(
+    agent: DiffusionQL,
+    inputs: LossInputs,
+    alpha: torch.Tensor,
+    config: ForgetLossConfig,
+    actor_params: Mapping[str, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(ℓ, denoising term, Q term) per row, ``[R]`` each, differentiable in θ (``actor_params`` or the actor's own)."""
+    module = _Loss(agent, config)
+    params = actor_parameters(agent) if actor_params is None else actor_params
+    return functional_call(module, _swap(params, _critic_constants(agent)), (*inputs._fields(), alpha))
+
+
+def per_sample_grads(
+    agent: DiffusionQL, inputs: LossInputs, alpha: torch.Tensor, config: ForgetLossConfig
+) -> Params:
+    """∂ℓ_r/∂θ for every row r: name → ``[R, *param_shape]`` (vmap over grad, ``config.chunk_size`` rows at a time)."""
+    module = _Loss(agent, config)
+    theta = {k: v.detach() for k, v in actor_parameters(agent).items()}
+    critic = _critic_constants(agent)
+
+    def sample_loss(params: Params, s: torch.Tensor, x: torch.Tensor, i: torch.Tensor, e: torch.Tensor,
+                    z: torch.Tensor) -> torch.Tensor:
+        args = (s[None], x[None], i[None], e[None], z[None], alpha)
+        loss, _, _ = functional_call(module, _swap(params, critic), args)
+        return loss[0]
+
+    per_sample = vmap(grad(sample_loss), in_dims=(None, 0, 0, 0, 0, 0))
+    chunks: list[Params] = []
+    for start in range(0, len(inputs), config.chunk_size):
+        part = inputs.rows(start, start + config.chunk_size)
+        chunks.append(per_sample(theta, *part._fields()))
+    return {k: torch.cat([c[k] for c in chunks]) if len(chunks) > 1 else chunks[0][k] for k in theta}
+
+
+def fisher_from_inputs(
+    agent: DiffusionQL, inputs: LossInputs, config: ForgetLossConfig, alpha: torch.Tensor | None = None
+) -> Params:
+    """Mean of squared per-sample gradients over the rows of ``inputs`` (one minibatch's Fisher diagonal).
+
+    Squares are accumulated chunk by chunk, so only one chunk of per-sample gradients is alive at a time.
+    """
+    alpha = loss_alpha(agent, inputs, config) if alpha is None else alpha
+    total: Params | None = None
+    for start in range(0, len(inputs), config.chunk_size):
+        grads = per_sample_grads(agent, inputs.rows(start, start + config.chunk_size), alpha, config)
+        squares = {k: g.pow(2).sum(dim=0) for k, g in grads.items()}
+        total = squares if total is None else {k: total[k] + squares[k] for k in total}
+    if total is None:
+        raise ValueError("cannot estimate a Fisher diagonal from zero rows")
+    return {k: v / len(inputs) for k, v in total.items()}
+
+
+def ema_update(average: Params | None, value: Params, decay: float, count: int) -> Params:
+    """Fold minibatch estimate number ``count + 1`` into the bias-corrected EMA of the first ``count``.
+
+    With S_n = d·S_{n−1} + (1 − d)·F_n, S_0 = 0, the returned average is S_n / (1 − dⁿ): a weighted mean of
+    F_1..F_n with weights ∝ d^{n−k} (so the first estimate is not shrunk toward zero).
+    """
+    if average is None or count == 0:
+        return {k: v.clone() for k, v in value.items()}
+    n = count + 1
+    keep = decay * (1.0 - decay**count) / (1.0 - decay**n)
+    new = (1.0 - decay) / (1.0 - decay**n)
+    return {k: keep * average[k] + new * value[k] for k in average}
+
+
+def fisher_diagonal(
+    agent: DiffusionQL,
+    batches: Iterable[TransitionBatch],
+    generator: torch.Generator,
+    config: ForgetLossConfig | None = None,
+) -> Params:
+    """F_j = E[(∂ℓ/∂θ_j)²] over ``batches`` (raw): per-batch means of squared per-sample gradients, EMA-averaged.
+
+    α is computed per minibatch, as in Diffusion-QL's actor step.
+    """
+    cfg = ForgetLossConfig() if config is None else config
+    average: Params | None = None
+    for count, batch in enumerate(batches):
+        inputs = draw_loss_inputs(agent, batch, generator, cfg.n_diffusion_samples)
+        average = ema_update(average, fisher_from_inputs(agent, inputs, cfg), cfg.ema_decay, count)
+    if average is None:
+        raise ValueError("fisher_diagonal needs at least one batch")
+    return average
+
+
+@dataclass(frozen=True)
+class ForgetGradient:
+    """g_f (name → tensor shaped like θ) and the loss it is the gradient of, averaged over the batches."""
+
+    grads: Params
+    loss: float
+    denoise: float
+    q: float
+    batches: int
+
+
+def forget_gradient(
+    agent: DiffusionQL,
+    batches: Iterable[TransitionBatch],
+    generator: torch.Generator,
+    config: ForgetLossConfig | None = None,
+) -> ForgetGradient:
+    """g_f = mean over ``batches`` of ∇_θ mean_rows ℓ_θ (Eq. 1 then the D_f average), one backward per batch."""
+    cfg = ForgetLossConfig() if config is None else config
+    params = actor_parameters(agent)
+    names = list(params)
+    total: list[torch.Tensor] | None = None
+    loss_sum = denoise_sum = q_sum = 0.0
+    count = 0
+    for batch in batches:
+        inputs = draw_loss_inputs(agent, batch, generator, cfg.n_diffusion_samples)
+        alpha = loss_alpha(agent, inputs, cfg)
+        loss, denoise, q = per_row_loss(agent, inputs, alpha, cfg, params)
+        grads = torch.autograd.grad(loss.mean(), [params[k] for k in names])
+        total = list(grads) if total is None else [a + b for a, b in zip(total, grads, strict=True)]
+        loss_sum += float(loss.detach().mean())
+        denoise_sum += float(denoise.detach().mean())
+        q_sum += float(q.detach().mean())
+        count += 1
+    if total is None:
+        raise ValueError("forget_gradient needs at least one batch")
+    return ForgetGradient(
+        grads={k: g / count for k, g in zip(names, total, strict=True)},
+        loss=loss_sum / count,
+        denoise=denoise_sum / count,
+        q=q_sum / count,
+        batches=count,
+    )
+
+
+# ------------------------------------------------------------------------------------------------ summaries
+_QUANTILES = (0.5, 0.9, 0.99)
+
+
+def _quantiles(values: torch.Tensor, qs: Sequence[float]) -> list[float]:
+    """Linear-interpolation quantiles (numpy's default), by sorting: no size limit unlike ``torch.quantile``."""
+    ordered = values.detach().double().flatten().sort().values
+    n = ordered.numel()
+    out = []
+    for q in qs:
+        pos = q * (n - 1)
+        lo, hi = math.floor(pos), math.ceil(pos)
+        out.append(float(ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo)))
+    return out
+
+
+def _stats(values: torch.Tensor) -> dict[str, float]:
+    qs = _quantiles(values, _QUANTILES)
+    return {"mean": float(values.double().mean()), **{f"q{q:g}": v for q, v in zip(_QUANTILES, qs, strict=True)}}
+
+
+def _layer_summary(forget: torch.Tensor, retain: torch.Tensor, eps: float, top_k: int) -> dict[str, Any]:
+    f, r = forget.detach().double().flatten(), retain.detach().double().flatten()
+    ratio = f / (r + eps)
+    k = min(top_k, ratio.numel())
+    return {
+        "parameters": int(f.numel()),
+        "forget": _stats(f),
+        "retain": _stats(r),
+        "ratio": _stats(ratio),
+        "share_forget_gt_retain": float((f > r).double().mean()),
+        "top_ratios": [float(v) for v in ratio.topk(k).values],
+    }
+
+
+def fisher_summary(
+    forget: Mapping[str, torch.Tensor], retain: Mapping[str, torch.Tensor], eps: float, top_k: int = 10
+) -> dict[str, Any]:
+    """JSON-serialisable per-layer statistics of F^f, F^r and the ratio F^f / (F^r + ε′), for the audit log.
+
+    Per layer and over all parameters ("total"): mean and 0.5 / 0.9 / 0.99 quantiles of each, the share of
+    parameters where F^f > F^r, the ``top_k`` largest ratios, and the parameter count.
+    """
+    if set(forget) != set(retain):
+        raise ValueError(f"F^f and F^r cover different parameters: {sorted(set(forget) ^ set(retain))}")
+    layers = {name: _layer_summary(forget[name], retain[name], eps, top_k) for name in forget}
+    flat_f = torch.cat([forget[n].detach().flatten() for n in forget])
+    flat_r = torch.cat([retain[n].detach().flatten() for n in forget])
+    total = _layer_summary(flat_f, flat_r, eps, top_k)
+    return {"eps": float(eps), "total_parameters": total["parameters"], "total": total, "layers": layers}
