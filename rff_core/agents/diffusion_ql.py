@@ -250,37 +250,54 @@ class DiffusionQL:
         limit = self.config.grad_norm if self.config.grad_norm > 0 else math.inf
         return float(torch.nn.utils.clip_grad_norm_(params, limit, foreach=True))
 
-    def update(self, batch: TransitionBatch) -> UpdateMetrics:
-        """One critic step, one actor step, EMA and target updates — in the reference's order."""
-        cfg = self.config
-        batch = self._normalized(batch)
-
-        critic_loss, q, target = self.critic_loss(batch)
+    def optimize_critic(self, loss: torch.Tensor) -> float:
+        """Backpropagate ``loss`` into the critic, clip to ``grad_norm``, take an Adam step; the pre-clip norm."""
         self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_params = list(self.critic.parameters())
-        critic_norm = self._clip(critic_params)
+        loss.backward()
+        norm = self._clip(list(self.critic.parameters()))
         self.critic_optimizer.step()
+        return norm
 
-        actor_loss, bc, q_loss = self.actor_loss(batch)
-        actor_params = list(self.actor.parameters())
+    def optimize_actor(self, loss: torch.Tensor) -> float:
+        """As :meth:`optimize_critic` for ε_θ; critic weight gradients are never computed (departure 6)."""
+        params = list(self.actor.parameters())
         self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward(inputs=actor_params)
-        actor_norm = self._clip(actor_params)
+        loss.backward(inputs=params)
+        norm = self._clip(params)
         self.actor_optimizer.step()
+        return norm
 
-        if self.step % cfg.ema_every == 0:
+    def advance_targets(self, *, polyak_critic: bool = True, ema: bool = True) -> None:
+        """End of a step: EMA actor (with the reference's schedule), Polyak target critic, LR schedules, step.
+
+        ``polyak_critic=False`` / ``ema=False`` leave the target critic / EMA actor as they are (for callers
+        that did not train that network in this step).
+        """
+        cfg = self.config
+        if ema and self.step % cfg.ema_every == 0:
             if self.step >= cfg.ema_start_step:
                 polyak_update(self.ema_actor, self.actor, 1.0 - cfg.ema_decay)
             elif cfg.ema_sync_before_start:
                 self.ema_actor.load_state_dict(self.actor.state_dict())
-        polyak_update(self.critic_target, self.critic, cfg.tau)
+        if polyak_critic:
+            polyak_update(self.critic_target, self.critic, cfg.tau)
         if self.actor_scheduler is not None and self.critic_scheduler is not None:
             self.actor_scheduler.step()
             self.critic_scheduler.step()
+        self.step += 1
 
-        metrics = UpdateMetrics(
-            step=self.step,
+    def update(self, batch: TransitionBatch) -> UpdateMetrics:
+        """One critic step, one actor step, EMA and target updates — in the reference's order."""
+        batch = self._normalized(batch)
+        critic_loss, q, target = self.critic_loss(batch)
+        critic_norm = self.optimize_critic(critic_loss)
+        actor_loss, bc, q_loss = self.actor_loss(batch)
+        actor_norm = self.optimize_actor(actor_loss)
+        step = self.step
+        self.advance_targets()
+
+        return UpdateMetrics(
+            step=step,
             critic_loss=critic_loss.item(),
             actor_loss=actor_loss.item(),
             bc_loss=bc.item(),
@@ -290,8 +307,6 @@ class DiffusionQL:
             critic_grad_norm=critic_norm,
             actor_grad_norm=actor_norm,
         )
-        self.step += 1
-        return metrics
 
     def _normalized(self, batch: TransitionBatch) -> TransitionBatch:
         if self.normalizer is None:

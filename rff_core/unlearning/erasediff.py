@@ -48,7 +48,7 @@ from rff_core.agents.diffusion_ql import DiffusionQL
 from rff_core.data.dataset import ForgetRetainSplit
 from rff_core.diffusion import DiffusionSchedule, NoiseMLP, denoising_loss, noise_actions
 from rff_core.unlearning.base import ProgressReporter
-from rff_core.unlearning.primitives import advance_targets, make_sampler
+from rff_core.unlearning.primitives import make_sampler
 from rff_core.unlearning.registry import MethodOutput, register_method
 
 __all__ = ["ErasediffConfig", "bome_weight", "erasediff", "uniform_noise_loss"]
@@ -158,7 +158,7 @@ def erasediff(
             _set_grads(params, g_r + lam * g_f)
         norm = float(torch.nn.utils.clip_grad_norm_(params, limit, foreach=True))
         agent.actor_optimizer.step()
-        advance_targets(agent, polyak_critic=False, ema=config.update_ema)
+        agent.advance_targets(polyak_critic=False, ema=config.update_ema)
         reporter.step({"retain_loss": retain_loss.item(), "forget_loss": forget_loss.item(), "lambda": lam,
                        "actor_loss": retain_loss.item() + lam * forget_loss.item(), "actor_grad_norm": norm},
                       phase="erase")

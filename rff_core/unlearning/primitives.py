@@ -9,8 +9,8 @@ Every method module composes these; none imports another method. What lives here
   stream. Batches are RAW (the agent normalises them with its own normaliser).
 * **Steps** — :func:`finetune_loop` runs ``agent.update`` (one full Diffusion-QL step) per batch and reports
   it. :func:`custom_step` is the same step with the critic and/or actor loss replaced, for methods that change
-  a loss (TrajDeleter's forget and convergence steps); :func:`advance_targets` is the bookkeeping that ends
-  every step (EMA actor, Polyak target, schedulers, step counter).
+  a loss (TrajDeleter's forget and convergence steps); it is composed of the agent's own
+  ``optimize_critic`` / ``optimize_actor`` / ``advance_targets``, the pieces ``DiffusionQL.update`` is made of.
 * **The original agent** — :func:`frozen_copy` keeps a gradient-free copy of the agent as it was before
   unlearning (TrajDeleter's "original" target network).
 * **Reward relabelling** — :func:`with_rewards` returns a dataset view with new rewards (content hashes
@@ -22,15 +22,14 @@ step for Diffusion-QL-style updates (as ``DiffusionQL.update`` and the reference
 it), an actor step alone for actor-only methods. Every helper here reports ``gradient_steps=1`` per
 iteration, so a method's ``total_gradient_steps()`` is its number of iterations.
 
-:func:`custom_step` mirrors the order of ``DiffusionQL.update`` (critic step, actor step, EMA, Polyak,
-schedulers): ``update`` has no hooks for replacing a loss, and the test suite checks that
-``custom_step`` with the standard losses is bit-identical to ``update``.
+:func:`custom_step` follows the order of ``DiffusionQL.update`` (critic step, actor step, EMA, Polyak,
+schedulers) with the same building blocks; the test suite checks that ``custom_step`` with the standard
+losses is bit-identical to ``update``.
 """
 
 from __future__ import annotations
 
 import hashlib
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 
@@ -38,7 +37,6 @@ import numpy as np
 import torch
 
 from rff_core.agents.diffusion_ql import DiffusionQL, UpdateMetrics
-from rff_core.critic import polyak_update
 from rff_core.data.dataset import TrajectoryDataset, TransitionArrays
 from rff_core.data.hashing import trajectory_content_hash
 from rff_core.data.sampler import TransitionBatch, TransitionSampler
@@ -46,7 +44,6 @@ from rff_core.unlearning.base import ProgressReporter, clone_agent
 
 __all__ = [
     "LossFunction",
-    "advance_targets",
     "custom_step",
     "derive_seed",
     "finetune_loop",
@@ -98,32 +95,6 @@ def finetune_loop(
         reporter.step(metrics_dict(agent.update(sampler.sample())), phase=phase)
 
 
-def advance_targets(agent: DiffusionQL, *, polyak_critic: bool = True, ema: bool = True) -> None:
-    """End of one step, as in ``DiffusionQL.update``: EMA actor (with the agent's EMA rule), Polyak target
-    critic, learning-rate schedulers, step counter.
-
-    ``polyak_critic=False`` leaves the target critic as it is (a method that does not train the critic must
-    not move its target toward it); ``ema=False`` leaves the EMA actor as it is.
-    """
-    cfg = agent.config
-    if ema and agent.step % cfg.ema_every == 0:
-        if agent.step >= cfg.ema_start_step:
-            polyak_update(agent.ema_actor, agent.actor, 1.0 - cfg.ema_decay)
-        elif cfg.ema_sync_before_start:
-            agent.ema_actor.load_state_dict(agent.actor.state_dict())
-    if polyak_critic:
-        polyak_update(agent.critic_target, agent.critic, cfg.tau)
-    if agent.actor_scheduler is not None and agent.critic_scheduler is not None:
-        agent.actor_scheduler.step()
-        agent.critic_scheduler.step()
-    agent.step += 1
-
-
-def _clip(params: list[torch.nn.Parameter], max_norm: float) -> float:
-    limit = max_norm if max_norm > 0 else math.inf
-    return float(torch.nn.utils.clip_grad_norm_(params, limit, foreach=True))
-
-
 def custom_step(
     agent: DiffusionQL,
     batch: TransitionBatch,
@@ -142,22 +113,15 @@ def custom_step(
     metrics: dict[str, float] = {}
     if critic_loss is not None:
         loss, extra = critic_loss(normalized)
-        agent.critic_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        metrics["critic_grad_norm"] = _clip(list(agent.critic.parameters()), agent.config.grad_norm)
-        agent.critic_optimizer.step()
+        metrics["critic_grad_norm"] = agent.optimize_critic(loss)
         metrics["critic_loss"] = loss.item()
         metrics.update({k: float(v) for k, v in extra.items()})
     if actor_loss is not None:
         loss, extra = actor_loss(normalized)
-        params = list(agent.actor.parameters())
-        agent.actor_optimizer.zero_grad(set_to_none=True)
-        loss.backward(inputs=params)
-        metrics["actor_grad_norm"] = _clip(params, agent.config.grad_norm)
-        agent.actor_optimizer.step()
+        metrics["actor_grad_norm"] = agent.optimize_actor(loss)
         metrics["actor_loss"] = loss.item()
         metrics.update({k: float(v) for k, v in extra.items()})
-    advance_targets(agent, polyak_critic=critic_loss is not None)
+    agent.advance_targets(polyak_critic=critic_loss is not None)
     return metrics
 
 
