@@ -4,6 +4,7 @@
     rff data info DIR                                                  summary of a native dataset
     rff train --data DIR --out RUN --steps N                            train / resume Diffusion-QL
     rff eval --run RUN --episodes 10                                    seeded evaluation
+    rff experiment table1 --profile small --suite halfcheetah --out DIR  the paper's tables (rff_core.experiments)
     rff demo                                                            the end-to-end demo (make demo)
 
 Other packages add commands through the ``rff.cli`` entry-point group: each entry point is a callable
@@ -120,6 +121,10 @@ def _add_core_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--threads", type=int, default=0)
     ev.add_argument("--json", help="also write the summary here")
     ev.set_defaults(func=_cmd_eval)
+
+    from rff_core.experiments.cli import add_experiment_command
+
+    add_experiment_command(sub)
 
     demo = sub.add_parser("demo", help="collect a small dataset, train, evaluate, print a table")
     demo.add_argument("--out", default="runs/demo")

@@ -74,3 +74,14 @@ def test_data_info_and_errors_are_reported(dataset_dir: Path, tmp_path: Path, ca
                  "--set", "learning_rate=0.1"])
     assert code == 2
     assert "learning_rate" in capsys.readouterr().err
+
+
+def test_every_command_renders_its_help(capsys: pytest.CaptureFixture) -> None:
+    commands = [["data", "collect"], ["data", "info"], ["train"], ["eval"], ["demo"]]
+    commands += [["experiment", name] for name in ("table1", "table2", "table3", "table4", "behaviour", "figures")]
+    for argv in commands:
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--help"])
+        assert exit_info.value.code == 0
+        out = capsys.readouterr().out
+        assert out.startswith(f"usage: rff {' '.join(argv)}") and "%%" not in out
