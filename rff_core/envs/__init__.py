@@ -20,6 +20,7 @@ from rff_core.envs.cheetah_multitask import (
     CheetahDirEnv,
     CheetahVelEnv,
 )
+from rff_core.envs.mujoco_log import route_mujoco_warnings
 from rff_core.envs.multitask import TaskSelectionMixin, validate_task
 from rff_core.envs.registry import (
     MULTI_TASK_EPISODE_STEPS,
@@ -51,9 +52,11 @@ __all__ = [
     "make_env",
     "normalized_score",
     "register_envs",
+    "route_mujoco_warnings",
     "suite_names",
     "task_parameters",
     "validate_task",
 ]
 
 register_envs()
+route_mujoco_warnings()

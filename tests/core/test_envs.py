@@ -441,3 +441,23 @@ def test_task_return_range_errors() -> None:
         TaskReturnRange((1, 1), (0.0, 0.0), (1.0, 1.0))
     with pytest.raises(ValueError, match="not finite"):
         TaskReturnRange.from_returns({0: [1.0, float("nan")]})
+
+
+def test_mujoco_warnings_go_to_logging_not_stdout_or_disk(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture, caplog: pytest.LogCaptureFixture
+) -> None:
+    import logging
+
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    caplog.set_level(logging.DEBUG, logger="rff_core.envs.mujoco")
+    env = make_env("cheetah-dir")
+    env.close()
+    handler = mujoco.get_mju_user_warning()  # the installed handler; other warnings are kept at WARNING level
+    handler("a test warning")
+    out, _ = capfd.readouterr()
+    assert "WARNING" not in out
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert any(r.levelno == logging.WARNING and "a test warning" in r.getMessage() for r in caplog.records)
+    assert any(r.levelno == logging.DEBUG and "settotalmass" in r.getMessage() for r in caplog.records)
