@@ -27,6 +27,7 @@ lint: install
 
 bench: install
 	$(BIN)/python benchmarks/train_throughput.py
+	$(BIN)/python benchmarks/unlearn_speed.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
