@@ -33,29 +33,18 @@ from dataclasses import dataclass
 from rff_core.agents.diffusion_ql import DiffusionQL
 from rff_core.data.dataset import ForgetRetainSplit
 from rff_core.unlearning.base import ProgressReporter
-from rff_core.unlearning.primitives import finetune_loop, make_sampler
+from rff_core.unlearning.primitives import StepBudget, finetune_loop, make_sampler
 from rff_core.unlearning.registry import MethodOutput, register_method
 
 __all__ = ["FinetuneConfig", "finetune"]
 
 
 @dataclass(frozen=True)
-class FinetuneConfig:
+class FinetuneConfig(StepBudget):
     """Budget of fine-tuning on D_r."""
 
     steps: int = 200
     """Gradient steps (Diffusion-QL updates) on D_r; the paper's Table 2 reports 200 (TrajDeleter's code 10k)."""
-    batch_size: int | None = None
-    """Transitions per step; ``None`` uses the agent's Diffusion-QL batch size."""
-
-    def __post_init__(self) -> None:
-        if self.steps < 0:
-            raise ValueError(f"steps must be >= 0, got {self.steps}")
-        if self.batch_size is not None and self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
-
-    def total_gradient_steps(self) -> int:
-        return self.steps
 
 
 @register_method("finetune", FinetuneConfig, uses_forget_data=False)

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -44,6 +44,7 @@ from rff_core.unlearning.base import ProgressReporter, clone_agent
 
 __all__ = [
     "LossFunction",
+    "StepBudget",
     "custom_step",
     "derive_seed",
     "finetune_loop",
@@ -57,6 +58,28 @@ __all__ = [
 
 LossFunction = Callable[[TransitionBatch], tuple[torch.Tensor, Mapping[str, float]]]
 """A loss on an already-normalised batch: (scalar loss tensor, extra metrics to report)."""
+
+
+@dataclass(frozen=True)
+class StepBudget:
+    """A plain budget: ``steps`` gradient steps of ``batch_size`` transitions each.
+
+    Methods whose config is just a budget subclass it and re-declare ``steps`` with their own default.
+    """
+
+    steps: int = 0
+    """Gradient steps (Diffusion-QL iterations)."""
+    batch_size: int | None = None
+    """Transitions per step; ``None`` uses the agent's Diffusion-QL batch size."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
+
+    def total_gradient_steps(self) -> int:
+        return self.steps
 
 
 def derive_seed(seed: int, label: str) -> int:

@@ -39,7 +39,7 @@ from rff_core.agents.training import build_agent
 from rff_core.data.dataset import ForgetRetainSplit
 from rff_core.data.sampler import TransitionSampler
 from rff_core.unlearning.base import ProgressReporter
-from rff_core.unlearning.primitives import finetune_loop, resolve_batch_size
+from rff_core.unlearning.primitives import StepBudget, finetune_loop, resolve_batch_size
 from rff_core.unlearning.registry import MethodOutput, register_method
 
 __all__ = ["RetrainConfig", "retrain"]
@@ -49,22 +49,11 @@ _TRAIN_SAMPLER_OFFSET = 3
 
 
 @dataclass(frozen=True)
-class RetrainConfig:
+class RetrainConfig(StepBudget):
     """Budget of exact retraining on D_r."""
 
     steps: int = 100_000
     """Gradient steps (Diffusion-QL updates) from scratch on D_r; the paper's Table 2 reports 100k."""
-    batch_size: int | None = None
-    """Transitions per step; ``None`` uses the trained agent's Diffusion-QL batch size."""
-
-    def __post_init__(self) -> None:
-        if self.steps < 0:
-            raise ValueError(f"steps must be >= 0, got {self.steps}")
-        if self.batch_size is not None and self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1 or None, got {self.batch_size}")
-
-    def total_gradient_steps(self) -> int:
-        return self.steps
 
 
 @register_method("retrain", RetrainConfig, uses_forget_data=False)
