@@ -171,7 +171,7 @@ def test_denoising_loss_decreases_with_training_on_fixed_data() -> None:
         opt.zero_grad()
         denoising_loss(model, sched, actions, states, gen).backward()
         opt.step()
-    last = float(denoising_loss(model, sched, actions, states, torch.Generator().manual_seed(9)))
+    last = denoising_loss(model, sched, actions, states, torch.Generator().manual_seed(9)).item()
     assert last < 0.7 * first
 
 
