@@ -1,0 +1,100 @@
+"""Engines and sessions, one engine per process (never shared across ``fork``: SQLAlchemy's pooling rules).
+
+SQLite (the embedded default) is opened in WAL mode with a busy timeout, so the API process and the worker
+processes can write the same file; PostgreSQL is used as is. :func:`session_scope` is the one transaction
+helper: commit on success, roll back on any exception, so a crash mid-write leaves nothing half written.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.settings import Settings
+
+__all__ = ["dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite", "make_engine", "session_scope"]
+
+_SQLITE_BUSY_MS = 30_000
+_engines: dict[tuple[int, str], Engine] = {}
+_makers: dict[tuple[int, str], sessionmaker[Session]] = {}
+
+
+def is_sqlite(url: str) -> bool:
+    return url.startswith("sqlite")
+
+
+def make_engine(url: str, **kwargs: Any) -> Engine:
+    """A new engine for ``url`` with the service's connection settings."""
+    if is_sqlite(url):
+        path = url.split("///", 1)[-1]
+        if path and path != ":memory:":
+            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        engine = create_engine(url, connect_args={"timeout": _SQLITE_BUSY_MS / 1000, "check_same_thread": False},
+                               **kwargs)
+
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
+            # Let SQLAlchemy, not pysqlite, open transactions, so BEGIN IMMEDIATE below takes the write lock up
+            # front (no lock-upgrade deadlocks between the API and the worker).
+            dbapi_conn.isolation_level = None
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute(f"PRAGMA busy_timeout={_SQLITE_BUSY_MS}")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.close()
+
+        @event.listens_for(engine, "begin")
+        def _sqlite_begin(conn: Any) -> None:
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+        return engine
+    kwargs.setdefault("pool_pre_ping", True)
+    if "poolclass" not in kwargs:
+        kwargs.setdefault("pool_size", 10)
+        kwargs.setdefault("max_overflow", 20)
+    return create_engine(url, **kwargs)
+
+
+def get_engine(settings: Settings) -> Engine:
+    """This process's engine for the settings' database (rebuilt after a fork)."""
+    key = (os.getpid(), settings.resolved_database_url)
+    if key not in _engines:
+        _engines[key] = make_engine(settings.resolved_database_url)
+    return _engines[key]
+
+
+def get_sessionmaker(settings: Settings) -> sessionmaker[Session]:
+    key = (os.getpid(), settings.resolved_database_url)
+    if key not in _makers:
+        _makers[key] = sessionmaker(get_engine(settings), expire_on_commit=False)
+    return _makers[key]
+
+
+@contextmanager
+def session_scope(settings: Settings) -> Iterator[Session]:
+    """One transaction: commit if the block succeeds, roll back if it raises."""
+    session = get_sessionmaker(settings)()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+def dispose_engines() -> None:
+    """Forget this process's engines (after fork, in a child: do not close the parent's connections)."""
+    pid = os.getpid()
+    for key in [k for k in _engines if k[0] != pid]:
+        _engines.pop(key).dispose(close=False)
+        _makers.pop(key, None)
+    for key in [k for k in _engines if k[0] == pid]:
+        _engines.pop(key).dispose()
+        _makers.pop(key, None)

@@ -1,0 +1,387 @@
+"""SQLAlchemy 2 typed models: the service's system of record (job state lives here, not in Celery's backend).
+
+Tables and what they hold::
+
+    tenants, api_keys            callers; keys stored as peppered SHA-256, with scopes
+    datasets, dataset_versions   a dataset is a line of versions; each version is a bundle in the artifact store
+    trajectories                 one row per trajectory ID per dataset: keyed hash, content hash, status; the raw
+                                 ID is kept only while the trajectory is live (nulled on purge)
+    models, model_versions       lineage: parent version, dataset version, method, resolved config, weights SHA-256
+    model_aliases, alias_moves   named pointers (``production``) and their append-only history
+    deletion_requests            what a data controller asked for (+ deletion_request_trajectories)
+    idempotency_keys             stored answers of POSTs carrying an ``Idempotency-Key``
+    jobs                         status, phase, progress, attempts, lease, timings, error, results
+    fisher_stats, auditor_reports, evaluations   the evidence a job produced
+    audit_events, audit_chain_head               append-only, hash-chained log (see :mod:`service.audit_log`)
+    certificates                 the deletion certificate of a finished request/job
+
+Every tenant-owned row carries ``tenant_id`` and every query filters on it: another tenant's IDs answer 404.
+Primary keys are UUID strings (portable across SQLite and PostgreSQL); audit events also carry a dense ``seq``.
+"""
+
+from __future__ import annotations
+
+import uuid
+from datetime import UTC, datetime
+from typing import Any, ClassVar
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.types import TypeDecorator
+
+__all__ = [
+    "AliasMove",
+    "ApiKey",
+    "AuditChainHead",
+    "AuditEvent",
+    "AuditorReport",
+    "Base",
+    "Certificate",
+    "Dataset",
+    "DatasetVersion",
+    "DeletionRequest",
+    "DeletionRequestTrajectory",
+    "Evaluation",
+    "FisherStat",
+    "IdempotencyKey",
+    "Job",
+    "JobStatus",
+    "Model",
+    "ModelAlias",
+    "ModelVersion",
+    "Tenant",
+    "Trajectory",
+    "TrajectoryStatus",
+    "new_id",
+    "utcnow",
+]
+
+
+def new_id() -> str:
+    return str(uuid.uuid4())
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """Timezone-aware UTC datetimes on every backend (SQLite drops the zone; this puts it back)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is not None and value.tzinfo is None:
+            raise ValueError("naive datetime given to a UTC column")
+        return None if value is None else value.astimezone(UTC)
+
+    def process_result_value(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map: ClassVar[dict[Any, Any]] = {dict[str, Any]: JSON, list[Any]: JSON, datetime: UTCDateTime()}
+
+
+class JobStatus:
+    """Job states (strings in the DB). ``pending`` → ``running`` → ``succeeded`` | ``failed``; ``cancelled``
+    only from ``pending``."""
+
+    PENDING = "pending"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+    FINISHED = (SUCCEEDED, FAILED, CANCELLED)
+
+
+class TrajectoryStatus:
+    ACTIVE = "active"
+    DELETED = "deleted"
+
+
+class Tenant(Base):
+    __tablename__ = "tenants"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ApiKey(Base):
+    __tablename__ = "api_keys"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    prefix: Mapped[str] = mapped_column(String(16), unique=True)
+    """The public part of the key (``rff_<prefix>_<secret>``), used to find the row."""
+    key_hash: Mapped[str] = mapped_column(String(64))
+    """HMAC-SHA256 of the whole key under the settings' secret key (hex)."""
+    scopes: Mapped[list[Any]] = mapped_column(default=list)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class Dataset(Base):
+    __tablename__ = "datasets"
+    __table_args__ = (UniqueConstraint("tenant_id", "name"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class DatasetVersion(Base):
+    __tablename__ = "dataset_versions"
+    __table_args__ = (UniqueConstraint("dataset_id", "version"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    dataset_id: Mapped[str] = mapped_column(ForeignKey("datasets.id"), index=True)
+    version: Mapped[int] = mapped_column(Integer)
+    parent_version_id: Mapped[str | None] = mapped_column(ForeignKey("dataset_versions.id"), default=None)
+    source_format: Mapped[str] = mapped_column(String(20))
+    bundle: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    """``{file name: sha256}`` of the native-format files in the artifact store; None once purged."""
+    fingerprint: Mapped[str] = mapped_column(String(64))
+    env_id: Mapped[str] = mapped_column(String(100))
+    num_trajectories: Mapped[int] = mapped_column(Integer)
+    num_transitions: Mapped[int] = mapped_column(BigInteger)
+    purged_at: Mapped[datetime | None] = mapped_column(default=None)
+    created_by_job_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Trajectory(Base):
+    __tablename__ = "trajectories"
+    __table_args__ = (UniqueConstraint("dataset_id", "id_key"), Index("ix_trajectories_ds_order", "dataset_id",
+                                                                       "position"))
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    dataset_id: Mapped[str] = mapped_column(ForeignKey("datasets.id"))
+    id_key: Mapped[str] = mapped_column(String(64), index=True)
+    """Keyed hash (HMAC-SHA256) of the trajectory ID: what the audit log and deleted rows keep."""
+    external_id: Mapped[str | None] = mapped_column(String(500), default=None)
+    """The user's trajectory ID while the trajectory is live; set to NULL when it is purged."""
+    position: Mapped[int] = mapped_column(Integer)
+    content_sha256: Mapped[str] = mapped_column(String(64))
+    task: Mapped[int | None] = mapped_column(Integer, default=None)
+    length: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16), default=TrajectoryStatus.ACTIVE)
+    added_in_version_id: Mapped[str] = mapped_column(ForeignKey("dataset_versions.id"))
+    deleted_in_version_id: Mapped[str | None] = mapped_column(ForeignKey("dataset_versions.id"), default=None)
+    deleted_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class Model(Base):
+    __tablename__ = "models"
+    __table_args__ = (UniqueConstraint("tenant_id", "name"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ModelVersion(Base):
+    __tablename__ = "model_versions"
+    __table_args__ = (UniqueConstraint("model_id", "version"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    model_id: Mapped[str] = mapped_column(ForeignKey("models.id"), index=True)
+    version: Mapped[int] = mapped_column(Integer)
+    parent_version_id: Mapped[str | None] = mapped_column(ForeignKey("model_versions.id"), default=None)
+    dataset_version_id: Mapped[str | None] = mapped_column(ForeignKey("dataset_versions.id"), default=None)
+    """The data this version is (now) trained on: after an unlearning job, the version without D_f."""
+    method: Mapped[str] = mapped_column(String(40))
+    """``train`` | ``upload`` | an unlearning method name."""
+    config: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    """Resolved agent config and, for unlearning versions, the resolved method config."""
+    holdout_ids_sha: Mapped[list[Any]] = mapped_column(default=list)
+    """Keyed hashes of the trajectories held out of training (never trained on: the audits' non-members)."""
+    bundle: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    """``{file name: sha256}`` of the checkpoint files in the artifact store."""
+    weights_sha256: Mapped[str] = mapped_column(String(64))
+    created_by_job_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ModelAlias(Base):
+    __tablename__ = "model_aliases"
+    model_id: Mapped[str] = mapped_column(ForeignKey("models.id"), primary_key=True)
+    alias: Mapped[str] = mapped_column(String(64), primary_key=True)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    model_version_id: Mapped[str] = mapped_column(ForeignKey("model_versions.id"))
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class AliasMove(Base):
+    """Append-only history of alias moves (who pointed ``production`` where, when, why)."""
+
+    __tablename__ = "alias_moves"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    model_id: Mapped[str] = mapped_column(ForeignKey("models.id"), index=True)
+    alias: Mapped[str] = mapped_column(String(64))
+    from_version_id: Mapped[str | None] = mapped_column(ForeignKey("model_versions.id"), default=None)
+    to_version_id: Mapped[str] = mapped_column(ForeignKey("model_versions.id"))
+    moved_by: Mapped[str] = mapped_column(String(100))
+    """``key:<api key id>`` or ``job:<job id>``."""
+    moved_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class DeletionRequest(Base):
+    __tablename__ = "deletion_requests"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    api_key_id: Mapped[str] = mapped_column(ForeignKey("api_keys.id"))
+    reason: Mapped[str] = mapped_column(Text)
+    selector: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    """A behaviour selector (e.g. ``{"task": 1}``) when the request names behaviour rather than IDs."""
+    model_id: Mapped[str | None] = mapped_column(ForeignKey("models.id"), default=None)
+    method: Mapped[str] = mapped_column(String(40))
+    method_config: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    num_trajectories: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class DeletionRequestTrajectory(Base):
+    __tablename__ = "deletion_request_trajectories"
+    request_id: Mapped[str] = mapped_column(ForeignKey("deletion_requests.id"), primary_key=True)
+    trajectory_id: Mapped[str] = mapped_column(ForeignKey("trajectories.id"), primary_key=True)
+
+
+class IdempotencyKey(Base):
+    __tablename__ = "idempotency_keys"
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), primary_key=True)
+    key: Mapped[str] = mapped_column(String(255), primary_key=True)
+    route: Mapped[str] = mapped_column(String(100))
+    fingerprint: Mapped[str] = mapped_column(String(64))
+    """SHA-256 of the canonical request body: the same key with another body answers 422."""
+    completed: Mapped[bool] = mapped_column(Boolean, default=False)
+    response_status: Mapped[int | None] = mapped_column(Integer, default=None)
+    response_body: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    response_headers: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Job(Base):
+    __tablename__ = "jobs"
+    __table_args__ = (Index("ix_jobs_status_model", "status", "model_id"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    kind: Mapped[str] = mapped_column(String(20))
+    """``unlearn`` | ``train``."""
+    deletion_request_id: Mapped[str | None] = mapped_column(ForeignKey("deletion_requests.id"), default=None,
+                                                            index=True)
+    model_id: Mapped[str | None] = mapped_column(ForeignKey("models.id"), default=None)
+    base_version_id: Mapped[str | None] = mapped_column(ForeignKey("model_versions.id"), default=None)
+    """The model version the job starts from (for unlearning: rebased on the model's newest version at start)."""
+    dataset_version_id: Mapped[str | None] = mapped_column(ForeignKey("dataset_versions.id"), default=None)
+    output_version_id: Mapped[str | None] = mapped_column(ForeignKey("model_versions.id"), default=None)
+    merged_into_job_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    """Set when this job's request was merged into another job's run (same model, same method and config)."""
+    method: Mapped[str] = mapped_column(String(40))
+    config: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    status: Mapped[str] = mapped_column(String(16), default=JobStatus.PENDING)
+    phase: Mapped[str] = mapped_column(String(40), default="queued")
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    eta_s: Mapped[float | None] = mapped_column(Float, default=None)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    lease_owner: Mapped[str | None] = mapped_column(String(200), default=None)
+    lease_expires_at: Mapped[datetime | None] = mapped_column(default=None)
+    enqueued_at: Mapped[datetime | None] = mapped_column(default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(default=None)
+    finished_at: Mapped[datetime | None] = mapped_column(default=None)
+    error: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    result: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+
+
+class FisherStat(Base):
+    __tablename__ = "fisher_stats"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    model_version_id: Mapped[str] = mapped_column(ForeignKey("model_versions.id"))
+    layer: Mapped[str] = mapped_column(String(200))
+    stats: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class AuditorReport(Base):
+    __tablename__ = "auditor_reports"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    model_version_id: Mapped[str] = mapped_column(ForeignKey("model_versions.id"))
+    auditor: Mapped[str] = mapped_column(String(40))
+    subject: Mapped[str] = mapped_column(String(20))
+    """``before`` (the parent version) or ``after`` (the new version)."""
+    positive_rate: Mapped[float | None] = mapped_column(Float, default=None)
+    auc: Mapped[float | None] = mapped_column(Float, default=None)
+    report: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class Evaluation(Base):
+    __tablename__ = "evaluations"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), index=True)
+    model_version_id: Mapped[str] = mapped_column(ForeignKey("model_versions.id"))
+    subject: Mapped[str] = mapped_column(String(20))
+    metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class AuditChainHead(Base):
+    """One row per chain: the newest event's seq and hash. Appenders lock it (``SELECT … FOR UPDATE``), which
+    serialises appends across API and worker processes on PostgreSQL."""
+
+    __tablename__ = "audit_chain_head"
+    chain: Mapped[str] = mapped_column(String(20), primary_key=True)
+    last_seq: Mapped[int] = mapped_column(BigInteger)
+    last_hash: Mapped[str] = mapped_column(String(64))
+
+
+class AuditEvent(Base):
+    __tablename__ = "audit_events"
+    seq: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False)
+    id: Mapped[str] = mapped_column(String(36), unique=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(String(36), index=True)
+    created_at: Mapped[str] = mapped_column(String(40))
+    """ISO-8601 UTC text, so the hashed form and the stored form are the same string on every database."""
+    event_type: Mapped[str] = mapped_column(String(60))
+    actor: Mapped[str] = mapped_column(String(100))
+    model_id: Mapped[str | None] = mapped_column(String(36), default=None, index=True)
+    model_version_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    request_id: Mapped[str | None] = mapped_column(String(36), default=None, index=True)
+    job_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    trajectory_keys: Mapped[list[Any]] = mapped_column(default=list)
+    """Keyed hashes of the trajectory IDs the event concerns — never the raw IDs."""
+    payload: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    prev_hash: Mapped[str] = mapped_column(String(64))
+    hash: Mapped[str] = mapped_column(String(64))
+
+
+class Certificate(Base):
+    __tablename__ = "certificates"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    deletion_request_id: Mapped[str] = mapped_column(ForeignKey("deletion_requests.id"), index=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id"), unique=True)
+    body: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    body_sha256: Mapped[str] = mapped_column(String(64))
+    audit_seq: Mapped[int] = mapped_column(BigInteger)
+    audit_hash: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -1,0 +1,137 @@
+"""The one runtime-settings root of the service, the worker and the migrations (environment prefix ``RFF_``).
+
+Research hyperparameters are not here: they live in ``rff_core`` config dataclasses and travel on each job row.
+Everything here is deployment: where the database, the broker and the artifacts are, how callers authenticate,
+and how big a request may be.
+
+Two shapes:
+
+* **embedded** (the default, ``RFF_ENV=development``): SQLite under ``RFF_DATA_DIR`` and a kombu broker that
+  needs no server (``sqla+sqlite`` in the same directory), so ``rff serve`` runs everything on one machine;
+* **production** (``RFF_ENV=production``): PostgreSQL and Redis URLs, real secrets. Placeholder secrets
+  (anything containing ``changethis``, or the development defaults) are refused outside development, as the
+  FastAPI full-stack template does.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["PLACEHOLDER_SECRET", "Settings", "get_settings"]
+
+PLACEHOLDER_SECRET = "changethis"
+_DEV_SECRET = "changethis-development-only"
+
+
+class Settings(BaseSettings):
+    """Deployment settings. Every field can be set as ``RFF_<FIELD>`` in the environment or a ``.env`` file."""
+
+    model_config = SettingsConfigDict(env_prefix="RFF_", env_file=".env", env_ignore_empty=True, extra="ignore")
+
+    env: Literal["development", "test", "production"] = "development"
+    """``development`` / ``test`` accept the placeholder secrets; ``production`` refuses them."""
+
+    data_dir: Path = Path("runs/service")
+    """Where the embedded default keeps its SQLite database, broker and artifacts."""
+
+    database_url: str | None = None
+    """SQLAlchemy URL, e.g. ``postgresql+psycopg://rff@db/rff``. None: SQLite under ``data_dir``."""
+
+    broker_url: str | None = None
+    """Celery broker, e.g. ``redis://redis:6379/0``. None: kombu's SQLAlchemy transport on SQLite under
+    ``data_dir`` (single machine, no server)."""
+
+    broker_poll_interval_s: float = 0.1
+    """Polling interval of the serverless broker (kombu's default of 1 s would add a second to every job)."""
+
+    artifact_root: Path | None = None
+    """Content-addressed store of weights and datasets. None: ``data_dir / "artifacts"``."""
+
+    secret_key: str = _DEV_SECRET
+    """Key of the HMAC that turns trajectory IDs into the keyed hashes stored in the audit log, and peppers API-key
+    hashes. Rotating it makes old keyed hashes unmatchable, so keep it stable per deployment."""
+
+    bootstrap_admin_key: str | None = None
+    """If set, ``rff serve`` / the prestart step creates this admin API key (for the first tenant) when missing."""
+
+    max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1024)
+    """Largest dataset or weights upload accepted (bytes)."""
+
+    max_request_bytes: int = Field(default=1024 * 1024, ge=1024)
+    """Largest JSON request body accepted (bytes)."""
+
+    max_trajectory_ids: int = Field(default=10_000, ge=1)
+    """Most trajectory IDs one deletion request may name."""
+
+    page_size_default: int = Field(default=50, ge=1)
+    page_size_max: int = Field(default=500, ge=1)
+
+    long_queue: str = "rff.long"
+    """Queue of the unlearning and training jobs (minutes, one at a time per worker process)."""
+
+    short_queue: str = "rff.short"
+    """Queue of the short maintenance tasks (the sweeper)."""
+
+    job_time_limit_s: int = Field(default=6 * 3600, ge=10)
+    """Hard time limit of one job; the soft limit is 95 % of it."""
+
+    lease_s: int = Field(default=120, ge=5)
+    """A running job renews its DB lease every ``lease_s / 3``; a lease older than this is considered lost."""
+
+    sweep_interval_s: int = Field(default=30, ge=1)
+    """How often the sweeper looks for jobs whose message was lost or whose lease expired."""
+
+    enqueue_grace_s: int = Field(default=60, ge=1)
+    """A pending job not started this long after its (re-)enqueue is enqueued again by the sweeper."""
+
+    max_attempts: int = Field(default=3, ge=1)
+    """A job whose lease expired this many times is failed instead of re-run (a poison job)."""
+
+    worker_threads: int = Field(default=0, ge=0)
+    """torch threads per worker process (0: torch's default), set in ``worker_process_init``."""
+
+    device: str = "auto"
+    """Device of the worker's torch computations (``auto`` picks CUDA when present)."""
+
+    @model_validator(mode="after")
+    def _refuse_placeholders(self) -> Settings:
+        if self.env == "production" and (PLACEHOLDER_SECRET in self.secret_key or len(self.secret_key) < 32):
+            raise ValueError(
+                "RFF_SECRET_KEY is a placeholder or shorter than 32 characters; set a real secret in production"
+            )
+        if self.env == "production" and self.bootstrap_admin_key and PLACEHOLDER_SECRET in self.bootstrap_admin_key:
+            raise ValueError("RFF_BOOTSTRAP_ADMIN_KEY is a placeholder; set a real key in production")
+        if self.page_size_default > self.page_size_max:
+            raise ValueError("RFF_PAGE_SIZE_DEFAULT must not exceed RFF_PAGE_SIZE_MAX")
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'rff.sqlite3').resolve()}"
+
+    @property
+    def resolved_broker_url(self) -> str:
+        if self.broker_url:
+            return self.broker_url
+        return f"sqla+sqlite:///{(self.data_dir / 'broker.sqlite3').resolve()}"
+
+    @property
+    def resolved_artifact_root(self) -> Path:
+        return (self.artifact_root or self.data_dir / "artifacts").resolve()
+
+    @property
+    def embedded_broker(self) -> bool:
+        return self.resolved_broker_url.startswith(("sqla+", "filesystem:"))
+
+
+@functools.lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings (read once; tests build their own :class:`Settings`)."""
+    return Settings()

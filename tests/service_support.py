@@ -1,0 +1,110 @@
+"""Shared fixtures for the service, worker and end-to-end tests (loaded from tests/conftest.py).
+
+They use the real servers this machine runs — PostgreSQL on 127.0.0.1:5432 (trust auth) and Redis on
+127.0.0.1:6379 — and **fail** when those are missing, never skip (CI's ``.ci/run`` starts them first).
+Isolation: one PostgreSQL template database is migrated once per test session (``alembic upgrade head``),
+and every test gets its own copy (``CREATE DATABASE … TEMPLATE``, ~0.1 s), dropped afterwards. Redis tests get
+database 15, flushed before and after.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+PG_ADMIN_URL = os.environ.get("RFF_TEST_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+REDIS_URL = os.environ.get("RFF_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _pg_url(dbname: str) -> str:
+    return PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + dbname
+
+
+def _admin_execute(sql: str) -> None:
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            conn.execute(text(sql))
+    finally:
+        engine.dispose()
+
+
+def migrate(url: str, revision: str = "head", *, downgrade: bool = False) -> None:
+    """Run Alembic on ``url`` exactly as production does (migrations/env.py)."""
+    from alembic import command
+    from alembic.config import Config
+
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.attributes["url"] = url
+    (command.downgrade if downgrade else command.upgrade)(cfg, revision)
+
+
+@pytest.fixture(scope="session")
+def pg_template() -> Iterator[str]:
+    """A migrated template database (once per session). Fails if PostgreSQL is not reachable."""
+    name = f"rff_tmpl_{uuid.uuid4().hex[:10]}"
+    try:
+        _admin_execute(f'CREATE DATABASE "{name}"')
+    except Exception as exc:  # the server must be there: fail loudly, never skip
+        pytest.fail(f"PostgreSQL is required at {PG_ADMIN_URL} and is not reachable: {exc}")
+    try:
+        migrate(_pg_url(name))
+        yield name
+    finally:
+        _admin_execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture
+def pg_url(pg_template: str) -> Iterator[str]:
+    """A fresh, migrated PostgreSQL database for one test."""
+    name = f"rff_t_{uuid.uuid4().hex[:12]}"
+    _admin_execute(f'CREATE DATABASE "{name}" TEMPLATE "{pg_template}"')
+    try:
+        yield _pg_url(name)
+    finally:
+        from service.db import dispose_engines
+
+        dispose_engines()
+        _admin_execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture
+def redis_url() -> Iterator[str]:
+    """Redis database 15, empty at the start and the end of the test. Fails if Redis is not reachable."""
+    import redis
+
+    client = redis.Redis.from_url(REDIS_URL)
+    try:
+        client.flushdb()
+    except Exception as exc:
+        pytest.fail(f"Redis is required at {REDIS_URL} and is not reachable: {exc}")
+    yield REDIS_URL
+    client.flushdb()
+    client.close()
+
+
+@pytest.fixture
+def pg_settings(tmp_path: Path, pg_url: str, redis_url: str):  # type: ignore[no-untyped-def]
+    """Production-shaped settings: PostgreSQL + Redis, artifacts under tmp_path."""
+    from service.settings import Settings
+
+    return Settings(env="test", data_dir=tmp_path / "svc", database_url=pg_url, broker_url=redis_url,
+                    artifact_root=tmp_path / "artifacts", secret_key="test-secret-key-of-sufficient-length-000")
+
+
+@pytest.fixture
+def sqlite_settings(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """Embedded-default settings (SQLite + serverless broker under tmp_path), migrated."""
+    from service.settings import Settings
+
+    settings = Settings(env="test", data_dir=tmp_path / "svc", secret_key="test-secret-key-of-sufficient-length-000")
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    migrate(settings.resolved_database_url)
+    return settings
