@@ -1,0 +1,375 @@
+"""The two job functions the service's worker calls: train an agent, or make an agent forget trajectories.
+
+Each takes a frozen spec of plain paths and JSON-able values, reports :class:`JobProgress` through an optional
+callback, and returns a frozen output whose paths point at files it wrote under ``spec.out_dir``. Nothing here
+knows about databases or queues; the worker turns the outputs into rows.
+
+:func:`unlearn_job` on a dataset version ``D`` with held-out IDs ``H`` (never trained on) and forget IDs ``F``:
+
+* the agent was trained on ``D_train = D ∖ H``; the method runs on ``D_train`` with ``D_f = F ∩ D_train``;
+* named trajectories that were only ever held out (``F ∩ H``) need no unlearning, but are still removed
+  from the retained data; when ``F ∩ D_train`` is empty the weights are carried over unchanged and the result
+  says so (``result["unlearning_skipped"]``);
+* the retained dataset ``D ∖ F`` is written in the native format for the new dataset version;
+* audits (``spec.audit``) judge the agent *before* and *after*: the policy-only membership audit (D_f against
+  the held-out trajectories, calibrated on a D_r sample) and, when ``audit_overrides["trajauditor"]`` is true,
+  TrajAuditor with shadows fine-tuned on D_r (cached under ``audit_overrides["shadow_dir"]`` if given);
+* optional evaluations (``spec.eval_episodes`` > 0) roll both agents out in the dataset's environment.
+
+Audit reports name trajectories; ``spec.redact`` (e.g. a keyed hash) maps every trajectory ID appearing in the
+returned JSON, so a caller that must not keep raw IDs (the audit log) never receives them.
+
+Choices (documented config, not hidden): the audit defaults are the cheap ones a service can afford on every
+request — :data:`DEFAULT_AUDIT`: the policy audit always, TrajAuditor with 2 shadows × 250 steps (the
+reference's 5 × 5000 is an experiment budget; pass ``{"shadow_count": 5, "shadow_steps": 5000}`` to match it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rff_core.agents.checkpoint import load_agent, save_agent, weights_sha256
+from rff_core.commands import TrainRequest, config_for_dataset
+from rff_core.data.dataset import TrajectoryDataset
+from rff_core.device import resolve_device
+from rff_core.envs import get_suite
+
+__all__ = [
+    "DEFAULT_AUDIT",
+    "JobProgress",
+    "TrainJobOutput",
+    "TrainJobSpec",
+    "UnlearnJobOutput",
+    "UnlearnJobSpec",
+    "train_job",
+    "unlearn_job",
+]
+
+DEFAULT_AUDIT: dict[str, Any] = {
+    "policy_audit": True,
+    "trajauditor": True,
+    "shadow_count": 2,
+    "shadow_steps": 250,
+    "shadow_dir": None,
+}
+"""Audit options of :class:`UnlearnJobSpec` (``audit_overrides`` replaces any of them)."""
+
+
+@dataclass(frozen=True)
+class JobProgress:
+    """One progress report: the phase, the fraction of the whole job done, and an ETA in seconds."""
+
+    phase: str
+    fraction: float
+    eta_s: float | None
+    message: str = ""
+
+
+ProgressFn = Callable[[JobProgress], None]
+
+
+class _Progress:
+    """Maps phase-local progress onto the job's [0, 1] with weights per phase, and estimates the ETA."""
+
+    def __init__(self, callback: ProgressFn | None, weights: Mapping[str, float]) -> None:
+        self.callback = callback
+        total = sum(weights.values())
+        self.starts: dict[str, float] = {}
+        acc = 0.0
+        for name, w in weights.items():
+            self.starts[name] = acc / total
+            acc += w
+        self.spans = {name: w / total for name, w in weights.items()}
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def __call__(self, phase: str, local: float = 0.0, message: str = "") -> None:
+        if self.callback is None:
+            return
+        fraction = min(1.0, self.starts.get(phase, 0.0) + self.spans.get(phase, 0.0) * min(max(local, 0.0), 1.0))
+        fraction = self.last = max(self.last, fraction)  # never report going backwards
+        elapsed = time.perf_counter() - self.t0
+        eta = elapsed * (1.0 - fraction) / fraction if fraction > 0.01 else None
+        self.callback(JobProgress(phase, fraction, eta, message))
+
+
+def _threads(threads: int) -> None:
+    if threads > 0:
+        torch.set_num_threads(threads)
+
+
+def _suite_name(dataset: TrajectoryDataset) -> str | None:
+    try:
+        return get_suite(dataset.env_id).name
+    except (KeyError, ValueError):
+        return None
+
+
+def _evaluate(agent: Any, dataset: TrajectoryDataset, episodes: int, seed: int) -> dict[str, Any]:
+    from rff_core.commands import _return_range
+    from rff_core.evaluation import evaluate_policy
+
+    suite = get_suite(dataset.env_id)
+    return_range = _return_range(dataset) if suite.multi_task else None
+    generator = torch.Generator(device=agent.device).manual_seed(seed)
+    result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
+                             seed=seed, return_range=return_range)
+    return {"suite": suite.name, "episodes": episodes, "mean_return": result.mean_return,
+            "std_return": result.std_return, "mean_normalized": result.mean_normalized,
+            "per_task": {str(k): v for k, v in result.per_task.items()}}
+
+
+# ---------------------------------------------------------------------------------------------------- training
+@dataclass(frozen=True)
+class TrainJobSpec:
+    dataset_dir: Path
+    out_dir: Path
+    steps: int
+    seed: int = 0
+    device: str = "auto"
+    holdout: float = 0.1
+    """Fraction of trajectories held out of training (the audits' non-members), the tail in dataset order."""
+    agent_overrides: Mapping[str, Any] = field(default_factory=dict)
+    """``DiffusionQLConfig`` fields to change (e.g. ``{"hidden_dim": 64}``)."""
+    eval_episodes: int = 0
+    threads: int = 0
+
+
+@dataclass(frozen=True)
+class TrainJobOutput:
+    checkpoint_dir: Path
+    config: dict[str, Any]
+    holdout_ids: tuple[str, ...]
+    evaluation: dict[str, Any] | None
+    gradient_steps: int
+    wall_time_s: float
+
+
+def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJobOutput:
+    """Train a Diffusion-QL agent on the dataset at ``spec.dataset_dir`` (resumes a run left in ``out_dir``)."""
+    from rff_core.agents.training import CHECKPOINT_DIR, build_agent, train
+
+    _threads(spec.threads)
+    if spec.steps < 1:
+        raise ValueError(f"steps must be >= 1, got {spec.steps}")
+    start = time.perf_counter()
+    report = _Progress(progress, {"loading": 1, "training": 97, "evaluating": 2 if spec.eval_episodes else 0})
+    report("loading")
+    dataset = TrajectoryDataset.load(spec.dataset_dir)
+    split = dataset.split_holdout(spec.holdout)
+    overrides = tuple(sorted(dict(spec.agent_overrides).items()))
+    request = TrainRequest(data=spec.dataset_dir, out=spec.out_dir, steps=spec.steps, seed=spec.seed,
+                           device=spec.device, holdout=spec.holdout, overrides=overrides)
+    run_dir = Path(spec.out_dir)
+    agent = None
+    if not (run_dir / CHECKPOINT_DIR).exists():
+        agent = build_agent(split.train, config_for_dataset(dataset, request.overrides), seed=spec.seed,
+                            device=spec.device)
+    every = max(1, spec.steps // 100)
+    agent, result = train(split.train, run_dir, spec.steps, agent=agent, seed=spec.seed, device=spec.device,
+                          checkpoint_every=max(every, min(5000, spec.steps)), log_every=max(every, 100),
+                          progress=False,
+                          periodic=((every, lambda a: report("training", a.step / spec.steps, f"step {a.step}")),))
+    evaluation = None
+    if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
+        report("evaluating")
+        evaluation = _evaluate(agent, dataset, spec.eval_episodes, seed=100)
+    checkpoint = run_dir / CHECKPOINT_DIR
+    report("evaluating", 1.0, "done")
+    return TrainJobOutput(checkpoint_dir=checkpoint, config=agent.config.to_dict(),
+                          holdout_ids=tuple(split.holdout.ids), evaluation=evaluation, gradient_steps=result.steps,
+                          wall_time_s=time.perf_counter() - start)
+
+
+# -------------------------------------------------------------------------------------------------- unlearning
+@dataclass(frozen=True)
+class UnlearnJobSpec:
+    checkpoint_dir: Path
+    dataset_dir: Path
+    forget_ids: tuple[str, ...]
+    holdout_ids: tuple[str, ...]
+    method: str
+    method_config: Mapping[str, Any]
+    out_dir: Path
+    seed: int = 0
+    device: str = "auto"
+    audit: bool = True
+    audit_overrides: Mapping[str, Any] = field(default_factory=dict)
+    """Replaces entries of :data:`DEFAULT_AUDIT`."""
+    eval_episodes: int = 0
+    threads: int = 0
+    redact: Callable[[str], str] | None = None
+    """Maps trajectory IDs in the returned JSON (reports, result record); None keeps them."""
+
+
+@dataclass(frozen=True)
+class UnlearnJobOutput:
+    checkpoint_dir: Path
+    retained_dataset_dir: Path
+    method: str
+    method_config: dict[str, Any]
+    result: dict[str, Any]
+    fisher_layers: list[dict[str, Any]]
+    audits: list[dict[str, Any]]
+    evaluations: list[dict[str, Any]]
+    weights_sha256_before: str
+    weights_sha256_after: str
+    wall_time_s: float
+
+
+def _redact_json(value: Any, ids: frozenset[str], redact: Callable[[str], str] | None) -> Any:
+    if redact is None:
+        return value
+    if isinstance(value, str):
+        return redact(value) if value in ids else value
+    if isinstance(value, list | tuple):
+        return [_redact_json(v, ids, redact) for v in value]
+    if isinstance(value, dict):
+        return {(redact(k) if k in ids else k): _redact_json(v, ids, redact) for k, v in value.items()}
+    return value
+
+
+def _finite(value: Any) -> Any:
+    """JSON-safe numbers (NaN/inf → None), recursively."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    return value
+
+
+def _fisher_layers(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    if not summary:
+        return []
+    layers = summary.get("layers")
+    if isinstance(layers, Mapping):
+        return [{"layer": str(name), "stats": dict(stats)} for name, stats in layers.items()]
+    if isinstance(layers, list):
+        return [{"layer": str(row.get("name", row.get("layer", i))), "stats": dict(row)} for i, row in
+                enumerate(layers)]
+    return [{"layer": "all", "stats": dict(summary)}]
+
+
+def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, retain: TrajectoryDataset,
+            holdout: TrajectoryDataset, options: Mapping[str, Any], device: torch.device,
+            report: _Progress) -> list[dict[str, Any]]:
+    from rff_core.audit import PolicyMembershipAuditor, ShadowConfig, ShadowSet, TrajAuditor, TrajAuditorConfig
+
+    out: list[dict[str, Any]] = []
+    if options["policy_audit"] and holdout.num_trajectories > 0 and retain.num_trajectories > 0:
+        auditor = PolicyMembershipAuditor()
+        for subject, agent in (("before", agent_before), ("after", agent_after)):
+            r = auditor.audit(agent, forget, retain, holdout)
+            out.append({"auditor": "policy_membership", "subject": subject,
+                        "positive_rate": r.forget_positive_rate, "auc": r.forget_auc, "report": r.to_dict()})
+    report("auditing", 0.2, "policy audit done")
+    if options["trajauditor"] and retain.num_trajectories > 0:
+        shadow_config = ShadowConfig(count=int(options["shadow_count"]), steps=int(options["shadow_steps"]))
+        if options.get("shadow_dir"):
+            shadows = ShadowSet.load_or_train(Path(options["shadow_dir"]), agent_before, retain, shadow_config,
+                                              device=device)
+        else:
+            shadows = ShadowSet.train(agent_before, retain, shadow_config)
+        report("auditing", 0.8, "shadows ready")
+        traj = TrajAuditor(agent_before, shadows, TrajAuditorConfig(shadows=shadow_config))
+        for subject, agent in (("before", agent_before), ("after", agent_after)):
+            r = traj.audit(agent, forget, retain)
+            out.append({"auditor": "trajauditor", "subject": subject, "positive_rate": r.forget_positive_rate,
+                        "auc": None, "report": r.to_dict()})
+    return out
+
+
+def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> UnlearnJobOutput:
+    """Run ``spec.method`` on the checkpoint so it forgets ``spec.forget_ids``; write the new checkpoint and the
+    retained dataset under ``spec.out_dir`` (which must not exist: a crashed attempt's directory is replaced)."""
+    from rff_core.unlearning import build_config, get_method, unlearn
+
+    _threads(spec.threads)
+    start = time.perf_counter()
+    options = {**DEFAULT_AUDIT, **dict(spec.audit_overrides)}
+    unknown = sorted(set(options) - set(DEFAULT_AUDIT))
+    if unknown:
+        raise ValueError(f"unknown audit option(s): {', '.join(unknown)}; valid: {', '.join(sorted(DEFAULT_AUDIT))}")
+    resolved = build_config(get_method(spec.method), dict(spec.method_config))  # validates before any work
+    report = _Progress(progress, {"loading": 2, "unlearning": 60, "auditing": 30 if spec.audit else 0,
+                                  "evaluating": 6 if spec.eval_episodes else 0, "writing": 2})
+    report("loading")
+    out = Path(spec.out_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    dataset = TrajectoryDataset.load(spec.dataset_dir)
+    forget_all = tuple(dict.fromkeys(spec.forget_ids))
+    if not forget_all:
+        raise ValueError("unlearn_job needs at least one trajectory ID to forget")
+    dataset.subset(forget_all)  # names unknown IDs
+    holdout_ids = tuple(i for i in spec.holdout_ids if i in dataset)
+    trained = dataset.without(holdout_ids) if holdout_ids else dataset
+    forget_trained = tuple(i for i in forget_all if i in trained)
+    device = resolve_device(spec.device)
+    agent_before, _, _ = load_agent(spec.checkpoint_dir, device=device)
+    sha_before = weights_sha256(spec.checkpoint_dir)
+
+    if forget_trained and len(forget_trained) < trained.num_trajectories:
+        total = max(1, int(resolved.total_gradient_steps()))
+        agent_after, result_obj = unlearn(
+            agent_before, trained, forget_ids=forget_trained, method=spec.method, config=resolved, seed=spec.seed,
+            progress=lambda e: report("unlearning", e.step / total, f"{e.phase} step {e.step}/{total}"))
+        result = result_obj.to_dict()
+        result["unlearning_skipped"] = False
+    elif forget_trained:
+        raise ValueError("the request names every trajectory the model was trained on; retrain from scratch on "
+                         "other data instead of unlearning")
+    else:
+        agent_after = agent_before
+        result = {"method": spec.method, "config": dataclasses.asdict(resolved),
+                  "gradient_steps": 0, "wall_time_s": 0.0, "losses": [], "fisher_summary": None, "adjustments": [],
+                  "unlearning_skipped": True,
+                  "reason": "none of the named trajectories was trained on (all were held out); weights unchanged"}
+    result["forget_trained_count"] = len(forget_trained)
+    result["forget_holdout_count"] = len(forget_all) - len(forget_trained)
+
+    audits: list[dict[str, Any]] = []
+    if spec.audit and forget_trained:
+        report("auditing")
+        forget_set = trained.subset(forget_trained)
+        retain_set = trained.without(forget_trained)
+        holdout_set = dataset.subset(tuple(i for i in holdout_ids if i not in set(forget_all)))
+        audits = _audits(agent_before, agent_after, forget_set, retain_set, holdout_set, options, device, report)
+    evaluations: list[dict[str, Any]] = []
+    if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
+        report("evaluating")
+        for subject, agent in (("before", agent_before), ("after", agent_after)):
+            evaluations.append({"subject": subject, "metrics": _evaluate(agent, dataset, spec.eval_episodes, 100)})
+
+    report("writing")
+    checkpoint = save_agent(agent_after, out / "checkpoint")
+    retained = dataset.without(forget_all).save(out / "retained")
+    ids = frozenset(dataset.ids)
+    fisher = _fisher_layers(result.get("fisher_summary"))
+    report("writing", 1.0, "done")
+    return UnlearnJobOutput(
+        checkpoint_dir=checkpoint,
+        retained_dataset_dir=retained,
+        method=spec.method,
+        method_config=_finite(json.loads(json.dumps(result.get("config", {}), default=str))),
+        result=_finite(_redact_json(result, ids, spec.redact)),
+        fisher_layers=_finite(fisher),
+        audits=_finite(_redact_json(audits, ids, spec.redact)),
+        evaluations=_finite(evaluations),
+        weights_sha256_before=sha_before,
+        weights_sha256_after=weights_sha256(checkpoint),
+        wall_time_s=time.perf_counter() - start,
+    )

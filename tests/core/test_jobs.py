@@ -1,0 +1,94 @@
+"""rff_core.jobs: the worker's two entry points, on a tiny HalfCheetah-shaped dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rff_core.agents.checkpoint import load_agent, weights_sha256
+from rff_core.data import Episode, TrajectoryDataset
+from rff_core.jobs import JobProgress, TrainJobSpec, UnlearnJobSpec, train_job, unlearn_job
+
+TINY_AGENT = {"hidden_dim": 16, "batch_size": 16, "ema_start_step": 0, "ema_every": 1}
+TINY_RFF = {"steps": 4, "fisher_batches": 1, "fisher_batch_size": 16, "tau_batches": 1, "td_warmup_steps": 2}
+TINY_AUDIT = {"shadow_count": 1, "shadow_steps": 2}
+
+
+def _dataset(n: int = 10) -> TrajectoryDataset:
+    rng = np.random.default_rng(3)
+    episodes = []
+    for k in range(n):
+        length = 20 + k
+        obs = rng.normal(size=(length + 1, 17)).astype(np.float32)
+        act = np.tanh(obs[:-1, :6] + 0.3 * (k % 2)).astype(np.float32)
+        timeouts = np.zeros(length, dtype=bool)
+        timeouts[-1] = True
+        episodes.append(Episode(observations=obs[:-1], actions=act, rewards=obs[:-1, 0].astype(np.float32),
+                                next_observations=obs[1:], terminals=np.zeros(length, dtype=bool), timeouts=timeouts,
+                                id=f"driver-{k}"))
+    return TrajectoryDataset.from_episodes("jobs", "HalfCheetah-v5", episodes)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, tuple[str, ...]]:
+    root = tmp_path_factory.mktemp("jobs")
+    data_dir = _dataset().save(root / "data")
+    events: list[JobProgress] = []
+    out = train_job(TrainJobSpec(dataset_dir=data_dir, out_dir=root / "run", steps=6, seed=0, device="cpu",
+                                 holdout=0.2, agent_overrides=TINY_AGENT), events.append)
+    assert out.gradient_steps == 6 and out.holdout_ids == ("driver-8", "driver-9")
+    assert out.config["hidden_dim"] == 16
+    fractions = [e.fraction for e in events]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0 and {"loading", "training"} <= {e.phase for e in
+                                                                                                   events}
+    return data_dir, out.checkpoint_dir, out.holdout_ids
+
+
+def test_unlearn_job_writes_new_weights_retained_data_and_redacted_evidence(trained, tmp_path: Path) -> None:
+    data_dir, checkpoint, holdout = trained
+    events: list[JobProgress] = []
+    spec = UnlearnJobSpec(checkpoint_dir=checkpoint, dataset_dir=data_dir, forget_ids=("driver-2", "driver-9"),
+                          holdout_ids=holdout, method="rff", method_config=TINY_RFF, out_dir=tmp_path / "u",
+                          device="cpu", audit_overrides=TINY_AUDIT, redact=lambda i: "h:" + i[::-1])
+    out = unlearn_job(spec, events.append)
+    retained = TrajectoryDataset.load(out.retained_dataset_dir)
+    assert "driver-2" not in retained and "driver-9" not in retained and retained.num_trajectories == 8
+    assert out.weights_sha256_before == weights_sha256(checkpoint)
+    assert out.weights_sha256_after == weights_sha256(out.checkpoint_dir) != out.weights_sha256_before
+    load_agent(out.checkpoint_dir, device="cpu")  # the new checkpoint verifies
+    assert out.result["gradient_steps"] == 4
+    assert out.result["forget_trained_count"] == 1 and out.result["forget_holdout_count"] == 1
+    assert out.fisher_layers and all("forget" in row["stats"] for row in out.fisher_layers)
+    assert {(a["auditor"], a["subject"]) for a in out.audits} == {
+        ("policy_membership", "before"), ("policy_membership", "after"), ("trajauditor", "before"),
+        ("trajauditor", "after")}
+    blob = json.dumps({"r": out.result, "a": out.audits})
+    assert "driver-2" not in blob and "h:2-revird" in blob  # every trajectory ID went through redact
+    assert [e.fraction for e in events] == sorted(e.fraction for e in events) and events[-1].fraction == 1.0
+
+
+def test_forgetting_only_held_out_trajectories_keeps_the_weights(trained, tmp_path: Path) -> None:
+    data_dir, checkpoint, holdout = trained
+    out = unlearn_job(UnlearnJobSpec(checkpoint_dir=checkpoint, dataset_dir=data_dir, forget_ids=("driver-9",),
+                                     holdout_ids=holdout, method="rff", method_config=TINY_RFF,
+                                     out_dir=tmp_path / "u", device="cpu"))
+    assert out.result["unlearning_skipped"] is True and out.audits == []
+    assert out.weights_sha256_after == out.weights_sha256_before
+    assert "driver-9" not in TrajectoryDataset.load(out.retained_dataset_dir)
+
+
+def test_bad_inputs_fail_before_any_work(trained, tmp_path: Path) -> None:
+    data_dir, checkpoint, holdout = trained
+    base = {"checkpoint_dir": checkpoint, "dataset_dir": data_dir, "holdout_ids": holdout, "method": "rff",
+            "out_dir": tmp_path / "u", "device": "cpu"}
+    with pytest.raises(ValueError, match="unknown rff config field"):
+        unlearn_job(UnlearnJobSpec(forget_ids=("driver-1",), method_config={"nope": 1}, **base))
+    assert not (tmp_path / "u").exists()
+    with pytest.raises(KeyError, match="nobody"):
+        unlearn_job(UnlearnJobSpec(forget_ids=("nobody",), method_config=TINY_RFF, **base))
+    with pytest.raises(ValueError, match="unknown audit option"):
+        unlearn_job(UnlearnJobSpec(forget_ids=("driver-1",), method_config=TINY_RFF, audit_overrides={"x": 1},
+                                   **base))
