@@ -214,6 +214,8 @@ class ModelVersion(Base):
     bundle: Mapped[dict[str, Any]] = mapped_column(default=dict)
     """``{file name: sha256}`` of the checkpoint files in the artifact store."""
     weights_sha256: Mapped[str] = mapped_column(String(64))
+    purged_at: Mapped[datetime | None] = mapped_column(default=None)
+    """When the weights were removed from the store (an unlearned descendant superseded this version)."""
     created_by_job_id: Mapped[str | None] = mapped_column(String(36), default=None)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 

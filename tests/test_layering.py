@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 FORBIDDEN = {
     "rff_core": ("service", "worker", "fastapi", "sqlalchemy", "celery", "redis", "kombu", "alembic"),
-    "service": ("worker",),
+    "service": ("worker", "torch"),
     "worker": ("service.api",),
 }
 

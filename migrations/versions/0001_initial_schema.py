@@ -167,6 +167,7 @@ def upgrade() -> None:
     sa.Column('holdout_ids_sha', sa.JSON(), nullable=False),
     sa.Column('bundle', sa.JSON(), nullable=False),
     sa.Column('weights_sha256', sa.String(length=64), nullable=False),
+    sa.Column('purged_at', sa.DateTime(timezone=True), nullable=True),
     sa.Column('created_by_job_id', sa.String(length=36), nullable=True),
     sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
     sa.ForeignKeyConstraint(['dataset_version_id'], ['dataset_versions.id'], ),

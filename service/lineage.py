@@ -1,0 +1,572 @@
+"""Datasets, trajectories and model versions as the SQL log knows them: registration, membership, lineage, purge.
+
+Membership of a trajectory in a dataset version is derived, not copied: trajectory ``t`` is in version ``V`` of
+its dataset iff ``added_in(t).version ≤ V.version`` and (``t`` is live or ``deleted_in(t).version > V.version``).
+Dataset versions form a line: uploads create version 1, each unlearning job creates version ``n+1`` without the
+forgotten trajectories. Model versions form a line per model (parent → child), each pointing at the dataset
+version it is trained on.
+
+Purging (:func:`purge_trajectories`) marks the trajectory rows deleted — the raw ID is nulled, only the keyed hash
+stays — and empties the bundles of every older dataset version that held them, and of every ancestor model version
+whose weights were trained on them. The blobs to delete are *returned*: the caller removes them from the store
+only after its transaction commits, so a crash never leaves the database pointing at missing files.
+
+This module never imports torch: checkpoints are validated from their safetensors headers and ``state.json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import shutil
+import struct
+import tarfile
+import tempfile
+import threading
+import zipfile
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from rff_core.data import TrajectoryDataset
+from rff_core.data.errors import DatasetError
+from service.audit_log import append_event
+from service.models import (
+    AliasMove,
+    Dataset,
+    DatasetVersion,
+    DeletionRequestTrajectory,
+    Job,
+    Model,
+    ModelAlias,
+    ModelVersion,
+    Trajectory,
+    TrajectoryStatus,
+    utcnow,
+)
+from service.security import trajectory_key
+from service.settings import Settings
+from service.storage import ArtifactStore
+
+__all__ = [
+    "CHECKPOINT_FILES",
+    "DATASET_FORMATS",
+    "DEFAULT_ALIAS",
+    "DatasetImportError",
+    "LineageError",
+    "Resolution",
+    "current_versions_holding",
+    "dataset_version_members",
+    "extract_archive",
+    "forget_ids_for_job",
+    "holdout_ids_for_version",
+    "import_dataset_file",
+    "is_member",
+    "materialize_dataset_version",
+    "materialize_model_version",
+    "move_alias",
+    "newest_model_version",
+    "purge_trajectories",
+    "register_dataset_version",
+    "register_model_version",
+    "register_uploaded_checkpoint",
+    "resolve_trajectories",
+    "validate_checkpoint_dir",
+]
+
+DATASET_FORMATS = ("native", "minari", "hdf5", "npz")
+DEFAULT_ALIAS = "production"
+CHECKPOINT_FILES = ("weights.safetensors", "training.safetensors", "state.json")
+_CHECKPOINT_FORMAT = "rff-diffusion-ql/1"
+_MAX_ARCHIVE_MEMBERS = 64
+_SAFETENSORS_HEADER_MAX = 100 * 1024 * 1024
+_minari_lock = threading.Lock()
+
+
+class LineageError(ValueError):
+    """A request the lineage cannot honour (wrong dataset, malformed checkpoint, …); the message says why."""
+
+
+class DatasetImportError(LineageError):
+    """An uploaded dataset that cannot be read in the declared format."""
+
+
+# ------------------------------------------------------------------------------------------------ archives
+def extract_archive(archive: Path, dest: Path, *, max_bytes: int) -> Path:
+    """Safely unpack a .zip or .tar(.gz) into ``dest``: regular files only, no absolute paths, no ``..``, at most
+    ``max_bytes`` unpacked. Returns the directory holding the files (a single top-level folder is descended)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    total = 0
+
+    def check(name: str, size: int) -> Path:
+        nonlocal total
+        total += size
+        if total > max_bytes:
+            raise LineageError(f"the archive unpacks to more than {max_bytes} bytes")
+        parts = Path(name).parts
+        if not name or Path(name).is_absolute() or ".." in parts:
+            raise LineageError(f"the archive holds an unsafe path: {name!r}")
+        target = (dest / name).resolve()
+        if not target.is_relative_to(dest.resolve()):
+            raise LineageError(f"the archive holds an unsafe path: {name!r}")
+        return target
+
+    if zipfile.is_zipfile(archive):
+        with zipfile.ZipFile(archive) as zf:
+            infos = [i for i in zf.infolist() if not i.is_dir()]
+            if len(infos) > _MAX_ARCHIVE_MEMBERS * 64:
+                raise LineageError("the archive holds too many files")
+            for info in infos:
+                target = check(info.filename, info.file_size)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with zf.open(info) as src, open(target, "wb") as out:
+                    shutil.copyfileobj(src, out)
+    else:
+        try:
+            tf = tarfile.open(archive)  # noqa: SIM115 (opened apart so a bad file gets our error; closed below)
+        except tarfile.TarError as exc:
+            raise LineageError("the upload is neither a zip nor a tar archive") from exc
+        with tf:
+            for member in tf.getmembers():
+                if member.isdir():
+                    continue
+                if not member.isfile():
+                    raise LineageError(f"the archive holds a link or special file: {member.name!r}")
+                target = check(member.name, member.size)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                src = tf.extractfile(member)
+                assert src is not None  # a regular file always has a stream
+                with src, open(target, "wb") as out:
+                    shutil.copyfileobj(src, out)
+    entries = [p for p in dest.iterdir() if not p.name.startswith(("__MACOSX", "."))]
+    if len(entries) == 1 and entries[0].is_dir():
+        return entries[0]
+    return dest
+
+
+# ------------------------------------------------------------------------------------------------ datasets
+def import_dataset_file(path: Path, fmt: str, name: str, *, max_bytes: int = 1 << 34) -> TrajectoryDataset:
+    """Read an uploaded file: ``native`` / ``minari`` (a .zip or .tar of the directory), ``hdf5`` (D4RL-style),
+    ``npz``. Raises :class:`DatasetImportError` with the reason."""
+    if fmt not in DATASET_FORMATS:
+        raise DatasetImportError(f"unknown dataset format {fmt!r}; expected one of {', '.join(DATASET_FORMATS)}")
+    try:
+        if fmt == "npz":
+            from rff_core.data.formats import from_npz
+
+            return from_npz(path, name=name)
+        if fmt == "hdf5":
+            from rff_core.data.formats import from_d4rl_hdf5
+
+            return from_d4rl_hdf5(path, name=name)
+        with tempfile.TemporaryDirectory() as tmp:
+            root = extract_archive(path, Path(tmp) / "x", max_bytes=max_bytes)
+            if fmt == "native":
+                return TrajectoryDataset.load(root).with_name(name)
+            return _import_minari(root, name)
+    except LineageError as exc:
+        raise DatasetImportError(str(exc)) from exc
+    except (DatasetError, OSError, KeyError, ValueError, TypeError) as exc:
+        raise DatasetImportError(f"cannot read the upload as {fmt}: {exc}") from exc
+
+
+def _import_minari(root: Path, name: str) -> TrajectoryDataset:
+    from rff_core.data.formats import from_minari
+
+    # Minari finds datasets through MINARI_DATASETS_PATH/<id>/data; lay the upload out that way, under a lock
+    # because the variable is process-wide.
+    with tempfile.TemporaryDirectory() as tmp, _minari_lock:
+        dataset_id = "upload/uploaded-v0"
+        target = Path(tmp) / dataset_id
+        target.parent.mkdir(parents=True)
+        shutil.copytree(root, target)
+        if not (target / "data").is_dir():
+            raise DatasetImportError("a Minari upload must hold the dataset directory (with its data/ folder)")
+        old = os.environ.get("MINARI_DATASETS_PATH")
+        os.environ["MINARI_DATASETS_PATH"] = tmp
+        try:
+            return from_minari(dataset_id, name=name)
+        finally:
+            if old is None:
+                os.environ.pop("MINARI_DATASETS_PATH", None)
+            else:
+                os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def _save_native(data: TrajectoryDataset, tmp: Path) -> Path:
+    return data.save(tmp / "dataset")
+
+
+def register_dataset_version(
+    session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, dataset: Dataset,
+    data: TrajectoryDataset | Path, source_format: str, parent: DatasetVersion | None, job_id: str | None,
+    actor: str,
+) -> DatasetVersion:
+    """Store ``data`` as the next version of ``dataset``. Version 1 creates the trajectory rows; a child version
+    must hold a subset of its parent's live trajectories (its removed ones are purged by the caller)."""
+    with tempfile.TemporaryDirectory(dir=store.root / "tmp") as tmp:
+        if isinstance(data, Path):
+            native_dir, loaded = data, TrajectoryDataset.load(data)
+        else:
+            loaded = data
+            native_dir = _save_native(data, Path(tmp))
+        bundle = store.put_bundle(native_dir)
+    number = (session.execute(select(func.max(DatasetVersion.version)).where(
+        DatasetVersion.dataset_id == dataset.id)).scalar_one_or_none() or 0) + 1
+    if parent is not None and parent.dataset_id != dataset.id:
+        raise LineageError("the parent version belongs to another dataset")
+    version = DatasetVersion(tenant_id=tenant_id, dataset_id=dataset.id, version=number,
+                             parent_version_id=None if parent is None else parent.id, source_format=source_format,
+                             bundle=bundle, fingerprint=loaded.fingerprint(), env_id=loaded.env_id,
+                             num_trajectories=loaded.num_trajectories, num_transitions=loaded.num_transitions,
+                             created_by_job_id=job_id)
+    session.add(version)
+    session.flush()
+    hashes = loaded.content_hashes()
+    if parent is None:
+        if number != 1:
+            raise LineageError("only the first version of a dataset may add trajectories")
+        for position, info in enumerate(loaded.infos):
+            session.add(Trajectory(tenant_id=tenant_id, dataset_id=dataset.id,
+                                   id_key=trajectory_key(settings.secret_key, dataset.id, info.id),
+                                   external_id=info.id, position=position, content_sha256=hashes[info.id],
+                                   task=info.task, length=int(info.length), added_in_version_id=version.id))
+    else:
+        live = {t.external_id: t for t in dataset_version_members(session, parent) if t.external_id is not None}
+        extra = [i for i in loaded.ids if i not in live]
+        if extra:
+            raise LineageError(f"a derived dataset version may only drop trajectories; new: {extra[:10]}")
+        changed = [i for i in loaded.ids if live[i].content_sha256 != hashes[i]]
+        if changed:
+            raise LineageError(f"trajectories changed content in a derived version: {changed[:10]}")
+    session.flush()
+    append_event(session, tenant_id=tenant_id, event_type="dataset.version_created", actor=actor, job_id=job_id,
+                 payload={"dataset_id": dataset.id, "dataset_version_id": version.id, "version": number,
+                          "parent_version_id": version.parent_version_id, "fingerprint": version.fingerprint,
+                          "num_trajectories": version.num_trajectories, "num_transitions": version.num_transitions,
+                          "bundle": bundle})
+    return version
+
+
+def is_member(trajectory: Trajectory, version: DatasetVersion, versions: dict[str, int]) -> bool:
+    """Membership rule of the module docstring; ``versions`` maps dataset-version ids to their numbers."""
+    if trajectory.dataset_id != version.dataset_id:
+        return False
+    if versions[trajectory.added_in_version_id] > version.version:
+        return False
+    return trajectory.deleted_in_version_id is None or versions[trajectory.deleted_in_version_id] > version.version
+
+
+def _version_numbers(session: Session, dataset_id: str) -> dict[str, int]:
+    rows = session.execute(select(DatasetVersion.id, DatasetVersion.version).where(
+        DatasetVersion.dataset_id == dataset_id)).all()
+    return {row[0]: row[1] for row in rows}
+
+
+def dataset_version_members(session: Session, version: DatasetVersion) -> list[Trajectory]:
+    """The trajectory rows of ``version``, in dataset order."""
+    numbers = _version_numbers(session, version.dataset_id)
+    rows = session.execute(select(Trajectory).where(Trajectory.dataset_id == version.dataset_id).order_by(
+        Trajectory.position)).scalars()
+    return [t for t in rows if is_member(t, version, numbers)]
+
+
+@contextlib.contextmanager
+def materialize_dataset_version(store: ArtifactStore, version: DatasetVersion) -> Iterator[Path]:
+    """A temporary native-format directory of ``version`` (verified blobs); removed on exit."""
+    if version.bundle is None:
+        raise LineageError(f"dataset version {version.id} was purged; its data no longer exists")
+    with tempfile.TemporaryDirectory(dir=store.root / "tmp") as tmp:
+        yield store.materialize(version.bundle, Path(tmp) / "dataset")
+
+
+# -------------------------------------------------------------------------------------------- trajectories
+@dataclass
+class Resolution:
+    """Trajectory IDs of a request, looked up in the tenant's datasets."""
+
+    found: list[Trajectory] = field(default_factory=list)
+    """Live rows (one per dataset holding the ID)."""
+    unknown: list[str] = field(default_factory=list)
+    """IDs no dataset of the tenant has ever held."""
+    deleted: list[Trajectory] = field(default_factory=list)
+    """Rows of IDs that are held only as deleted (already erased)."""
+    deleted_ids: list[str] = field(default_factory=list)
+
+
+def resolve_trajectories(session: Session, settings: Settings, *, tenant_id: str, ids: Sequence[str],
+                         dataset_id: str | None = None) -> Resolution:
+    """Find each ID by its keyed hash in the tenant's datasets (optionally one dataset)."""
+    query = select(Dataset.id).where(Dataset.tenant_id == tenant_id)
+    if dataset_id is not None:
+        query = query.where(Dataset.id == dataset_id)
+    dataset_ids = list(session.execute(query).scalars())
+    key_to_id: dict[str, str] = {}
+    for ds in dataset_ids:
+        for traj_id in ids:
+            key_to_id[trajectory_key(settings.secret_key, ds, traj_id)] = traj_id
+    rows: list[Trajectory] = []
+    keys = list(key_to_id)
+    for start in range(0, len(keys), 1000):
+        rows += session.execute(select(Trajectory).where(Trajectory.tenant_id == tenant_id,
+                                                         Trajectory.id_key.in_(keys[start:start + 1000]))).scalars()
+    live: dict[str, list[Trajectory]] = {}
+    gone: dict[str, list[Trajectory]] = {}
+    for row in rows:
+        target = live if row.status == TrajectoryStatus.ACTIVE else gone
+        target.setdefault(key_to_id[row.id_key], []).append(row)
+    out = Resolution()
+    for traj_id in dict.fromkeys(ids):
+        if traj_id in live:
+            out.found += live[traj_id]
+        elif traj_id in gone:
+            out.deleted += gone[traj_id]
+            out.deleted_ids.append(traj_id)
+        else:
+            out.unknown.append(traj_id)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- models
+def newest_model_version(session: Session, model_id: str) -> ModelVersion | None:
+    return session.execute(select(ModelVersion).where(ModelVersion.model_id == model_id).order_by(
+        ModelVersion.version.desc()).limit(1)).scalar_one_or_none()
+
+
+def current_versions_holding(session: Session, *, tenant_id: str, trajectories: Iterable[Trajectory],
+                             model_id: str | None = None) -> list[ModelVersion]:
+    """The newest version of each of the tenant's models (or of ``model_id``) whose dataset version holds any of
+    ``trajectories``."""
+    by_dataset: dict[str, list[Trajectory]] = {}
+    for t in trajectories:
+        by_dataset.setdefault(t.dataset_id, []).append(t)
+    query = select(Model).where(Model.tenant_id == tenant_id)
+    if model_id is not None:
+        query = query.where(Model.id == model_id)
+    out = []
+    for model in session.execute(query.order_by(Model.created_at)).scalars():
+        newest = newest_model_version(session, model.id)
+        if newest is None or newest.dataset_version_id is None:
+            continue
+        dv = session.get(DatasetVersion, newest.dataset_version_id)
+        if dv is None or dv.dataset_id not in by_dataset:
+            continue
+        numbers = _version_numbers(session, dv.dataset_id)
+        if any(is_member(t, dv, numbers) for t in by_dataset[dv.dataset_id]):
+            out.append(newest)
+    return out
+
+
+def validate_checkpoint_dir(directory: Path) -> dict[str, Any]:
+    """Check a checkpoint without torch: the three files, their SHA-256 against ``state.json``, the safetensors
+    headers. Returns the parsed ``state.json``."""
+    import hashlib
+
+    missing = [n for n in CHECKPOINT_FILES if not (directory / n).is_file()]
+    if missing:
+        raise LineageError(f"the checkpoint lacks {', '.join(missing)} (expected {', '.join(CHECKPOINT_FILES)})")
+    unexpected = sorted(p.name for p in directory.iterdir() if p.name not in CHECKPOINT_FILES)
+    if unexpected:
+        raise LineageError(f"the checkpoint holds unexpected files: {', '.join(unexpected)}")
+    try:
+        state = json.loads((directory / "state.json").read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise LineageError(f"state.json is not valid JSON: {exc}") from exc
+    if not isinstance(state, dict) or state.get("format") != _CHECKPOINT_FORMAT:
+        raise LineageError(f"state.json is not an {_CHECKPOINT_FORMAT} checkpoint")
+    for key in ("config", "sha256", "step"):
+        if key not in state:
+            raise LineageError(f"state.json lacks {key!r}")
+    for name in ("weights.safetensors", "training.safetensors"):
+        data = (directory / name).read_bytes()
+        if len(data) < 8:
+            raise LineageError(f"{name} is not a safetensors file")
+        (header_len,) = struct.unpack("<Q", data[:8])
+        if header_len > min(_SAFETENSORS_HEADER_MAX, len(data) - 8):
+            raise LineageError(f"{name} has an invalid safetensors header")
+        try:
+            header = json.loads(data[8:8 + header_len])
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise LineageError(f"{name} has an invalid safetensors header") from exc
+        if not isinstance(header, dict):
+            raise LineageError(f"{name} has an invalid safetensors header")
+        if hashlib.sha256(data).hexdigest() != state["sha256"].get(name):
+            raise LineageError(f"{name} does not match the SHA-256 recorded in state.json")
+    return state
+
+
+@contextlib.contextmanager
+def materialize_model_version(store: ArtifactStore, version: ModelVersion) -> Iterator[Path]:
+    """A temporary checkpoint directory of ``version``; removed on exit."""
+    if not version.bundle:
+        raise LineageError(f"model version {version.id} was purged; its weights no longer exist")
+    with tempfile.TemporaryDirectory(dir=store.root / "tmp") as tmp:
+        yield store.materialize(version.bundle, Path(tmp) / "checkpoint")
+
+
+def register_model_version(
+    session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, model: Model,
+    checkpoint_dir: Path, parent: ModelVersion | None, dataset_version: DatasetVersion | None, method: str,
+    config: dict[str, Any], holdout_ids: Iterable[str], job_id: str | None, actor: str,
+) -> ModelVersion:
+    """Store a checkpoint as the model's next version; aliases that pointed at ``parent`` move to it (the first
+    version gets ``production``)."""
+    validate_checkpoint_dir(checkpoint_dir)
+    session.execute(select(Model.id).where(Model.id == model.id).with_for_update())  # serialise version numbers
+    number = (session.execute(select(func.max(ModelVersion.version)).where(
+        ModelVersion.model_id == model.id)).scalar_one_or_none() or 0) + 1
+    bundle = store.put_bundle(checkpoint_dir)
+    keys = sorted(trajectory_key(settings.secret_key, dataset_version.dataset_id, i) for i in holdout_ids) \
+        if dataset_version is not None else []
+    version = ModelVersion(tenant_id=tenant_id, model_id=model.id, version=number,
+                           parent_version_id=None if parent is None else parent.id,
+                           dataset_version_id=None if dataset_version is None else dataset_version.id,
+                           method=method, config=config, holdout_ids_sha=keys, bundle=bundle,
+                           weights_sha256=bundle["weights.safetensors"], created_by_job_id=job_id)
+    session.add(version)
+    session.flush()
+    append_event(session, tenant_id=tenant_id, event_type="model.version_created", actor=actor, job_id=job_id,
+                 model_id=model.id, model_version_id=version.id,
+                 payload={"version": number, "parent_version_id": version.parent_version_id, "method": method,
+                          "dataset_version_id": version.dataset_version_id, "weights_sha256": version.weights_sha256})
+    moved_by = f"job:{job_id}" if job_id else actor
+    if parent is None:
+        move_alias(session, tenant_id=tenant_id, model=model, alias=DEFAULT_ALIAS, version=version, moved_by=moved_by)
+    else:
+        pointing = session.execute(select(ModelAlias).where(ModelAlias.model_id == model.id,
+                                                            ModelAlias.model_version_id == parent.id)).scalars()
+        for alias in list(pointing):
+            move_alias(session, tenant_id=tenant_id, model=model, alias=alias.alias, version=version,
+                       moved_by=moved_by)
+    return version
+
+
+def register_uploaded_checkpoint(
+    session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, model: Model, archive_path: Path,
+    dataset_version: DatasetVersion, actor: str,
+) -> ModelVersion:
+    """Register an uploaded .zip/.tar of a checkpoint directory trained on ``dataset_version``. Its holdout is
+    unknown, so it is recorded as empty (the policy audit then has no non-member reference)."""
+    with tempfile.TemporaryDirectory(dir=store.root / "tmp") as tmp:
+        root = extract_archive(archive_path, Path(tmp) / "x", max_bytes=settings.max_upload_bytes * 4)
+        state = validate_checkpoint_dir(root)
+        config = state["config"]
+        dims = _dataset_dims(store, dataset_version)
+        if dims is not None and (config.get("obs_dim"), config.get("act_dim")) != dims:
+            raise LineageError(f"the checkpoint's obs_dim/act_dim {config.get('obs_dim')}/{config.get('act_dim')} "
+                               f"do not match the dataset version's {dims[0]}/{dims[1]}")
+        parent = newest_model_version(session, model.id)
+        return register_model_version(session, store, settings, tenant_id=tenant_id, model=model,
+                                      checkpoint_dir=root, parent=parent, dataset_version=dataset_version,
+                                      method="upload", config={"agent": config}, holdout_ids=(), job_id=None,
+                                      actor=actor)
+
+
+def _dataset_dims(store: ArtifactStore, version: DatasetVersion) -> tuple[int, int] | None:
+    if not version.bundle or "manifest.json" not in version.bundle:
+        return None
+    doc = json.load(io.BytesIO(store.read_bytes(version.bundle["manifest.json"])))
+    files = doc.get("files", {})
+    try:
+        return int(files["observations"]["shape"][1]), int(files["actions"]["shape"][1])
+    except (KeyError, IndexError, TypeError):
+        return None
+
+
+def move_alias(session: Session, *, tenant_id: str, model: Model, alias: str, version: ModelVersion,
+               moved_by: str) -> AliasMove:
+    """Point ``alias`` at ``version`` and append the move to the alias history and the audit log."""
+    if version.model_id != model.id:
+        raise LineageError("the version belongs to another model")
+    row = session.get(ModelAlias, (model.id, alias))
+    previous = None if row is None else row.model_version_id
+    if row is None:
+        session.add(ModelAlias(model_id=model.id, alias=alias, tenant_id=tenant_id, model_version_id=version.id))
+    else:
+        row.model_version_id, row.updated_at = version.id, utcnow()
+    move = AliasMove(tenant_id=tenant_id, model_id=model.id, alias=alias, from_version_id=previous,
+                     to_version_id=version.id, moved_by=moved_by)
+    session.add(move)
+    session.flush()
+    append_event(session, tenant_id=tenant_id, event_type="model.alias_moved", actor=moved_by, model_id=model.id,
+                 model_version_id=version.id, payload={"alias": alias, "from_version_id": previous,
+                                                       "to_version_id": version.id})
+    return move
+
+
+def holdout_ids_for_version(session: Session, version: ModelVersion) -> tuple[str, ...]:
+    """The live trajectory IDs held out of ``version``'s training."""
+    if not version.holdout_ids_sha or version.dataset_version_id is None:
+        return ()
+    dv = session.get(DatasetVersion, version.dataset_version_id)
+    assert dv is not None
+    rows = session.execute(select(Trajectory).where(
+        Trajectory.dataset_id == dv.dataset_id, Trajectory.id_key.in_(version.holdout_ids_sha),
+        Trajectory.status == TrajectoryStatus.ACTIVE).order_by(Trajectory.position)).scalars()
+    return tuple(t.external_id for t in rows if t.external_id is not None)
+
+
+def forget_ids_for_job(session: Session, job: Job) -> tuple[str, ...]:
+    """External IDs of the job's deletion-request trajectories that its dataset version still holds."""
+    if job.deletion_request_id is None or job.dataset_version_id is None:
+        return ()
+    dv = session.get(DatasetVersion, job.dataset_version_id)
+    assert dv is not None
+    numbers = _version_numbers(session, dv.dataset_id)
+    rows = session.execute(select(Trajectory).join(
+        DeletionRequestTrajectory, DeletionRequestTrajectory.trajectory_id == Trajectory.id).where(
+        DeletionRequestTrajectory.request_id == job.deletion_request_id).order_by(Trajectory.position)).scalars()
+    return tuple(t.external_id for t in rows
+                 if t.external_id is not None and t.status == TrajectoryStatus.ACTIVE and is_member(t, dv, numbers))
+
+
+def purge_trajectories(
+    session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, dataset: Dataset,
+    trajectories: Sequence[Trajectory], new_version: DatasetVersion, request_id: str | None, job_id: str | None,
+    actor: str, superseded_models: Sequence[ModelVersion] = (),
+) -> list[str]:
+    """Mark ``trajectories`` deleted in ``new_version``, empty the bundles that held their raw data (older dataset
+    versions, and ``superseded_models``: the model versions whose weights were trained on them) and return the
+    blob digests to delete from the store after commit."""
+    now = utcnow()
+    keys = []
+    for t in trajectories:
+        if t.dataset_id != dataset.id:
+            raise LineageError("a trajectory of another dataset was passed to purge")
+        t.status, t.external_id = TrajectoryStatus.DELETED, None
+        t.deleted_in_version_id, t.deleted_at = new_version.id, now
+        keys.append(t.id_key)
+    candidates: set[str] = set()
+    purged_versions = []
+    older = session.execute(select(DatasetVersion).where(
+        DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < new_version.version,
+        DatasetVersion.bundle.is_not(None))).scalars()
+    for dv in older:
+        candidates.update((dv.bundle or {}).values())
+        dv.bundle, dv.purged_at = None, now
+        purged_versions.append(dv.id)
+    purged_models = []
+    for mv in superseded_models:
+        if mv.bundle:
+            candidates.update(mv.bundle.values())
+            mv.bundle, mv.purged_at = {}, now
+            purged_models.append(mv.id)
+    session.flush()
+    still_used: set[str] = set()
+    for (bundle,) in session.execute(select(DatasetVersion.bundle).where(DatasetVersion.bundle.is_not(None))):
+        still_used.update((bundle or {}).values())
+    for (bundle,) in session.execute(select(ModelVersion.bundle)):
+        still_used.update((bundle or {}).values())
+    doomed = sorted(candidates - still_used)
+    append_event(session, tenant_id=tenant_id, event_type="trajectories.purged", actor=actor, job_id=job_id,
+                 request_id=request_id, trajectory_keys=keys,
+                 payload={"dataset_id": dataset.id, "new_dataset_version_id": new_version.id,
+                          "purged_dataset_versions": purged_versions, "purged_model_versions": purged_models,
+                          "blobs_deleted": len(doomed)})
+    return doomed

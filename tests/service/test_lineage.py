@@ -1,0 +1,163 @@
+"""service.lineage on real PostgreSQL: dataset versions and membership, trajectory resolution, model lineage and
+aliases, and a purge that removes the raw data of every superseded version."""
+
+from __future__ import annotations
+
+import io
+import tarfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rff_core.data import Episode, TrajectoryDataset
+from rff_core.data.formats import to_npz
+from service import lineage
+from service.audit_log import verify_chain
+from service.db import session_scope
+from service.models import AliasMove, Dataset, Model, ModelAlias, Tenant, TrajectoryStatus
+from service.storage import ArtifactStore
+
+
+def _dataset(n: int = 6) -> TrajectoryDataset:
+    rng = np.random.default_rng(0)
+    eps = []
+    for k in range(n):
+        length = 5 + k
+        obs = rng.normal(size=(length + 1, 3)).astype(np.float32)
+        timeouts = np.zeros(length, dtype=bool)
+        timeouts[-1] = True
+        eps.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (length, 2)).astype(np.float32),
+                           rewards=np.ones(length, np.float32), next_observations=obs[1:],
+                           terminals=np.zeros(length, dtype=bool), timeouts=timeouts, id=f"user-{k}", task=k % 2))
+    return TrajectoryDataset.from_episodes("lineage", "HalfCheetah-v5", eps)
+
+
+def _fake_checkpoint(root: Path, tag: bytes) -> Path:
+    """A structurally valid checkpoint (safetensors headers + state.json hashes), without torch."""
+    import hashlib
+    import json
+    import struct
+
+    root.mkdir(parents=True)
+    sha = {}
+    for name in ("weights.safetensors", "training.safetensors"):
+        header = json.dumps({"__metadata__": {"tag": tag.decode()}}).encode()
+        data = struct.pack("<Q", len(header)) + header
+        (root / name).write_bytes(data)
+        sha[name] = hashlib.sha256(data).hexdigest()
+    (root / "state.json").write_text(json.dumps({"format": "rff-diffusion-ql/1", "config": {"obs_dim": 3,
+                                                 "act_dim": 2}, "step": 1, "sha256": sha}))
+    return root
+
+
+@pytest.fixture
+def world(pg_settings, tmp_path: Path):  # type: ignore[no-untyped-def]
+    store = ArtifactStore(pg_settings.resolved_artifact_root)
+    path = to_npz(_dataset(), tmp_path / "upload.npz")
+    data = lineage.import_dataset_file(path, "npz", "drives")
+    with session_scope(pg_settings) as s:
+        tenant = Tenant(name="acme")
+        s.add(tenant)
+        s.flush()
+        ds = Dataset(tenant_id=tenant.id, name="drives")
+        s.add(ds)
+        s.flush()
+        v1 = lineage.register_dataset_version(s, store, pg_settings, tenant_id=tenant.id, dataset=ds, data=data,
+                                              source_format="npz", parent=None, job_id=None, actor="key:t")
+        ids = (tenant.id, ds.id, v1.id)
+    return store, ids
+
+
+def test_register_resolve_and_membership(pg_settings, world) -> None:  # type: ignore[no-untyped-def]
+    store, (tenant_id, ds_id, v1_id) = world
+    with session_scope(pg_settings) as s:
+        v1 = s.get(lineage.DatasetVersion, v1_id)
+        members = lineage.dataset_version_members(s, v1)
+        assert [t.external_id for t in members] == [f"user-{k}" for k in range(6)]
+        assert all(t.id_key != t.external_id and len(t.id_key) == 64 for t in members)
+        res = lineage.resolve_trajectories(s, pg_settings, tenant_id=tenant_id, ids=["user-1", "ghost", "user-1"])
+        assert [t.external_id for t in res.found] == ["user-1"] and res.unknown == ["ghost"]
+        other = lineage.resolve_trajectories(s, pg_settings, tenant_id="another-tenant", ids=["user-1"])
+        assert other.unknown == ["user-1"] and not other.found
+        with lineage.materialize_dataset_version(store, v1) as d:
+            assert TrajectoryDataset.load(d).equals(_dataset().with_name("drives"))
+
+
+def test_model_lineage_aliases_and_purge(pg_settings, world, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    store, (tenant_id, ds_id, v1_id) = world
+    with session_scope(pg_settings) as s:
+        model = Model(tenant_id=tenant_id, name="policy")
+        s.add(model)
+        s.flush()
+        v1 = s.get(lineage.DatasetVersion, v1_id)
+        m1 = lineage.register_model_version(s, store, pg_settings, tenant_id=tenant_id, model=model,
+                                            checkpoint_dir=_fake_checkpoint(tmp_path / "c1", b"a"), parent=None,
+                                            dataset_version=v1, method="train", config={}, holdout_ids=["user-5"],
+                                            job_id=None, actor="key:t")
+        assert s.get(ModelAlias, (model.id, "production")).model_version_id == m1.id
+        assert lineage.holdout_ids_for_version(s, m1) == ("user-5",)
+        found = lineage.resolve_trajectories(s, pg_settings, tenant_id=tenant_id, ids=["user-2"]).found
+        assert [mv.id for mv in lineage.current_versions_holding(s, tenant_id=tenant_id, trajectories=found)] == [
+            m1.id]
+        old_blobs = set(v1.bundle.values()) | set(m1.bundle.values())
+        # the unlearning job's writes: retained data as version 2, new model version, purge
+        retained = _dataset().with_name("drives").without(["user-2"])
+        v2 = lineage.register_dataset_version(s, store, pg_settings, tenant_id=tenant_id, dataset=s.get(Dataset, ds_id),
+                                              data=retained, source_format="derived", parent=v1, job_id=None,
+                                              actor="job:x")
+        m2 = lineage.register_model_version(s, store, pg_settings, tenant_id=tenant_id, model=model,
+                                            checkpoint_dir=_fake_checkpoint(tmp_path / "c2", b"b"), parent=m1,
+                                            dataset_version=v2, method="rff", config={}, holdout_ids=["user-5"],
+                                            job_id=None, actor="job:x")
+        doomed = lineage.purge_trajectories(s, store, pg_settings, tenant_id=tenant_id, dataset=s.get(Dataset, ds_id),
+                                            trajectories=found, new_version=v2, request_id=None, job_id=None,
+                                            actor="job:x", superseded_models=[m1])
+        assert set(doomed) == old_blobs - set(v2.bundle.values()) - set(m2.bundle.values())
+        assert m2.version == 2 and m2.parent_version_id == m1.id
+        assert s.get(ModelAlias, (model.id, "production")).model_version_id == m2.id
+        assert [(a.from_version_id, a.to_version_id) for a in s.query(AliasMove).order_by(AliasMove.moved_at)] == [
+            (None, m1.id), (m1.id, m2.id)]
+        t = found[0]
+        assert t.status == TrajectoryStatus.DELETED and t.external_id is None and t.deleted_in_version_id == v2.id
+        assert v1.bundle is None and v1.purged_at is not None and m1.bundle == {}
+        # user-2 is a member of v1 (history) but not of v2
+        assert "user-2" not in [x.external_id for x in lineage.dataset_version_members(s, v2)]
+        res = lineage.resolve_trajectories(s, pg_settings, tenant_id=tenant_id, ids=["user-2"])
+        assert res.deleted_ids == ["user-2"] and not res.found
+        assert lineage.current_versions_holding(s, tenant_id=tenant_id, trajectories=found) == []
+    store.delete(doomed)
+    assert not any(store.exists(d) for d in doomed)
+    with session_scope(pg_settings) as s:
+        with pytest.raises(lineage.LineageError, match="purged"), lineage.materialize_dataset_version(
+                store, s.get(lineage.DatasetVersion, v1_id)):
+            pass
+        assert verify_chain(s).ok
+
+
+def test_bad_uploads_are_refused_with_the_reason(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(lineage.DatasetImportError, match="cannot read the upload as npz"):
+        lineage.import_dataset_file(bad, "npz", "x")
+    with pytest.raises(lineage.DatasetImportError, match="unknown dataset format"):
+        lineage.import_dataset_file(bad, "csv", "x")
+    evil = tmp_path / "evil.tar"
+    with tarfile.open(evil, "w") as tf:
+        info = tarfile.TarInfo("../escape.txt")
+        info.size = 2
+        tf.addfile(info, io.BytesIO(b"hi"))
+    with pytest.raises(lineage.DatasetImportError, match="unsafe path"):
+        lineage.import_dataset_file(evil, "native", "x")
+    assert not (tmp_path.parent / "escape.txt").exists()
+    native = tmp_path / "native.zip"
+    saved = _dataset().save(tmp_path / "ds")
+    with zipfile.ZipFile(native, "w") as zf:
+        for f in saved.iterdir():
+            zf.write(f, f"ds/{f.name}")
+    assert lineage.import_dataset_file(native, "native", "renamed").name == "renamed"
+    ckpt = _fake_checkpoint(tmp_path / "ck", b"z")
+    (ckpt / "weights.safetensors").write_bytes(b"\x00" * 16)
+    with pytest.raises(lineage.LineageError, match="invalid safetensors header|does not match"):
+        lineage.validate_checkpoint_dir(ckpt)
