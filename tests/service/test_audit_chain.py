@@ -3,6 +3,8 @@ database itself refuses UPDATE and DELETE on audit_events."""
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError
@@ -42,7 +44,7 @@ def test_intact_chain_verifies_and_links(pg_settings) -> None:  # type: ignore[n
     with session_scope(pg_settings) as s:
         rows = s.query(AuditEvent).order_by(AuditEvent.seq).all()
         assert rows[0].prev_hash == GENESIS
-        for prev, row in zip(rows, rows[1:], strict=False):
+        for prev, row in itertools.pairwise(rows):
             assert row.prev_hash == prev.hash
         fields = {k: getattr(rows[2], k) for k in ("seq", "id", "tenant_id", "created_at", "event_type", "actor",
                                                    "model_id", "model_version_id", "request_id", "job_id",

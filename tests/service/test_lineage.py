@@ -71,7 +71,7 @@ def world(pg_settings, tmp_path: Path):  # type: ignore[no-untyped-def]
 
 
 def test_register_resolve_and_membership(pg_settings, world) -> None:  # type: ignore[no-untyped-def]
-    store, (tenant_id, ds_id, v1_id) = world
+    store, (tenant_id, _, v1_id) = world
     with session_scope(pg_settings) as s:
         v1 = s.get(lineage.DatasetVersion, v1_id)
         members = lineage.dataset_version_members(s, v1)
@@ -159,5 +159,5 @@ def test_bad_uploads_are_refused_with_the_reason(tmp_path: Path) -> None:
     assert lineage.import_dataset_file(native, "native", "renamed").name == "renamed"
     ckpt = _fake_checkpoint(tmp_path / "ck", b"z")
     (ckpt / "weights.safetensors").write_bytes(b"\x00" * 16)
-    with pytest.raises(lineage.LineageError, match="invalid safetensors header|does not match"):
+    with pytest.raises(lineage.LineageError, match=r"invalid safetensors header|does not match"):
         lineage.validate_checkpoint_dir(ckpt)
