@@ -95,6 +95,18 @@ class Settings(BaseSettings):
     worker_threads: int = Field(default=0, ge=0)
     """torch threads per worker process (0: torch's default), set in ``worker_process_init``."""
 
+    eval_episodes: int = Field(default=3, ge=0)
+    """Episodes rolled out for the before/after evaluation of every unlearning job (0: no evaluation)."""
+
+    audit_shadow_count: int = Field(default=2, ge=1)
+    """TrajAuditor shadows per unlearning job (the reference uses 5; see rff_core.jobs.DEFAULT_AUDIT)."""
+
+    audit_shadow_steps: int = Field(default=250, ge=0)
+    """Fine-tuning steps per shadow (the reference uses 5000)."""
+
+    audit_trajauditor: bool = True
+    """Run TrajAuditor (needs shadows) besides the policy-only audit on every unlearning job."""
+
     device: str = "auto"
     """Device of the worker's torch computations (``auto`` picks CUDA when present)."""
 

@@ -1,0 +1,358 @@
+"""API load: deletion-request POSTs per second and latency against PostgreSQL + Redis, enqueue-to-start latency
+on Redis and on the embedded broker, and the API process's resident memory.
+
+1. A fresh PostgreSQL database is migrated and seeded through ``service.lineage`` (a tenant, a requester key, a
+   dataset of ``--trajectories`` short trajectories, one model version trained on it).
+2. For 1 and 2 uvicorn workers: ``wrk`` (C, from Debian's package; a Python asyncio client is the fallback, and
+   the table says which) POSTs ``/v1/deletion-requests`` naming one random trajectory each, with a unique
+   ``Idempotency-Key``, for ``--seconds`` over ``--connections`` connections. Every POST does the full work:
+   auth, keyed-hash lookup, lineage query, request + job + audit-event rows (the hash chain serialises appends),
+   commit, enqueue to Redis. Nothing consumes the queue during the load.
+3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
+4. Enqueue-to-start: a real worker (``celery -A worker.app worker``) on Redis and on the embedded
+   ``sqla+sqlite`` broker; ``--samples`` jobs are enqueued one at a time and the latency is the job row's
+   ``started_at − enqueued_at``.
+
+The load generator shares the machine's cores with the server, so figures on 2 cores are lower bounds.
+Goals (issue 4): ≥ 1000 req/s, p99 < 50 ms, API RSS ≤ 200 MB. Prints a table; writes
+``benchmarks/results/api_load.json``.
+
+    python benchmarks/api_load.py [--seconds 10] [--connections 32] [--samples 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import create_engine, text
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from rff_core.data import Episode, TrajectoryDataset  # noqa: E402
+from rff_core.reporting import format_table, write_json  # noqa: E402
+
+PG_ADMIN = os.environ.get("RFF_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+REDIS_URL = os.environ.get("RFF_BENCH_REDIS_URL", "redis://127.0.0.1:6379/14")
+SECRET = "benchmark-secret-key-of-sufficient-length"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _admin(sql: str) -> None:
+    engine = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    with engine.connect() as conn:
+        conn.execute(text(sql))
+    engine.dispose()
+
+
+def _dataset(n: int) -> TrajectoryDataset:
+    rng = np.random.default_rng(0)
+    eps = []
+    for k in range(n):
+        obs = rng.normal(size=(6, 17)).astype(np.float32)
+        timeouts = np.zeros(5, dtype=bool)
+        timeouts[-1] = True
+        eps.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (5, 6)).astype(np.float32),
+                           rewards=np.ones(5, np.float32), next_observations=obs[1:],
+                           terminals=np.zeros(5, dtype=bool), timeouts=timeouts, id=f"driver-{k:06d}"))
+    return TrajectoryDataset.from_episodes("bench", "HalfCheetah-v5", eps)
+
+
+def _fake_checkpoint(root: Path) -> Path:
+    """A structurally valid checkpoint (validated without torch); no worker consumes the load's jobs."""
+    import hashlib
+    import struct
+
+    root.mkdir(parents=True)
+    sha = {}
+    for name in ("weights.safetensors", "training.safetensors"):
+        header = json.dumps({"__metadata__": {"bench": name}}).encode()
+        data = struct.pack("<Q", len(header)) + header
+        (root / name).write_bytes(data)
+        sha[name] = hashlib.sha256(data).hexdigest()
+    (root / "state.json").write_text(json.dumps({"format": "rff-diffusion-ql/1", "step": 1, "sha256": sha,
+                                                 "config": {"obs_dim": 17, "act_dim": 6}}))
+    return root
+
+
+def _env(db_url: str, broker: str, data_dir: Path) -> dict[str, str]:
+    return {**os.environ, "RFF_ENV": "test", "RFF_DATABASE_URL": db_url, "RFF_BROKER_URL": broker,
+            "RFF_DATA_DIR": str(data_dir), "RFF_ARTIFACT_ROOT": str(data_dir / "artifacts"), "RFF_SECRET_KEY": SECRET}
+
+
+def seed(settings: Any, n_traj: int, work: Path) -> tuple[str, list[str]]:
+    from service import lineage
+    from service.auth import bootstrap
+    from service.db import session_scope
+    from service.models import Dataset, Model, Tenant
+    from service.storage import ArtifactStore
+
+    key = bootstrap(settings, "bench", scopes=("admin",))
+    store = ArtifactStore(settings.resolved_artifact_root)
+    data = _dataset(n_traj)
+    with session_scope(settings) as s:
+        tenant = s.query(Tenant).filter_by(name="bench").one()
+        ds = Dataset(tenant_id=tenant.id, name="bench")
+        s.add(ds)
+        s.flush()
+        dv = lineage.register_dataset_version(s, store, settings, tenant_id=tenant.id, dataset=ds, data=data,
+                                              source_format="npz", parent=None, job_id=None, actor="bench")
+        model = Model(tenant_id=tenant.id, name="bench-model")
+        s.add(model)
+        s.flush()
+        lineage.register_model_version(s, store, settings, tenant_id=tenant.id, model=model,
+                                       checkpoint_dir=_fake_checkpoint(work / "ckpt"), parent=None,
+                                       dataset_version=dv, method="train", config={}, holdout_ids=(), job_id=None,
+                                       actor="bench")
+    return key, list(data.ids)
+
+
+def _start_api(env: dict[str, str], port: int, workers: int) -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.api.app:create_app", "--host",
+                             "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning",
+                             "--no-access-log"], env=env, cwd=ROOT, start_new_session=True)
+    import httpx
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200:
+                return proc
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    proc.kill()
+    raise RuntimeError("the API did not become ready")
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _process_tree(pid: int) -> list[int]:
+    out = [pid]
+    for child in Path("/proc").iterdir():
+        if child.name.isdigit():
+            try:
+                fields = (child / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out += _process_tree(int(child.name))
+    return out
+
+
+def _rss_mb(pid: int) -> tuple[float, bool]:
+    status = Path(f"/proc/{pid}/status").read_text()
+    rss = int(re.search(r"VmRSS:\s+(\d+)", status).group(1)) / 1024  # type: ignore[union-attr]
+    torch_mapped = "libtorch" in Path(f"/proc/{pid}/maps").read_text()
+    return rss, torch_mapped
+
+
+_WRK_LUA = """
+local ids = {%s}
+local counter = 0
+local thread_tag = tostring(math.random(1, 1e9))
+request = function()
+  counter = counter + 1
+  local id = ids[math.random(1, #ids)]
+  local body = '{"trajectory_ids": ["' .. id .. '"], "reason": "benchmark erasure request"}'
+  local headers = {["Content-Type"] = "application/json", ["Authorization"] = "Bearer %s",
+                   ["Idempotency-Key"] = thread_tag .. "-" .. counter}
+  return wrk.format("POST", "/v1/deletion-requests", headers, body)
+end
+"""
+
+
+def _wrk(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path) -> dict[str, Any]:
+    script = work / "post.lua"
+    script.write_text(_WRK_LUA % (", ".join(f'"{i}"' for i in ids[:2000]), key))
+    out = subprocess.run(["wrk", "-t2", f"-c{connections}", f"-d{seconds}s", "--latency", "-s", str(script),
+                          f"http://127.0.0.1:{port}"], capture_output=True, text=True, check=True).stdout
+
+    def ms(label: str) -> float:
+        m = re.search(rf"^\s*{label}%?\s+([\d.]+)(us|ms|s)\s*$", out, re.M)
+        if m is None:
+            raise RuntimeError(f"cannot read {label} from wrk output:\n{out}")
+        return float(m.group(1)) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[m.group(2)]
+
+    non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    return {"generator": "wrk", "requests_per_s": float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1)),  # type: ignore[union-attr]
+            "p50_ms": ms("50"), "p99_ms": ms("99"), "non_2xx": int(non2xx.group(1)) if non2xx else 0,
+            "raw": out}
+
+
+async def _python_load(port: int, key: str, ids: list[str], seconds: int, connections: int) -> dict[str, Any]:
+    import httpx
+
+    latencies: list[float] = []
+    errors = 0
+    stop = time.perf_counter() + seconds
+    rng = np.random.default_rng(0)
+
+    async def one(client: httpx.AsyncClient) -> None:
+        nonlocal errors
+        while time.perf_counter() < stop:
+            body = {"trajectory_ids": [ids[int(rng.integers(len(ids)))]], "reason": "benchmark erasure request"}
+            t = time.perf_counter()
+            r = await client.post("/v1/deletion-requests", json=body, headers={"Idempotency-Key": str(uuid.uuid4())})
+            latencies.append((time.perf_counter() - t) * 1e3)
+            errors += r.status_code != 202
+
+    limits = httpx.Limits(max_connections=connections)
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", limits=limits,
+                                 headers={"Authorization": f"Bearer {key}"}, timeout=30) as client:
+        t0 = time.perf_counter()
+        await asyncio.gather(*(one(client) for _ in range(connections)))
+        wall = time.perf_counter() - t0
+    arr = np.array(latencies)
+    return {"generator": "python-httpx", "requests_per_s": len(arr) / wall, "p50_ms": float(np.percentile(arr, 50)),
+            "p99_ms": float(np.percentile(arr, 99)), "non_2xx": errors}
+
+
+def _enqueue_to_start(env: dict[str, str], settings: Any, samples: int, work: Path) -> dict[str, Any]:
+    """Latency from enqueue to the worker's claim, with real train jobs on a 2-step tiny agent."""
+    from service.db import session_scope
+    from service.models import Job, Model, ModelVersion
+    from service.queue import enqueue_job
+
+    worker = subprocess.Popen([sys.executable, "-m", "celery", "-A", "worker.app", "worker", "--pool", "prefork",
+                               "--concurrency", "1", "-Q", f"{settings.long_queue},{settings.short_queue}",
+                               "--loglevel", "WARNING", "--hostname", f"bench-{uuid.uuid4().hex[:6]}@%h"],
+                              env=env, cwd=ROOT, start_new_session=True)
+    try:
+        with session_scope(settings) as s:
+            mv = s.query(ModelVersion).first()
+            model = s.get(Model, mv.model_id)
+            tenant_id, model_id, dv_id = model.tenant_id, model.id, mv.dataset_version_id
+        latencies = []
+        time.sleep(5.0)  # let the worker connect before the first sample
+        for _ in range(samples):
+            with session_scope(settings) as s:
+                job = Job(tenant_id=tenant_id, kind="train", model_id=model_id, dataset_version_id=dv_id,
+                          method="train", config={"steps": 1, "seed": 0, "agent_overrides": {"hidden_dim": 8,
+                                                                                             "batch_size": 8}})
+                s.add(job)
+                s.flush()
+                job_id = job.id
+            enqueue_job(settings, job_id)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                with session_scope(settings) as s:
+                    job = s.get(Job, job_id)
+                    if job.started_at is not None and job.status in ("succeeded", "failed"):
+                        latencies.append((job.started_at - job.enqueued_at).total_seconds() * 1e3)
+                        break
+                time.sleep(0.05)
+            else:
+                raise RuntimeError(f"job {job_id} did not finish")
+        arr = np.array(latencies)
+        return {"samples": samples, "p50_ms": float(np.median(arr)), "max_ms": float(arr.max()),
+                "mean_ms": float(arr.mean())}
+    finally:
+        _stop(worker)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=int, default=10)
+    parser.add_argument("--connections", type=int, default=32)
+    parser.add_argument("--trajectories", type=int, default=5000)
+    parser.add_argument("--samples", type=int, default=10)
+    parser.add_argument("--workers", default="1,2")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "api_load.json"))
+    args = parser.parse_args()
+
+    import redis
+
+    from service.settings import Settings
+
+    results: dict[str, Any] = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+                               "settings": vars(args), "load": [], "enqueue_to_start": {}}
+    work = Path(tempfile.mkdtemp(prefix="rff-api-load-"))
+    dbname = f"rff_bench_{uuid.uuid4().hex[:8]}"
+    _admin(f'CREATE DATABASE "{dbname}"')
+    db_url = PG_ADMIN.rsplit("/", 1)[0] + "/" + dbname
+    redis.Redis.from_url(REDIS_URL).flushdb()
+    try:
+        env = _env(db_url, REDIS_URL, work / "svc")
+        settings = Settings(env="test", database_url=db_url, broker_url=REDIS_URL, data_dir=work / "svc",
+                            artifact_root=work / "svc" / "artifacts", secret_key=SECRET)
+        from service.serve import migrate
+
+        migrate(settings)
+        key, ids = seed(settings, args.trajectories, work)
+        for workers in [int(w) for w in args.workers.split(",")]:
+            port = _free_port()
+            api = _start_api(env, port, workers)
+            try:
+                if shutil.which("wrk"):
+                    row = _wrk(port, key, ids, args.seconds, args.connections, work)
+                else:
+                    row = asyncio.run(_python_load(port, key, ids, args.seconds, args.connections))
+                pids = [p for p in _process_tree(api.pid)]
+                mem = [_rss_mb(p) for p in pids]
+                row.update({"uvicorn_workers": workers, "rss_mb_per_process": [round(m, 1) for m, _ in mem],
+                            "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem)})
+                results["load"].append(row)
+            finally:
+                _stop(api)
+        redis.Redis.from_url(REDIS_URL).flushdb()
+        results["enqueue_to_start"]["redis"] = _enqueue_to_start(env, settings, args.samples, work)
+        emb_dir = work / "embedded"
+        emb = Settings(env="test", data_dir=emb_dir, database_url=db_url, secret_key=SECRET,
+                       artifact_root=work / "svc" / "artifacts")
+        emb_env = {**env, "RFF_DATA_DIR": str(emb_dir)}
+        emb_env.pop("RFF_BROKER_URL")
+        results["enqueue_to_start"]["embedded_sqla"] = _enqueue_to_start(emb_env, emb, args.samples, work)
+    finally:
+        from service.db import dispose_engines
+
+        dispose_engines()
+        _admin(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)')
+        shutil.rmtree(work, ignore_errors=True)
+
+    rows = [{"uvicorn workers": r["uvicorn_workers"], "generator": r["generator"],
+             "req/s": f"{r['requests_per_s']:.0f}", "p50 ms": f"{r['p50_ms']:.1f}", "p99 ms": f"{r['p99_ms']:.1f}",
+             "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}", "torch": r["torch_loaded"]}
+            for r in results["load"]]
+    print(format_table(rows, title="POST /v1/deletion-requests (PostgreSQL + Redis)"))
+    e = results["enqueue_to_start"]
+    print(format_table([{"broker": k, "p50 ms": f"{v['p50_ms']:.0f}", "max ms": f"{v['max_ms']:.0f}",
+                         "samples": v["samples"]} for k, v in e.items()], title="enqueue → start"))
+    for r in results["load"]:
+        r.pop("raw", None)
+    write_json(Path(args.out), results)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,87 @@
+# The production shape: PostgreSQL + Redis, a one-shot migration, the API, long-job workers (scale them with
+# `docker compose up --scale worker=4`, on any number of machines pointing at the same database, broker and
+# artifact volume), a short-queue worker that also runs the sweeper's beat, and Flower (profile "monitoring").
+# Secrets come from the environment (.env): the settings refuse placeholder values when RFF_ENV=production.
+x-rff: &rff
+  build: .
+  image: rff:latest
+  environment: &rff-env
+    RFF_ENV: production
+    RFF_DATABASE_URL: postgresql+psycopg://rff:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/rff
+    RFF_BROKER_URL: redis://redis:6379/0
+    RFF_ARTIFACT_ROOT: /artifacts
+    RFF_SECRET_KEY: ${RFF_SECRET_KEY:?set RFF_SECRET_KEY (32+ characters)}
+    RFF_BOOTSTRAP_ADMIN_KEY: ${RFF_BOOTSTRAP_ADMIN_KEY:-}
+    RFF_WORKER_THREADS: ${RFF_WORKER_THREADS:-2}
+  volumes:
+    - artifacts:/artifacts
+  depends_on:
+    migrate:
+      condition: service_completed_successfully
+    redis:
+      condition: service_healthy
+
+services:
+  postgres:
+    image: postgres:16
+    environment:
+      POSTGRES_USER: rff
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}
+      POSTGRES_DB: rff
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U rff -d rff"]
+      interval: 2s
+      retries: 30
+
+  redis:
+    image: redis:7
+    # kombu keeps its bindings in Redis keys: eviction would silently drop them.
+    command: ["redis-server", "--maxmemory-policy", "noeviction", "--appendonly", "yes"]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 2s
+      retries: 30
+
+  migrate:
+    <<: *rff
+    command: ["rff", "migrate"]
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: "no"
+
+  api:
+    <<: *rff
+    command: ["uvicorn", "--factory", "service.api.app:create_app", "--host", "0.0.0.0", "--port", "8000",
+              "--workers", "2"]
+    ports:
+      - "8000:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://localhost:8000/readyz')"]
+      interval: 5s
+      retries: 12
+
+  worker:
+    <<: *rff
+    # One job per process; acks_late + prefetch 1 are set in worker/app.py.
+    command: ["celery", "-A", "worker.app", "worker", "--pool", "prefork", "--concurrency", "1", "-Q", "rff.long",
+              "--loglevel", "INFO"]
+    stop_grace_period: 60s
+
+  worker-short:
+    <<: *rff
+    command: ["celery", "-A", "worker.app", "worker", "--pool", "prefork", "--concurrency", "1", "-Q", "rff.short",
+              "--beat", "--schedule", "/tmp/celerybeat-schedule", "--loglevel", "INFO"]
+
+  flower:
+    <<: *rff
+    profiles: ["monitoring"]
+    command: ["celery", "-A", "worker.app", "flower", "--port=5555"]
+    ports:
+      - "5555:5555"
+
+volumes:
+  pgdata:
+  artifacts:

@@ -1,0 +1,162 @@
+"""``rff service-demo`` (what ``make demo`` runs): the whole story through the embedded service, as a client.
+
+1. start ``rff serve`` (SQLite + serverless broker under ``<out>/service``, a fresh state each run);
+2. create a tenant and an admin API key;
+3. collect the ``small`` HalfCheetah medium-expert behaviour data (cached in ``<out>/data``), upload it as NPZ;
+4. train a small Diffusion-QL model through the API (a job), polling it with a progress display;
+5. POST a deletion request for three trajectory IDs (with an Idempotency-Key), poll the unlearning job;
+6. print the deletion certificate (before/after weights, auditor results, returns) and the audit-chain check.
+
+Only HTTP is used after step 2 (``httpx``); the client process, not the API, imports torch to collect the data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+__all__ = ["run_service_demo"]
+
+
+def _wait_ready(client: httpx.Client, proc: subprocess.Popen[bytes], timeout_s: float = 120) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"rff serve exited with {proc.returncode} before it was ready")
+        try:
+            if client.get("/readyz").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.5)
+    raise RuntimeError("the service did not become ready in time")
+
+
+def _check(response: httpx.Response, *expected: int) -> dict[str, Any]:
+    if response.status_code not in expected:
+        raise RuntimeError(f"{response.request.method} {response.request.url.path} → {response.status_code}: "
+                           f"{response.text[:2000]}")
+    return response.json() if response.content else {}
+
+
+def _poll(client: httpx.Client, location: str, label: str) -> dict[str, Any]:
+    last = ""
+    while True:
+        job = _check(client.get(location), 200)
+        pct = 100.0 * float(job.get("progress") or 0.0)
+        eta = job.get("eta_s")
+        bar = "#" * int(pct / 4)
+        line = (f"\r  {label:<10} [{bar:<25}] {pct:5.1f}%  {job.get('status', '?'):<9} "
+                f"{(job.get('phase') or ''):<12} ETA {'—' if eta is None else f'{eta:5.0f}s'}")
+        if line != last:
+            print(line, end="", flush=True)
+            last = line
+        if job.get("status") in ("succeeded", "failed", "cancelled"):
+            print()
+            if job["status"] != "succeeded":
+                raise RuntimeError(f"{label} job ended {job['status']}: {json.dumps(job.get('error'))}")
+            return job
+        time.sleep(1.0)
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, forget: int = 3) -> int:
+    from rff_core.collect import collect_dataset
+    from rff_core.data.formats import to_npz
+
+    t_start = time.perf_counter()
+    out = Path(out)
+    state = out / "service"
+    if state.exists():
+        shutil.rmtree(state)  # a fresh service each run; the behaviour data below is cached
+    env = {**os.environ, "RFF_DATA_DIR": str(state.resolve()), "RFF_ENV": "development"}
+    for name in ("RFF_DATABASE_URL", "RFF_BROKER_URL", "RFF_ARTIFACT_ROOT"):
+        env.pop(name, None)  # the demo is the embedded default
+    timings: dict[str, float] = {}
+
+    print(f"[1/6] starting the embedded service on 127.0.0.1:{port} (state in {state})")
+    proc = subprocess.Popen([sys.executable, "-m", "rff_core.cli", "serve", "--port", str(port)], env=env,
+                            start_new_session=True)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
+            _wait_ready(client, proc)
+            print("[2/6] creating a tenant and an admin API key")
+            key = subprocess.run([sys.executable, "-m", "rff_core.cli", "create-key", "--tenant", "demo"], env=env,
+                                 check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+            client.headers["Authorization"] = f"Bearer {key}"
+
+            t = time.perf_counter()
+            print("[3/6] behaviour data: SAC on HalfCheetah, 'small' profile (cached), uploaded as NPZ")
+            dataset = collect_dataset("halfcheetah", "small", out_dir=out / "data", seed=0, kind="medium-expert")
+            npz = to_npz(dataset, out / "upload.npz", overwrite=True)
+            with open(npz, "rb") as fh:
+                ds = _check(client.post("/v1/datasets", data={"format": "npz", "name": "halfcheetah-demo"},
+                                        files={"file": ("upload.npz", fh, "application/octet-stream")}), 201)
+            version_id = ds["versions"][0]["id"] if "versions" in ds else ds["latest_version"]["id"]
+            print(f"      dataset {ds['id']}: {dataset.num_trajectories} trajectories, "
+                  f"{dataset.num_transitions} transitions")
+            timings["data_s"] = time.perf_counter() - t
+
+            t = time.perf_counter()
+            print(f"[4/6] training a Diffusion-QL model through the API ({train_steps} gradient steps)")
+            model = _check(client.post("/v1/models", json={"name": "cheetah-policy"}), 201)
+            resp = client.post(f"/v1/models/{model['id']}/train",
+                               json={"dataset_version_id": version_id, "steps": train_steps, "seed": 0})
+            _check(resp, 202)
+            train = _poll(client, resp.headers["Location"], "training")
+            timings["train_s"] = time.perf_counter() - t
+
+            ids = [row["trajectory_id"] for row in _check(client.get(
+                f"/v1/datasets/{ds['id']}/trajectories", params={"page_size": forget}), 200)["items"]]
+            t = time.perf_counter()
+            print(f"[5/6] deletion request for {', '.join(ids)} (method rff)")
+            body = {"trajectory_ids": ids, "reason": "GDPR Art. 17 request from the data subject (demo)"}
+            idem = str(uuid.uuid4())
+            resp = client.post("/v1/deletion-requests", json=body, headers={"Idempotency-Key": idem})
+            accepted = _check(resp, 202)
+            replay = client.post("/v1/deletion-requests", json=body, headers={"Idempotency-Key": idem})
+            assert replay.json() == accepted, "an idempotent replay must return the stored answer"
+            job = _poll(client, resp.headers["Location"], "unlearning")
+            timings["unlearn_s"] = time.perf_counter() - t
+
+            print("[6/6] certificate and audit verification")
+            cert = _check(client.get(f"/v1/deletion-requests/{accepted['request_id']}/certificate"), 200)
+            verify = _check(client.get("/v1/audit/verify"), 200)
+            after = client.get(f"/v1/datasets/{ds['id']}/trajectories/{ids[0]}")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+    timings["total_s"] = time.perf_counter() - t_start
+    print(json.dumps(cert, indent=2, sort_keys=True)[:6000])
+    print()
+    body_cert = cert.get("body", cert)
+    rows = [("train job", f"{train['id']} ({train.get('attempts', 1)} attempt)"),
+            ("unlearning job", f"{job['id']} → model version {job.get('result', {}).get('output_version_id')}"),
+            ("weights before", str(body_cert.get("weights_sha256_before", body_cert.get("before", {})))),
+            ("weights after", str(body_cert.get("weights_sha256_after", body_cert.get("after", {})))),
+            ("forgotten ID now", f"{after.status_code} {after.json().get('title', '')}"),
+            ("audit chain", f"{'intact' if verify.get('ok') else 'BROKEN'}, {verify.get('checked')} events, head "
+                            f"{str(verify.get('head_hash'))[:16]}…"),
+            ("timings", ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))]
+    print(_table(rows))
+    (out / "service_demo_results.json").write_text(json.dumps({"certificate": cert, "verify": verify,
+                                                               "timings": timings}, indent=2, sort_keys=True))
+    return 0 if verify.get("ok") else 1

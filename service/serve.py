@@ -1,0 +1,183 @@
+"""``rff serve`` and the operator commands: prestart (wait for the database, migrate, bootstrap a key) and the
+single-machine supervisor.
+
+``rff serve`` runs the whole service on one machine: the API (uvicorn, ``--api-workers`` processes) and a Celery
+worker (prefork, ``--concurrency`` children, with the sweeper's beat embedded) as child processes of one
+supervisor; when one of them exits, the supervisor stops the rest and exits with its code. With no
+``RFF_DATABASE_URL`` / ``RFF_BROKER_URL`` this is the embedded default (SQLite and kombu's SQLAlchemy transport
+under ``RFF_DATA_DIR``); with them set it is one node of the production shape (see docker-compose.yml, where the
+API and the workers are separate containers running the same image).
+
+The children are separate processes started with ``exec`` semantics (not ``fork`` of this one), so no torch or
+SQLAlchemy state crosses into them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from service.settings import Settings, get_settings
+
+__all__ = ["migrate", "prestart", "register", "serve", "wait_for_database"]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def wait_for_database(settings: Settings, *, attempts: int = 60, delay_s: float = 1.0) -> None:
+    """Retry ``SELECT 1`` until the database answers (a container may start before PostgreSQL)."""
+    from sqlalchemy import text
+
+    from service.db import make_engine
+
+    last: Exception | None = None
+    for _ in range(attempts):
+        engine = make_engine(settings.resolved_database_url)
+        try:
+            with engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+            return
+        except Exception as exc:  # any connection failure: wait and retry
+            last = exc
+            time.sleep(delay_s)
+        finally:
+            engine.dispose()
+    raise RuntimeError(f"the database at {settings.resolved_database_url} did not answer: {last}")
+
+
+def migrate(settings: Settings, revision: str = "head") -> None:
+    """``alembic upgrade <revision>`` against the settings' database."""
+    from alembic import command
+    from alembic.config import Config
+
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.attributes["url"] = settings.resolved_database_url
+    command.upgrade(cfg, revision)
+
+
+def prestart(settings: Settings) -> str | None:
+    """Wait for the database, migrate it, and create the bootstrap admin key if one is configured."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    wait_for_database(settings)
+    migrate(settings)
+    if settings.bootstrap_admin_key:
+        from service.auth import bootstrap
+
+        return bootstrap(settings, "default", key=settings.bootstrap_admin_key)
+    return None
+
+
+def _children(args: argparse.Namespace, settings: Settings) -> list[list[str]]:
+    py = sys.executable
+    api = [py, "-m", "uvicorn", "--factory", "service.api.app:create_app", "--host", args.host, "--port",
+           str(args.port), "--workers", str(args.api_workers), "--log-level", args.log_level]
+    out = [api]
+    if not args.no_worker:
+        out.append([py, "-m", "celery", "-A", "worker.app", "worker", "--pool", "prefork", "--concurrency",
+                    str(args.concurrency), "-Q", f"{settings.long_queue},{settings.short_queue}", "--beat",
+                    "--schedule", str(settings.data_dir / "celerybeat-schedule"), "--loglevel",
+                    args.log_level.upper(), "--hostname", f"rff-embedded-{os.getpid()}@%h"])
+    return out
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Run the API and a worker until interrupted (or until one of them exits)."""
+    settings = get_settings()
+    prestart(settings)
+    env = {**os.environ, "RFF_DATA_DIR": str(settings.data_dir.resolve())}
+    procs = [subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True) for cmd in _children(args, settings)]
+    db, broker = settings.resolved_database_url.split("@")[-1], settings.resolved_broker_url.split("@")[-1]
+    where = f"database {db}, broker {broker}"
+    print(f"rff serve: API on http://{args.host}:{args.port} ({where}); {len(procs) - 1} worker", flush=True)
+    stopping = False
+
+    def stop(*_: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    code = 0
+    try:
+        while not stopping:
+            exited = [p for p in procs if p.poll() is not None]
+            if exited:
+                code = exited[0].returncode or 1
+                print(f"rff serve: child {exited[0].args[2]} exited with {exited[0].returncode}; stopping",
+                      file=sys.stderr)
+                break
+            time.sleep(0.5)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)  # warm shutdown: Celery re-queues unacked late-ack messages
+        deadline = time.monotonic() + 30
+        for p in procs:
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+    return code
+
+
+def _cmd_migrate(args: argparse.Namespace) -> int:
+    settings = get_settings()
+    wait_for_database(settings)
+    migrate(settings, args.revision)
+    print(f"migrated {settings.resolved_database_url.split('@')[-1]} to {args.revision}")
+    return 0
+
+
+def _cmd_create_key(args: argparse.Namespace) -> int:
+    from service.auth import bootstrap
+
+    settings = get_settings()
+    prestart(settings)
+    key = bootstrap(settings, args.tenant, scopes=tuple(args.scopes.split(",")))
+    print(key)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from service.demo import run_service_demo
+
+    return run_service_demo(Path(args.out), port=args.port, train_steps=args.train_steps)
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Entry point of the ``rff.cli`` group: adds ``serve``, ``migrate``, ``create-key`` and ``service-demo``."""
+    p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
+                                     "server)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
+    p.add_argument("--concurrency", type=int, default=1, help="Celery worker processes (one job each)")
+    p.add_argument("--no-worker", action="store_true", help="serve the API only")
+    p.add_argument("--log-level", default="warning")
+    p.set_defaults(func=serve)
+    p = sub.add_parser("migrate", help="wait for the database and apply the Alembic migrations")
+    p.add_argument("--revision", default="head")
+    p.set_defaults(func=_cmd_migrate)
+    p = sub.add_parser("create-key", help="create a tenant (if new) and an API key; prints the key once")
+    p.add_argument("--tenant", default="default")
+    p.add_argument("--scopes", default="admin", help="comma-separated: requester,operator,auditor,admin")
+    p.set_defaults(func=_cmd_create_key)
+    p = sub.add_parser("service-demo", help="the whole story through the embedded service (what `make demo` runs)")
+    p.add_argument("--out", default="runs/service-demo")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--train-steps", type=int, default=3000)
+    p.set_defaults(func=_cmd_demo)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="rff-service")
+    register(parser.add_subparsers(required=True))
+    args = parser.parse_args(argv)
+    return int(args.func(args))
