@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install demo test lint bench clean
+.PHONY: install services demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,7 +19,11 @@ install: $(STAMP)
 demo: install
 	$(BIN)/rff demo
 
-test: install
+# The service tests use the real PostgreSQL (127.0.0.1:5432) and Redis (127.0.0.1:6379); start them if down.
+services:
+	bash .ci/services.sh
+
+test: install services
 	$(BIN)/python -m pytest -q
 
 lint: install
