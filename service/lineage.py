@@ -61,6 +61,7 @@ __all__ = [
     "DatasetImportError",
     "LineageError",
     "Resolution",
+    "collect_garbage",
     "current_versions_holding",
     "dataset_version_members",
     "extract_archive",
@@ -558,15 +559,32 @@ def purge_trajectories(
             mv.bundle, mv.purged_at = {}, now
             purged_models.append(mv.id)
     session.flush()
-    still_used: set[str] = set()
-    for (bundle,) in session.execute(select(DatasetVersion.bundle).where(DatasetVersion.bundle.is_not(None))):
-        still_used.update((bundle or {}).values())
-    for (bundle,) in session.execute(select(ModelVersion.bundle)):
-        still_used.update((bundle or {}).values())
-    doomed = sorted(candidates - still_used)
+    doomed = sorted(candidates - referenced_blobs(session))
     append_event(session, tenant_id=tenant_id, event_type="trajectories.purged", actor=actor, job_id=job_id,
                  request_id=request_id, trajectory_keys=keys,
                  payload={"dataset_id": dataset.id, "new_dataset_version_id": new_version.id,
                           "purged_dataset_versions": purged_versions, "purged_model_versions": purged_models,
                           "blobs_deleted": len(doomed)})
     return doomed
+
+
+def referenced_blobs(session: Session) -> set[str]:
+    """Every digest a live dataset-version or model-version bundle points at."""
+    used: set[str] = set()
+    for (bundle,) in session.execute(select(DatasetVersion.bundle).where(DatasetVersion.bundle.is_not(None))):
+        used.update((bundle or {}).values())
+    for (bundle,) in session.execute(select(ModelVersion.bundle)):
+        used.update((bundle or {}).values())
+    return used
+
+
+def collect_garbage(session: Session, store: ArtifactStore, *, min_age_s: float = 3600.0) -> list[str]:
+    """Delete blobs no row references and older than ``min_age_s``: those of registrations whose transaction
+    rolled back after the blobs were written (personal data no purge would reach otherwise). The age guard
+    spares blobs of a registration still in flight."""
+    import time as _time
+
+    used = referenced_blobs(session)
+    cutoff = _time.time() - min_age_s
+    orphans = [digest for digest, mtime in store.blobs() if digest not in used and mtime < cutoff]
+    return store.delete(orphans)

@@ -16,7 +16,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import BinaryIO
 
@@ -121,6 +121,13 @@ class ArtifactStore:
             except OSError:
                 shutil.copyfile(self.path_of(digest), target / name)
         return target
+
+    def blobs(self) -> Iterator[tuple[str, float]]:
+        """Every blob in the store with its modification time (seconds since the epoch)."""
+        for sub in (self.root / "sha256").iterdir():
+            for path in sub.iterdir():
+                if _DIGEST.match(path.name):
+                    yield path.name, path.stat().st_mtime
 
     def delete(self, digests: Iterable[str]) -> list[str]:
         """Remove blobs (idempotent); returns the ones that existed."""

@@ -161,3 +161,21 @@ def test_bad_uploads_are_refused_with_the_reason(tmp_path: Path) -> None:
     (ckpt / "weights.safetensors").write_bytes(b"\x00" * 16)
     with pytest.raises(lineage.LineageError, match=r"invalid safetensors header|does not match"):
         lineage.validate_checkpoint_dir(ckpt)
+
+
+def test_garbage_collection_removes_only_old_unreferenced_blobs(pg_settings, world) -> None:  # type: ignore[no-untyped-def]
+    import os
+    import time
+
+    store, (_, _, v1_id) = world
+    orphan_old = store.put_bytes(b"raw trajectory bytes of a rolled-back upload")
+    orphan_new = store.put_bytes(b"blob of a registration still in flight")
+    old = time.time() - 7200
+    os.utime(store.path_of(orphan_old), (old, old))
+    with session_scope(pg_settings) as s:
+        used = set(s.get(lineage.DatasetVersion, v1_id).bundle.values())
+        for digest in used:
+            os.utime(store.path_of(digest), (old, old))
+        assert lineage.collect_garbage(s, store, min_age_s=3600) == [orphan_old]
+    assert not store.exists(orphan_old) and store.exists(orphan_new)
+    assert all(store.exists(d) for d in used)

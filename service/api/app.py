@@ -1,0 +1,118 @@
+"""The FastAPI application factory of the RFF unlearning service.
+
+``create_app(settings, enqueue=...)`` builds one app: the ``/v1`` routers, the unversioned operational
+endpoints (``/healthz``, ``/readyz``, ``/metrics``, ``/problems/{slug}``), problem+json handlers for every
+error, request-size limits and metrics middleware. ``enqueue`` (default: the Celery producer,
+:func:`service.queue.enqueue_job`) is what is called with each committed job ID; tests pass a recorder.
+
+Serve with ``uvicorn --factory service.api.app:create_app`` or ``uvicorn service.api.app:app`` (the module
+attribute ``app`` is built from the environment's settings on first access, not at import).
+
+The API process never imports torch (resident memory stays small): it parses datasets with ``rff_core.data``
+and checks checkpoints from their headers, and enqueues work by task name.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from service.api.deps import AppState
+from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
+from service.api.pagination import PageTokenCodec
+from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
+from service.db import dispose_engines
+from service.metrics import Metrics, MetricsMiddleware
+from service.problems import PROBLEM_JSON, install_problem_handlers
+from service.queue import Enqueue, enqueue_job
+from service.settings import Settings, get_settings
+
+__all__ = ["UPLOAD_ROUTES", "create_app"]
+
+UPLOAD_ROUTES = (("POST", r"/v1/datasets"), ("POST", r"/v1/models/[^/]+/versions"))
+"""The multipart endpoints that take ``max_upload_bytes``; every other body is capped at ``max_request_bytes``."""
+
+_DESCRIPTION = """\
+Machine unlearning for diffusion-policy offline RL: ask for trajectories to be forgotten, follow the jobs that
+make every model trained on them forget, and audit the result.
+
+* Authenticate with `Authorization: Bearer <key>` (or `X-API-Key`). Scopes: requester, operator, auditor,
+  admin (all).
+* Every error is RFC 9457 `application/problem+json`; `GET /problems/{slug}` explains each problem type.
+* Lists are paginated: `page_size` (coerced to the maximum) and the opaque `page_token` from
+  `next_page_token` (empty on the last page).
+* `POST` endpoints that create jobs take an `Idempotency-Key` (≤ 255 characters); keys are kept indefinitely.
+"""
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """The generated document, with error responses declared as ``application/problem+json`` and FastAPI's
+    default validation-error schema replaced by the problem schema."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    problem_ref = {"$ref": "#/components/schemas/ProblemDetails"}
+    for operations in doc.get("paths", {}).values():
+        for operation in operations.values():
+            for code, response in operation.get("responses", {}).items():
+                if not code.isdigit() or int(code) < 400:
+                    continue
+                content = response.setdefault("content", {})
+                content.pop("application/json", None)
+                content[PROBLEM_JSON] = {"schema": problem_ref}
+                if code == "422":
+                    response["description"] = "Validation failed (the problem lists each field)"
+    schemas = doc.get("components", {}).get("schemas", {})
+    for unused in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(unused, None)
+    app.openapi_schema = doc
+    return doc
+
+
+def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = None) -> FastAPI:
+    """A new app for ``settings`` (default: the environment's), sending jobs with ``enqueue``."""
+    settings = settings or get_settings()
+    metrics = Metrics(settings)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        dispose_engines()
+
+    app = FastAPI(title="RFF unlearning service", version="1.0.0", description=_DESCRIPTION, lifespan=lifespan)
+    app.state.rff = AppState(settings=settings, enqueue=enqueue or enqueue_job, metrics=metrics,
+                             codec=PageTokenCodec(settings.secret_key))
+    install_problem_handlers(app)
+
+    # The routers carry the full /v1/... prefix themselves (not a nested /v1 router), so each route's own path
+    # is its full template: what the metrics label requests by.
+    for router in (api_keys.router, datasets.router, deletion_requests.router, jobs.router, audit.router,
+                   models.router, models.versions_router, health.router):
+        app.include_router(router)
+
+    # Added inner to outer: metrics sees every answer, the 413s of the body limit included.
+    app.add_middleware(BodyLimitMiddleware, default_limit=settings.max_request_bytes,
+                       upload_limit=settings.max_upload_bytes + MULTIPART_OVERHEAD, upload_routes=UPLOAD_ROUTES)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+_app: FastAPI | None = None
+_app_lock = threading.Lock()
+
+
+def __getattr__(name: str) -> Any:
+    # ``service.api.app:app`` for uvicorn: built on first access, so importing this module has no side effects.
+    global _app
+    if name == "app":
+        with _app_lock:
+            if _app is None:
+                _app = create_app()
+        return _app
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

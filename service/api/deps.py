@@ -1,0 +1,160 @@
+"""FastAPI dependencies: the app's settings, a database session per request, the artifact store, the
+authenticated principal and scope checks, and pagination parameters.
+
+Authentication reads ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``; both are declared as security
+schemes so the OpenAPI document shows them. Scope checks answer 403 naming the scopes needed; a missing or bad
+key answers 401 with ``WWW-Authenticate``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Query, Request
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from service.api.pagination import PageTokenCodec, effective_page_size
+from service.auth import Principal, authenticate
+from service.db import get_sessionmaker
+from service.metrics import Metrics
+from service.problems import ProblemError
+from service.queue import Enqueue
+from service.settings import Settings
+from service.storage import ArtifactStore
+
+__all__ = [
+    "READ_SCOPES",
+    "Admin",
+    "AppState",
+    "Auditor",
+    "Operator",
+    "PageDep",
+    "PageParams",
+    "Principal",
+    "Reader",
+    "Requester",
+    "RequesterOrOperator",
+    "SessionDep",
+    "SettingsDep",
+    "StateDep",
+    "get_principal",
+    "require",
+]
+
+READ_SCOPES = ("requester", "operator", "auditor")
+
+
+@dataclass
+class AppState:
+    """What every request of one app shares."""
+
+    settings: Settings
+    enqueue: Enqueue
+    metrics: Metrics
+    codec: PageTokenCodec
+    _store: ArtifactStore | None = None
+
+    @property
+    def store(self) -> ArtifactStore:
+        # Built on first use so an app whose artifact root is not writable still answers /healthz.
+        if self._store is None:
+            self._store = ArtifactStore(self.settings.resolved_artifact_root)
+        return self._store
+
+
+def get_state(request: Request) -> AppState:
+    return request.app.state.rff  # type: ignore[no-any-return]
+
+
+StateDep = Annotated[AppState, Depends(get_state)]
+
+
+def get_settings(state: StateDep) -> Settings:
+    return state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def get_session(settings: SettingsDep) -> Iterator[Session]:
+    """One session per request; routes commit explicitly, anything uncommitted is rolled back on close."""
+    session = get_sessionmaker(settings)()
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+_bearer = HTTPBearer(auto_error=False, scheme_name="BearerKey",
+                     description="An API key rff_<prefix>_<secret> as a bearer token.")
+_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKeyHeader",
+                       description="The same API key in the X-API-Key header.")
+_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="rff"'}
+
+
+def get_principal(
+    request: Request, settings: SettingsDep, session: SessionDep,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    header_key: Annotated[str | None, Depends(_header)],
+) -> Principal:
+    raw = bearer.credentials if bearer is not None else header_key
+    if not raw:
+        authorization = request.headers.get("authorization")
+        detail = ("The Authorization header must use the Bearer scheme ('Authorization: Bearer <key>')."
+                  if authorization else "No API key: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'.")
+        raise ProblemError(401, "unauthenticated", detail, headers=_CHALLENGE)
+    principal = authenticate(session, settings, raw.strip())
+    # End the read transaction now: on SQLite every transaction takes the write lock (BEGIN IMMEDIATE), and a
+    # route may open its own transactions (idempotency claim, enqueue stamp) while this session sits idle.
+    session.rollback()
+    if principal is None:
+        raise ProblemError(401, "unauthenticated", "The API key is malformed, unknown or revoked.",
+                           headers={"WWW-Authenticate": 'Bearer realm="rff", error="invalid_token"'})
+    request.state.principal = principal
+    return principal
+
+
+def require(*scopes: str) -> Callable[[Principal], Principal]:
+    """A dependency passing principals holding any of ``scopes`` (``admin`` holds all)."""
+
+    def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+        if not principal.has_any(scopes):
+            needed = " or ".join(repr(s) for s in scopes)
+            held = ", ".join(sorted(principal.scopes)) or "none"
+            raise ProblemError(403, "forbidden", f"This operation needs the {needed} scope (or 'admin'); the API "
+                               f"key has: {held}.", required_scopes=sorted({*scopes, "admin"}))
+        return principal
+
+    return check
+
+
+Reader = Annotated[Principal, Depends(require(*READ_SCOPES))]
+Requester = Annotated[Principal, Depends(require("requester"))]
+Operator = Annotated[Principal, Depends(require("operator"))]
+Auditor = Annotated[Principal, Depends(require("auditor"))]
+Admin = Annotated[Principal, Depends(require("admin"))]
+RequesterOrOperator = Annotated[Principal, Depends(require("requester", "operator"))]
+
+
+@dataclass(frozen=True)
+class PageParams:
+    size: int
+    token: str | None
+
+
+def page_params(
+    settings: SettingsDep,
+    page_size: Annotated[int | None, Query(ge=1, description="Items per page (default and maximum: see settings; "
+                                                             "larger values are coerced to the maximum).")] = None,
+    page_token: Annotated[str | None, Query(max_length=2048, description="next_page_token of the previous page.")]
+    = None,
+) -> PageParams:
+    return PageParams(effective_page_size(settings, page_size), page_token or None)
+
+
+PageDep = Annotated[PageParams, Depends(page_params)]

@@ -1,0 +1,175 @@
+"""Datasets: upload (multipart; native, Minari, D4RL-style HDF5 or NPZ), list, versions, trajectories.
+
+An upload is streamed to a staging file with a server-generated name, parsed by :mod:`service.lineage` (in the
+threadpool: these are sync routes, so a multi-second parse never blocks the event loop), registered as
+version 1 with one row per trajectory, and the staging file removed. Trajectory lookups go by keyed hash, so
+a deleted trajectory (whose raw ID is gone) still answers precisely: 410 Gone, naming the request that erased it.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+from urllib.parse import quote
+
+from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service import lineage
+from service.api.common import dataset_out, dataset_version_out, deletion_provenance, get_owned, problems
+from service.api.deps import Operator, PageDep, Reader, SessionDep, StateDep
+from service.api.pagination import paginate
+from service.api.schemas import DatasetCreated, DatasetDetail, DatasetOut, PageOf, TrajectoryOut
+from service.api.uploads import staged_upload
+from service.audit_log import append_event
+from service.models import Dataset, DatasetVersion, Trajectory, TrajectoryStatus
+from service.problems import ProblemError
+from service.security import trajectory_key
+
+__all__ = ["UNPACK_FACTOR", "router"]
+
+router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
+
+UNPACK_FACTOR = 8
+"""An archive upload (native, Minari) may unpack to at most this many times the upload cap (zip bombs)."""
+
+DatasetFormat = Literal["native", "minari", "hdf5", "npz"]
+assert set(DatasetFormat.__args__) == set(lineage.DATASET_FORMATS)  # type: ignore[attr-defined]
+
+
+def _versions(session: Session, dataset_ids: list[str]) -> dict[str, list[DatasetVersion]]:
+    out: dict[str, list[DatasetVersion]] = {i: [] for i in dataset_ids}
+    if dataset_ids:
+        for dv in session.execute(select(DatasetVersion).where(DatasetVersion.dataset_id.in_(dataset_ids))
+                                  .order_by(DatasetVersion.version)).scalars():
+            out[dv.dataset_id].append(dv)
+    return out
+
+
+def _detail(session: Session, ds: Dataset) -> DatasetDetail:
+    versions = _versions(session, [ds.id])[ds.id]
+    base = dataset_out(ds, versions[-1] if versions else None)
+    return DatasetDetail(**base.model_dump(), versions=[dataset_version_out(v) for v in versions])
+
+
+@router.post("", status_code=201, response_model=DatasetCreated, operation_id="uploadDataset",
+             summary="Upload a dataset (becomes version 1)", responses=problems(401, 403, 409, 413, 422))
+def upload_dataset(
+    principal: Operator, session: SessionDep, state: StateDep, response: Response,
+    file: Annotated[UploadFile, File(description="The dataset: .npz, .hdf5, or a .zip/.tar of a native or Minari "
+                                                 "dataset directory.")],
+    format: Annotated[DatasetFormat, Form(description="How to read the file.")],
+    name: Annotated[str, Form(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
+                              description="Dataset name, unique per tenant; prefixes generated trajectory IDs.")],
+) -> DatasetCreated:
+    settings = state.settings
+    existing = session.execute(select(Dataset.id).where(Dataset.tenant_id == principal.tenant_id,
+                                                        Dataset.name == name)).scalar_one_or_none()
+    if existing is not None:
+        raise ProblemError(409, "conflict", f"A dataset named {name!r} already exists (ID {existing}).",
+                           existing_id=existing)
+    session.rollback()  # parsing may take seconds: hold no transaction (on SQLite, the write lock) meanwhile
+    with staged_upload(file, state.store, settings.max_upload_bytes) as (path, size):
+        try:
+            data = lineage.import_dataset_file(path, format, name, max_bytes=settings.max_upload_bytes * UNPACK_FACTOR)
+        except lineage.DatasetImportError as exc:
+            raise ProblemError(422, "invalid-upload", f"The file cannot be read as {format}: {exc}",
+                               format=format) from exc
+    dataset = Dataset(tenant_id=principal.tenant_id, name=name)
+    session.add(dataset)
+    session.flush()
+    append_event(session, tenant_id=principal.tenant_id, event_type="dataset.created", actor=principal.actor,
+                 payload={"dataset_id": dataset.id, "name": name, "source_format": format, "upload_bytes": size})
+    try:
+        lineage.register_dataset_version(session, state.store, settings, tenant_id=principal.tenant_id,
+                                         dataset=dataset, data=data, source_format=format, parent=None, job_id=None,
+                                         actor=principal.actor)
+        session.commit()
+    except lineage.LineageError as exc:
+        session.rollback()
+        raise ProblemError(422, "invalid-upload", f"The dataset cannot be registered: {exc}") from exc
+    except IntegrityError as exc:  # a concurrent upload took the name between our check and our commit
+        session.rollback()
+        raise ProblemError(409, "conflict", f"A dataset named {name!r} already exists.") from exc
+    response.headers["Location"] = f"/v1/datasets/{dataset.id}"
+    return DatasetCreated(**_detail(session, dataset).model_dump())
+
+
+@router.get("", response_model=PageOf[DatasetOut], operation_id="listDatasets", summary="List datasets",
+            responses=problems(400, 401, 403))
+def list_datasets(principal: Reader, session: SessionDep, state: StateDep, page: PageDep) -> PageOf[DatasetOut]:
+    result = paginate(session, select(Dataset).where(Dataset.tenant_id == principal.tenant_id),
+                      columns=[Dataset.created_at, Dataset.id], scope=["datasets", principal.tenant_id],
+                      codec=state.codec, page_size=page.size, page_token=page.token)
+    versions = _versions(session, [d.id for d in result.items])
+    items = [dataset_out(d, versions[d.id][-1] if versions[d.id] else None) for d in result.items]
+    return PageOf[DatasetOut](items=items, next_page_token=result.next_page_token)
+
+
+@router.get("/{dataset_id}", response_model=DatasetDetail, operation_id="getDataset",
+            summary="A dataset with its versions", responses=problems(401, 403, 404))
+def get_dataset(dataset_id: str, principal: Reader, session: SessionDep) -> DatasetDetail:
+    return _detail(session, get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset"))
+
+
+def _trajectory_out(t: Trajectory, numbers: dict[str, int]) -> TrajectoryOut:
+    deleted = t.status == TrajectoryStatus.DELETED
+    links = {"dataset": f"/v1/datasets/{t.dataset_id}"}
+    if not deleted and t.external_id is not None:
+        links["self"] = f"/v1/datasets/{t.dataset_id}/trajectories/{quote(t.external_id, safe='/')}"
+    # A deleted trajectory shows only its keyed hash and when it went: no ID, content hash, task or length.
+    return TrajectoryOut(trajectory_id=None if deleted else t.external_id, id_key=t.id_key,
+                         status="deleted" if deleted else "active",
+                         content_sha256=None if deleted else t.content_sha256, task=None if deleted else t.task,
+                         length=None if deleted else t.length, added_in_version=numbers[t.added_in_version_id],
+                         deleted_in_version=numbers.get(t.deleted_in_version_id or ""), deleted_at=t.deleted_at,
+                         links=links)
+
+
+def _numbers(session: Session, dataset_id: str) -> dict[str, int]:
+    return dict(session.execute(select(DatasetVersion.id, DatasetVersion.version).where(
+        DatasetVersion.dataset_id == dataset_id)).tuples().all())
+
+
+@router.get("/{dataset_id}/trajectories", response_model=PageOf[TrajectoryOut], operation_id="listTrajectories",
+            summary="The dataset's trajectories in dataset order", responses=problems(400, 401, 403, 404))
+def list_trajectories(
+    dataset_id: str, principal: Reader, session: SessionDep, state: StateDep, page: PageDep,
+    status: Annotated[Literal["active", "deleted"] | None, Query(description="Only this status.")] = None,
+) -> PageOf[TrajectoryOut]:
+    ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
+    stmt = select(Trajectory).where(Trajectory.dataset_id == ds.id, Trajectory.tenant_id == principal.tenant_id)
+    if status is not None:
+        stmt = stmt.where(Trajectory.status == status)
+    result = paginate(session, stmt, columns=[Trajectory.position],
+                      scope=["trajectories", principal.tenant_id, ds.id, status], codec=state.codec,
+                      page_size=page.size, page_token=page.token)
+    numbers = _numbers(session, ds.id)
+    return PageOf[TrajectoryOut](items=[_trajectory_out(t, numbers) for t in result.items],
+                                 next_page_token=result.next_page_token)
+
+
+@router.get("/{dataset_id}/trajectories/{trajectory_id:path}", response_model=TrajectoryOut,
+            operation_id="getTrajectory", summary="Look a trajectory up by its ID",
+            responses=problems(401, 403, 404, 410))
+def get_trajectory(
+    dataset_id: str, principal: Reader, session: SessionDep, state: StateDep,
+    trajectory_id: Annotated[str, Path(min_length=1, max_length=500, description="The trajectory's ID (may hold "
+                                                                                "slashes).")],
+) -> TrajectoryOut:
+    ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
+    key = trajectory_key(state.settings.secret_key, ds.id, trajectory_id)
+    row = session.execute(select(Trajectory).where(Trajectory.dataset_id == ds.id, Trajectory.id_key == key,
+                                                   Trajectory.tenant_id == principal.tenant_id)).scalar_one_or_none()
+    if row is None:
+        raise ProblemError(404, "not-found", f"Dataset {ds.name!r} holds no trajectory {trajectory_id!r}.",
+                           resource="trajectory", id=trajectory_id)
+    if row.status == TrajectoryStatus.DELETED:
+        request_id, version = deletion_provenance(session, [row])[row.id]
+        by = f"by request {request_id}" if request_id else "by a deletion request"
+        where = f" in dataset version {version}" if version is not None else ""
+        raise ProblemError(410, "trajectory-deleted", f"Trajectory {trajectory_id!r} was deleted {by}{where}.",
+                           id_key=row.id_key, deleted_by_request_id=request_id, deleted_in_version=version,
+                           deleted_at=row.deleted_at.isoformat() if row.deleted_at else None)
+    return _trajectory_out(row, _numbers(session, ds.id))

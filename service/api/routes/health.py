@@ -1,0 +1,102 @@
+"""Unversioned operational endpoints: liveness, readiness, Prometheus metrics, and the problem-type catalogue.
+
+``/healthz`` only says the process answers. ``/readyz`` checks what a request needs: the database
+(``SELECT 1``) and the broker (Redis ``PING``; for the serverless ``sqla+sqlite`` broker, opening its SQLite
+file; for any other kombu transport, a connection). It answers 503 (problem+json, with per-check results)
+when either fails, so a load balancer stops sending traffic.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from typing import Any
+
+from fastapi import APIRouter, Response
+from sqlalchemy import text
+
+from service.api.common import problems
+from service.api.deps import StateDep
+from service.api.schemas import Health, ProblemTypeOut
+from service.db import get_engine
+from service.problems import PROBLEM_TYPES, ProblemError, problem_response, problem_type_uri
+from service.settings import Settings
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["operations"])
+_TIMEOUT_S = 2.0
+
+
+def _check_database(settings: Settings) -> str:
+    with get_engine(settings).connect() as conn:
+        conn.execute(text("SELECT 1")).scalar_one()
+    return "ok"
+
+
+def _check_broker(settings: Settings) -> str:
+    url = settings.resolved_broker_url
+    if url.startswith(("redis://", "rediss://")):
+        import redis
+
+        client = redis.Redis.from_url(url, socket_connect_timeout=_TIMEOUT_S, socket_timeout=_TIMEOUT_S)
+        try:
+            if not client.ping():
+                raise ConnectionError("Redis did not answer PING")
+        finally:
+            client.close()
+        return "ok"
+    if url.startswith("sqla+sqlite:///"):
+        path = url[len("sqla+sqlite:///"):]
+        # rwc: kombu creates the file on first use, so a fresh deployment may not have it yet; a missing or
+        # unwritable directory still fails.
+        conn = sqlite3.connect(f"file:{path}?mode=rwc", uri=True, timeout=_TIMEOUT_S)
+        try:
+            conn.execute("SELECT 1").fetchone()
+        finally:
+            conn.close()
+        return "ok"
+    from kombu import Connection
+
+    with Connection(url, connect_timeout=_TIMEOUT_S) as conn:
+        conn.ensure_connection(max_retries=1, timeout=_TIMEOUT_S)
+    return "ok"
+
+
+@router.get("/healthz", response_model=Health, operation_id="healthz", summary="Liveness: the process answers")
+def healthz() -> Health:
+    return Health(status="ok")
+
+
+@router.get("/readyz", response_model=Health, operation_id="readyz",
+            summary="Readiness: the database and the broker are reachable", responses=problems(503))
+def readyz(state: StateDep) -> Any:
+    checks: dict[str, str] = {}
+    for name, check in (("database", _check_database), ("broker", _check_broker)):
+        try:
+            checks[name] = check(state.settings)
+        except Exception as exc:  # any failure makes the instance not ready; report the reason per check
+            checks[name] = f"error: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:300]
+    failed = [name for name, result in checks.items() if result != "ok"]
+    if failed:
+        return problem_response(503, type_=problem_type_uri("service-unavailable"),
+                                title=PROBLEM_TYPES["service-unavailable"][0],
+                                detail=f"Not ready: {' and '.join(failed)} unreachable.", instance="/readyz",
+                                checks=checks, headers={"Retry-After": "5"})
+    return Health(status="ready", checks=checks)
+
+
+@router.get("/metrics", operation_id="metrics", summary="Prometheus metrics",
+            response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+def metrics(state: StateDep) -> Response:
+    from prometheus_client import CONTENT_TYPE_LATEST
+
+    return Response(state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/problems/{slug}", response_model=ProblemTypeOut, operation_id="getProblemType",
+            summary="What a problem type means", responses=problems(404))
+def problem_type(slug: str) -> ProblemTypeOut:
+    if slug not in PROBLEM_TYPES:
+        raise ProblemError(404, "not-found", f"No problem type {slug!r}; known: {', '.join(sorted(PROBLEM_TYPES))}.")
+    title, description = PROBLEM_TYPES[slug]
+    return ProblemTypeOut(type=problem_type_uri(slug), title=title, description=description)

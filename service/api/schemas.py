@@ -1,0 +1,440 @@
+"""Request and response models of the HTTP API (the OpenAPI document is generated from these).
+
+Request bodies forbid unknown fields (a typo is an error, not a silently ignored option) and bound every
+string, list and free-form object. Deleted trajectories appear only by their keyed hash.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from service.security import SCOPES, canonical_json
+
+__all__ = [
+    "UNLEARNING_METHODS",
+    "AliasMoveIn",
+    "AliasMoveOut",
+    "AliasOut",
+    "AliasesOut",
+    "ApiKeyCreate",
+    "ApiKeyCreated",
+    "ApiKeyOut",
+    "AuditEventOut",
+    "CertificateOut",
+    "CertificatesOut",
+    "ChainVerificationOut",
+    "DatasetCreated",
+    "DatasetDetail",
+    "DatasetOut",
+    "DatasetVersionOut",
+    "DeletionRequestAccepted",
+    "DeletionRequestCreate",
+    "DeletionRequestOut",
+    "Health",
+    "JobOut",
+    "JobRef",
+    "LineageEntry",
+    "ModelCreate",
+    "ModelDetail",
+    "ModelOut",
+    "ModelVersionDetail",
+    "ModelVersionOut",
+    "PageOf",
+    "ProblemDetails",
+    "ProblemTypeOut",
+    "Selector",
+    "TrainRequest",
+    "TrajectoryOut",
+]
+
+T = TypeVar("T")
+
+UNLEARNING_METHODS = ("rff", "retrain", "finetune", "random_reward", "trajdeleter", "erasediff")
+"""The names of rff_core.unlearning's registry, repeated here because importing it would import torch."""
+
+UnlearningMethod = Literal["rff", "retrain", "finetune", "random_reward", "trajdeleter", "erasediff"]
+Scope = Literal["requester", "operator", "auditor", "admin"]
+assert set(Scope.__args__) == set(SCOPES)  # type: ignore[attr-defined]
+
+MAX_CONFIG_BYTES = 16 * 1024
+MAX_CONFIG_DEPTH = 6
+MAX_REASON_CHARS = 2000
+MAX_TRAJECTORY_ID_CHARS = 500  # the width of trajectories.external_id
+
+
+def _depth(value: Any) -> int:
+    if isinstance(value, dict):
+        return 1 + max((_depth(v) for v in value.values()), default=0)
+    if isinstance(value, list):
+        return 1 + max((_depth(v) for v in value), default=0)
+    return 0
+
+
+def _bounded_object(value: dict[str, Any] | None, what: str) -> dict[str, Any] | None:
+    if value is None:
+        return None
+    try:
+        size = len(canonical_json(value))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be plain JSON (finite numbers, strings, lists, objects)") from exc
+    if size > MAX_CONFIG_BYTES:
+        raise ValueError(f"{what} is {size} bytes of JSON; the maximum is {MAX_CONFIG_BYTES}")
+    if _depth(value) > MAX_CONFIG_DEPTH:
+        raise ValueError(f"{what} nests deeper than {MAX_CONFIG_DEPTH} levels")
+    return value
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class ProblemDetails(BaseModel):
+    """RFC 9457 problem details (``application/problem+json``); extension members vary by type."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"additionalProperties": True})
+    type: str = Field(description="URI of the problem type; GET it for a description (about:blank: plain HTTP).")
+    title: str
+    status: int
+    detail: str
+    instance: str = Field(description="The request path this problem occurred on.")
+
+
+class ProblemTypeOut(BaseModel):
+    type: str
+    title: str
+    description: str
+
+
+class PageOf(BaseModel, Generic[T]):
+    items: list[T]
+    next_page_token: str = Field(description="Pass as page_token for the next page; empty on the last page.")
+
+
+# ---------------------------------------------------------------------------------------------- health
+class Health(BaseModel):
+    """Liveness (``ok``) or readiness (``ready``, with the result of each dependency check)."""
+
+    status: Literal["ok", "ready"]
+    checks: dict[str, str] = Field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------- api keys
+class ApiKeyCreate(_Strict):
+    name: str = Field(min_length=1, max_length=200)
+    scopes: list[Scope] = Field(min_length=1, max_length=len(SCOPES))
+
+
+class ApiKeyOut(_Out):
+    id: str
+    name: str
+    prefix: str
+    scopes: list[str]
+    created_at: datetime
+    revoked_at: datetime | None
+
+
+class ApiKeyCreated(ApiKeyOut):
+    key: str = Field(description="The full API key. It is shown only in this response; store it now.")
+
+
+# ---------------------------------------------------------------------------------------------- datasets
+class DatasetVersionOut(_Out):
+    id: str
+    version: int
+    parent_version_id: str | None
+    source_format: str
+    fingerprint: str
+    env_id: str
+    num_trajectories: int
+    num_transitions: int
+    purged: bool = Field(description="True once the version's data was removed (it held erased trajectories).")
+    purged_at: datetime | None
+    created_by_job_id: str | None
+    created_at: datetime
+
+
+class DatasetOut(BaseModel):
+    id: str
+    name: str
+    created_at: datetime
+    latest_version: DatasetVersionOut | None
+    links: dict[str, str]
+
+
+class DatasetDetail(DatasetOut):
+    versions: list[DatasetVersionOut]
+
+
+class DatasetCreated(DatasetDetail):
+    """The answer of an upload: the new dataset with its version 1."""
+
+
+class TrajectoryOut(BaseModel):
+    trajectory_id: str | None = Field(description="The caller's ID; null once deleted.")
+    id_key: str = Field(description="Keyed hash of the trajectory ID (what the audit log records).")
+    status: Literal["active", "deleted"]
+    content_sha256: str | None
+    task: int | None
+    length: int | None
+    added_in_version: int
+    deleted_in_version: int | None
+    deleted_at: datetime | None
+    links: dict[str, str]
+
+
+# ---------------------------------------------------------------------------------------------- models
+class ModelCreate(_Strict):
+    name: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+
+
+class ModelVersionOut(_Out):
+    id: str
+    model_id: str
+    version: int
+    parent_version_id: str | None
+    dataset_version_id: str | None
+    method: str
+    config: dict[str, Any]
+    weights_sha256: str
+    holdout_count: int
+    purged: bool = Field(description="True once the weights were removed (superseded by an unlearned version).")
+    created_by_job_id: str | None
+    created_at: datetime
+    links: dict[str, str]
+
+
+class LineageEntry(BaseModel):
+    id: str
+    version: int
+    method: str
+    dataset_version_id: str | None
+    created_by_job_id: str | None
+    weights_sha256: str
+    purged: bool
+
+
+class ModelVersionDetail(ModelVersionOut):
+    lineage: list[LineageEntry] = Field(description="This version and its ancestors, newest first.")
+
+
+class ModelOut(BaseModel):
+    id: str
+    name: str
+    created_at: datetime
+    latest_version: ModelVersionOut | None
+    aliases: dict[str, str] = Field(description="Alias name → model version ID.")
+    links: dict[str, str]
+
+
+class ModelDetail(ModelOut):
+    """One model (the same fields as in listings, under its own schema name)."""
+
+
+class TrainRequest(_Strict):
+    dataset_version_id: str = Field(min_length=1, max_length=36)
+    steps: int = Field(ge=1, le=10_000_000, description="Gradient steps of Diffusion-QL.")
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    agent_overrides: dict[str, Any] = Field(default_factory=dict,
+                                            description="DiffusionQLConfig fields to change, e.g. {'hidden_dim': 64}.")
+
+    @field_validator("agent_overrides")
+    @classmethod
+    def _bounded(cls, value: dict[str, Any]) -> dict[str, Any]:
+        return _bounded_object(value, "agent_overrides") or {}
+
+
+class AliasMoveIn(_Strict):
+    version_id: str = Field(min_length=1, max_length=36)
+
+
+class AliasOut(BaseModel):
+    alias: str
+    model_version_id: str
+    version: int
+    updated_at: datetime
+
+
+class AliasMoveOut(_Out):
+    id: str
+    alias: str
+    from_version_id: str | None
+    to_version_id: str
+    moved_by: str
+    moved_at: datetime
+
+
+class AliasesOut(BaseModel):
+    aliases: list[AliasOut]
+    history: list[AliasMoveOut] = Field(description="Every move, oldest first (append-only).")
+
+
+# ---------------------------------------------------------------------------------------------- deletion requests
+class Selector(_Strict):
+    """Behaviour to forget instead of named IDs: every live trajectory of these tasks."""
+
+    task: int | list[int] = Field(description="A task index, or a list of them (any of).")
+
+    @field_validator("task")
+    @classmethod
+    def _tasks(cls, value: int | list[int]) -> int | list[int]:
+        if isinstance(value, list) and not 1 <= len(value) <= 1000:
+            raise ValueError("task lists must hold 1 to 1000 task indices")
+        return value
+
+    def tasks(self) -> list[int]:
+        return sorted(set(self.task)) if isinstance(self.task, list) else [self.task]
+
+
+class DeletionRequestCreate(_Strict):
+    trajectory_ids: list[str] | None = Field(default=None, min_length=1,
+                                             description="IDs to forget (exactly one of trajectory_ids, selector).")
+    selector: Selector | None = None
+    reason: str = Field(min_length=1, max_length=MAX_REASON_CHARS,
+                        description="Why (e.g. the legal basis); kept in the request row, hashed in the audit log.")
+    model_id: str | None = Field(default=None, min_length=1, max_length=36,
+                                 description="Only this model; default: every current model version holding them.")
+    dataset_id: str | None = Field(default=None, min_length=1, max_length=36,
+                                   description="Look the IDs up in this dataset only.")
+    method: UnlearningMethod = "rff"
+    method_config: dict[str, Any] | None = Field(default=None, description="Overrides of the method's config.")
+
+    @field_validator("trajectory_ids")
+    @classmethod
+    def _ids(cls, value: list[str] | None) -> list[str] | None:
+        if value is None:
+            return None
+        bad = [i for i, v in enumerate(value) if not v or len(v) > MAX_TRAJECTORY_ID_CHARS]
+        if bad:
+            raise ValueError(f"trajectory IDs must be 1 to {MAX_TRAJECTORY_ID_CHARS} characters; offending "
+                             f"positions: {bad[:20]}")
+        return value
+
+    @field_validator("reason")
+    @classmethod
+    def _reason(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("reason must not be blank")
+        return value
+
+    @field_validator("method_config")
+    @classmethod
+    def _config(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        return _bounded_object(value, "method_config")
+
+    @model_validator(mode="after")
+    def _one_target(self) -> DeletionRequestCreate:
+        if (self.trajectory_ids is None) == (self.selector is None):
+            raise ValueError("give exactly one of trajectory_ids and selector")
+        return self
+
+
+class JobRef(BaseModel):
+    id: str
+    kind: str
+    status: str
+    model_id: str | None
+    base_version_id: str | None
+    dataset_version_id: str | None
+    links: dict[str, str]
+
+
+class DeletionRequestAccepted(BaseModel):
+    request_id: str
+    status: Literal["accepted"]
+    num_trajectories: int
+    jobs: list[JobRef]
+    trajectories_not_held: list[str] = Field(
+        description="Named IDs with a copy in data no current model version is trained on: no job unlearns or "
+                    "purges that copy (capped list).")
+    trajectories_not_held_count: int
+    links: dict[str, str]
+
+
+class DeletionRequestOut(BaseModel):
+    id: str
+    status: Literal["pending", "running", "succeeded", "failed", "cancelled", "partially_succeeded"]
+    reason: str
+    selector: dict[str, Any] | None
+    model_id: str | None
+    method: str
+    method_config: dict[str, Any]
+    num_trajectories: int
+    created_at: datetime
+    job_counts: dict[str, int]
+    jobs: list[JobRef]
+    links: dict[str, str]
+
+
+class CertificateOut(BaseModel):
+    id: str
+    job_id: str
+    body: dict[str, Any]
+    body_sha256: str
+    audit_seq: int = Field(description="Position of the certificate's audit event in the hash chain.")
+    audit_hash: str = Field(description="Hash of that audit event (verify with GET /v1/audit/verify).")
+    created_at: datetime
+
+
+class CertificatesOut(BaseModel):
+    request_id: str
+    complete: bool = Field(description="True when every job of the request has its certificate.")
+    certificates: list[CertificateOut]
+    pending_jobs: list[JobRef]
+    chain_head: dict[str, Any]
+
+
+# ---------------------------------------------------------------------------------------------- jobs
+class JobOut(BaseModel):
+    id: str
+    kind: str
+    status: str
+    phase: str
+    progress: float = Field(description="Fraction done, 0 to 1.")
+    progress_percent: float
+    eta_s: float | None
+    attempts: int
+    method: str
+    config: dict[str, Any]
+    deletion_request_id: str | None
+    model_id: str | None
+    base_version_id: str | None
+    dataset_version_id: str | None
+    output_version_id: str | None
+    merged_into_job_id: str | None
+    timings: dict[str, datetime | float | None]
+    error: dict[str, Any] | None
+    result: dict[str, Any] | None
+    links: dict[str, str]
+
+
+# ---------------------------------------------------------------------------------------------- audit
+class AuditEventOut(_Out):
+    seq: int
+    id: str
+    created_at: str
+    event_type: str
+    actor: str
+    model_id: str | None
+    model_version_id: str | None
+    request_id: str | None
+    job_id: str | None
+    trajectory_keys: list[str]
+    payload: dict[str, Any]
+    prev_hash: str
+    hash: str
+
+
+class ChainVerificationOut(BaseModel):
+    ok: bool
+    checked: int
+    head_seq: int
+    head_hash: str
+    first_bad_seq: int | None
+    reason: str | None

@@ -1,0 +1,143 @@
+"""``Idempotency-Key`` for POSTs that create jobs (draft-ietf-httpapi-idempotency-key-header, Stripe's rules).
+
+Flow of one keyed request, with the lookup key composite ``(tenant, key)`` so one tenant can never read
+another's stored answers:
+
+1. :func:`claim` inserts the row ``completed = false`` in its own transaction, *before* any work. The primary
+   key makes a concurrent second claim fail; that request then reads the row and answers
+
+   * 422 when the row's route or body fingerprint differs (the key was reused for another request),
+   * the stored status, body and headers when the row is completed (a replay; nothing is redone),
+   * 409 while the first request is still in flight.
+
+   A claim left uncompleted for :data:`STALE_CLAIM_S` (its process died between claim and completion) is taken
+   over, so a crash cannot lock a key forever.
+2. :func:`record` stores the answer in the same transaction as the work, so the effect and the stored answer
+   commit together. Domain errors (unknown IDs, …) are stored too, as Stripe does, and replay identically.
+3. :func:`release` deletes the claim after an unexpected failure, so the client can retry with the same key.
+
+Requests that fail validation never reach :func:`claim`, so nothing is stored for them. Keys are kept
+indefinitely (the table is small: one row per keyed request).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import delete, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.db import session_scope
+from service.models import IdempotencyKey, utcnow
+from service.problems import ProblemError
+from service.security import canonical_json
+from service.settings import Settings
+
+__all__ = ["HEADER", "MAX_KEY_LENGTH", "STALE_CLAIM_S", "StoredResponse", "claim", "fingerprint", "parse_key",
+           "record", "release"]
+
+HEADER = "Idempotency-Key"
+MAX_KEY_LENGTH = 255
+STALE_CLAIM_S = 600
+"""An uncompleted claim older than this is considered abandoned (no request runs this long)."""
+
+
+@dataclass(frozen=True)
+class StoredResponse:
+    status: int
+    body: dict[str, Any]
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+def parse_key(raw: str | None) -> str | None:
+    """The key of an ``Idempotency-Key`` header (a bare token or an RFC 8941 sf-string), or None if absent.
+
+    Raises a 400 problem when it is empty, longer than 255 characters or holds non-printable characters.
+    """
+    if raw is None:
+        return None
+    value = raw.strip()
+    if len(value) >= 2 and value[0] == value[-1] == '"':
+        value = value[1:-1]
+    problem = None
+    if not value:
+        problem = "it is empty"
+    elif len(value) > MAX_KEY_LENGTH:
+        problem = f"it is {len(value)} characters long; the maximum is {MAX_KEY_LENGTH}"
+    elif any(not (0x20 < ord(c) < 0x7F) for c in value):
+        problem = "it may only hold visible ASCII characters (no spaces or control characters)"
+    if problem:
+        raise ProblemError(400, "invalid-idempotency-key", f"The Idempotency-Key header is invalid: {problem}.",
+                           errors=[{"location": ["header", HEADER], "field": HEADER, "message": problem,
+                                    "type": "invalid_idempotency_key"}])
+    return value
+
+
+def fingerprint(route: str, body: Any) -> str:
+    """SHA-256 of the route and the canonical JSON of the request body."""
+    return hashlib.sha256(canonical_json({"route": route, "body": body})).hexdigest()
+
+
+def _replay_or_refuse(row: IdempotencyKey, route: str, fp: str) -> StoredResponse | None:
+    if row.route != route or row.fingerprint != fp:
+        raise ProblemError(422, "idempotency-key-reused",
+                           f"The Idempotency-Key {row.key!r} was already used with a different request "
+                           f"({'another route' if row.route != route else 'another body'}); use a new key for "
+                           "a new request.")
+    if row.completed:
+        assert row.response_status is not None and row.response_body is not None
+        return StoredResponse(row.response_status, row.response_body, dict(row.response_headers or {}))
+    return None
+
+
+def claim(settings: Settings, *, tenant_id: str, key: str, route: str, fp: str) -> StoredResponse | None:
+    """Claim ``key`` for this request. Returns the stored response to replay, or None when the caller may run.
+
+    Raises 422 (key reused with another request) or 409 (same request still in flight).
+    """
+    try:
+        with session_scope(settings) as session:
+            session.add(IdempotencyKey(tenant_id=tenant_id, key=key, route=route, fingerprint=fp, completed=False))
+            session.flush()
+        return None
+    except IntegrityError:
+        pass
+    with session_scope(settings) as session:
+        row = session.execute(select(IdempotencyKey).where(IdempotencyKey.tenant_id == tenant_id,
+                                                           IdempotencyKey.key == key)).scalar_one_or_none()
+        if row is None:  # released by its owner between our insert and this read: claim again
+            return claim(settings, tenant_id=tenant_id, key=key, route=route, fp=fp)
+        stored = _replay_or_refuse(row, route, fp)
+        if stored is not None:
+            return stored
+        cutoff = utcnow() - timedelta(seconds=STALE_CLAIM_S)
+        if row.created_at < cutoff:
+            # Compare-and-set on created_at: of several requests finding the same stale claim, one wins.
+            taken = session.execute(update(IdempotencyKey).where(
+                IdempotencyKey.tenant_id == tenant_id, IdempotencyKey.key == key,
+                IdempotencyKey.completed.is_(False), IdempotencyKey.created_at == row.created_at,
+            ).values(created_at=utcnow())).rowcount
+            if taken == 1:
+                return None
+    raise ProblemError(409, "idempotency-key-in-use",
+                       f"A request with Idempotency-Key {key!r} is still being processed; retry after it completes.",
+                       headers={"Retry-After": "1"})
+
+
+def record(session: Session, *, tenant_id: str, key: str, response: StoredResponse) -> None:
+    """Store the answer of a claimed key in the caller's transaction."""
+    session.execute(update(IdempotencyKey).where(IdempotencyKey.tenant_id == tenant_id, IdempotencyKey.key == key)
+                    .values(completed=True, response_status=response.status, response_body=response.body,
+                            response_headers=response.headers))
+
+
+def release(settings: Settings, *, tenant_id: str, key: str) -> None:
+    """Drop an uncompleted claim (the request failed unexpectedly; a retry may run it)."""
+    with session_scope(settings) as session:
+        session.execute(delete(IdempotencyKey).where(IdempotencyKey.tenant_id == tenant_id,
+                                                     IdempotencyKey.key == key,
+                                                     IdempotencyKey.completed.is_(False)))

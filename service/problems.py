@@ -1,0 +1,224 @@
+"""RFC 9457 problem details: every error the API answers is ``application/problem+json``.
+
+A problem has ``type`` (a URI naming the kind of problem), ``title`` (the same for every occurrence of that
+type), ``status``, ``detail`` (this occurrence, precisely: which IDs, which field), ``instance`` (the request
+path) and extension members (``unknown_ids``, ``errors``, ...). Our types are relative URIs
+``/problems/<slug>``; ``GET /problems/<slug>`` on the API describes each one (see :data:`PROBLEM_TYPES`).
+Plain HTTP errors without a more specific meaning (an unknown route, a wrong method) use ``about:blank``
+with the status phrase as title, as RFC 9457 §4.2.1 says.
+
+Route code raises :class:`ProblemError`; the handlers installed by :func:`install_problem_handlers` turn it,
+Starlette's ``HTTPException``, FastAPI's validation errors and any unhandled exception into problems.
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from collections.abc import Mapping, Sequence
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+__all__ = [
+    "PROBLEM_JSON",
+    "PROBLEM_TYPES",
+    "ContentTooLarge",
+    "ProblemError",
+    "install_problem_handlers",
+    "problem_response",
+    "problem_type_uri",
+    "validation_problem",
+]
+
+PROBLEM_JSON = "application/problem+json"
+
+log = logging.getLogger(__name__)
+
+PROBLEM_TYPES: dict[str, tuple[str, str]] = {
+    # slug: (title, what it means and what to do)
+    "unauthenticated": ("Authentication required",
+                        "No API key, or a malformed, unknown or revoked one. Send 'Authorization: Bearer <key>' "
+                        "or 'X-API-Key: <key>'."),
+    "forbidden": ("Missing scope", "The API key is valid but lacks the scope this operation needs."),
+    "not-found": ("Resource not found",
+                  "No resource with this ID exists for the caller's tenant (other tenants' resources are "
+                  "indistinguishable from missing ones)."),
+    "validation-error": ("Request validation failed",
+                         "One or more fields of the request are invalid; 'errors' lists each with its location."),
+    "malformed-json": ("Malformed JSON body", "The request body is not valid JSON."),
+    "content-too-large": ("Content too large",
+                          "The request body exceeds the limit of this endpoint ('limit_bytes')."),
+    "unknown-trajectories": ("Unknown trajectory IDs",
+                             "Some named trajectory IDs are not in any of the tenant's datasets ('unknown_ids', "
+                             "'unknown_count')."),
+    "already-deleted": ("Trajectories already deleted",
+                        "Some named trajectories were already erased by an earlier deletion request ('deleted')."),
+    "no-model-holds-trajectories": ("No model holds these trajectories",
+                                    "No current model version was trained on data holding the named "
+                                    "trajectories, so there is nothing to unlearn."),
+    "trajectory-deleted": ("Trajectory deleted",
+                           "The trajectory was erased by a deletion request; only its keyed hash remains."),
+    "conflict": ("Conflict", "The request conflicts with the current state of the resource."),
+    "job-not-cancellable": ("Job cannot be cancelled", "Only a pending job can be cancelled."),
+    "idempotency-key-in-use": ("Idempotency key in use",
+                               "A request with this Idempotency-Key is still being processed; retry later."),
+    "idempotency-key-reused": ("Idempotency key reused",
+                               "This Idempotency-Key was already used with a different request."),
+    "invalid-idempotency-key": ("Invalid Idempotency-Key",
+                                "The Idempotency-Key header must be 1 to 255 visible ASCII characters."),
+    "invalid-page-token": ("Invalid page token",
+                           "The page_token was not issued by this service for this listing, or was altered."),
+    "invalid-upload": ("Invalid upload", "The uploaded file could not be read in the declared format."),
+    "certificate-not-issued": ("Certificate not issued yet",
+                               "The deletion certificate is written when the request's job succeeds."),
+    "service-unavailable": ("Service unavailable", "A dependency (database or broker) is not reachable."),
+    "internal-error": ("Internal server error",
+                       "An unexpected error; it was logged under 'request_id'. Retrying may help."),
+}
+
+
+def problem_type_uri(slug: str) -> str:
+    if slug not in PROBLEM_TYPES:
+        raise KeyError(f"unknown problem type {slug!r}")
+    return f"/problems/{slug}"
+
+
+class ProblemError(Exception):
+    """Raise from route code to answer with a problem. ``slug`` picks the type (and default title)."""
+
+    def __init__(self, status: int, slug: str, detail: str, *, title: str | None = None,
+                 headers: Mapping[str, str] | None = None, **extensions: Any) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.slug = slug
+        self.title = title or PROBLEM_TYPES[slug][0]
+        self.detail = detail
+        self.headers = dict(headers or {})
+        self.extensions = extensions
+
+    def body(self, instance: str) -> dict[str, Any]:
+        return {"type": problem_type_uri(self.slug), "title": self.title, "status": self.status,
+                "detail": self.detail, "instance": instance, **self.extensions}
+
+
+class ContentTooLarge(StarletteHTTPException):
+    """A request body past its endpoint's limit (raised while the body streams in; see service.api.limits)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, detail=f"The request body exceeds the limit of {limit} bytes for this endpoint.")
+        self.limit = limit
+
+
+def problem_response(status: int, *, type_: str = "about:blank", title: str | None = None, detail: str,
+                     instance: str, headers: Mapping[str, str] | None = None, **extensions: Any) -> JSONResponse:
+    """A problem+json response (``title`` defaults to the HTTP status phrase)."""
+    body = {"type": type_, "title": title or HTTPStatus(status).phrase, "status": status, "detail": detail,
+            "instance": instance, **extensions}
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=dict(headers or {}))
+
+
+def _loc_pointer(loc: Sequence[Any]) -> str:
+    """JSON pointer of a body location (``("body", "a", 0)`` → ``#/a/0``); other locations get none."""
+    if not loc or loc[0] != "body":
+        return ""
+    return "#/" + "/".join(str(p).replace("~", "~0").replace("/", "~1") for p in loc[1:])
+
+
+def _describe_error(err: Mapping[str, Any]) -> dict[str, Any]:
+    loc = list(err.get("loc", ()))
+    message = str(err.get("msg", ""))
+    if err.get("type") == "value_error":  # pydantic prefixes our validators' messages; the field says enough
+        message = message.removeprefix("Value error, ")
+    out: dict[str, Any] = {"location": loc, "field": ".".join(str(p) for p in loc[1:]) or str(loc[0] if loc else ""),
+                           "message": message, "type": err.get("type", "")}
+    pointer = _loc_pointer(loc)
+    if pointer:
+        out["pointer"] = pointer
+    return out
+
+
+def validation_problem(errors: Sequence[Mapping[str, Any]], instance: str) -> JSONResponse:
+    """A 422 listing every invalid field with its location (or a 400 for a body that is not JSON at all)."""
+    described = [_describe_error(e) for e in errors]
+    json_errors = [e for e in errors if e.get("type") == "json_invalid"]
+    if json_errors:
+        err = json_errors[0]
+        pos = err.get("loc", ("body", "?"))[-1]
+        reason = (err.get("ctx") or {}).get("error", "invalid JSON")
+        return problem_response(400, type_=problem_type_uri("malformed-json"), title=PROBLEM_TYPES["malformed-json"][0],
+                                detail=f"The request body is not valid JSON: {reason} at character {pos}.",
+                                instance=instance, errors=described)
+    parts = [f"{d['field'] or d['location']}: {d['message']}" for d in described]
+    noun = "field is" if len(described) == 1 else "fields are"
+    return problem_response(422, type_=problem_type_uri("validation-error"),
+                            title=PROBLEM_TYPES["validation-error"][0],
+                            detail=f"{len(described)} {noun} invalid — " + "; ".join(parts), instance=instance,
+                            errors=described)
+
+
+def _instance(request: Request) -> str:
+    return request.url.path
+
+
+async def _problem_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ProblemError)
+    return JSONResponse(exc.body(_instance(request)), status_code=exc.status, media_type=PROBLEM_JSON,
+                        headers=exc.headers)
+
+
+async def _http_exception_handler(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    if isinstance(exc, ContentTooLarge):
+        return problem_response(413, type_=problem_type_uri("content-too-large"),
+                                title=PROBLEM_TYPES["content-too-large"][0], detail=str(exc.detail),
+                                instance=_instance(request), limit_bytes=exc.limit)
+    status = exc.status_code
+    phrase = HTTPStatus(status).phrase
+    detail = exc.detail if isinstance(exc.detail, str) and exc.detail != phrase else None
+    if status == 404:
+        detail = detail or f"No route matches {request.method} {request.url.path}."
+    elif status == 405:
+        allowed = (exc.headers or {}).get("Allow", "")
+        detail = detail or f"{request.method} is not allowed on {request.url.path}" + (
+            f"; allowed: {allowed}." if allowed else ".")
+    elif status == 413:
+        detail = detail or "The request body is too large."
+    return problem_response(status, detail=detail or phrase, instance=_instance(request), headers=exc.headers)
+
+
+async def _validation_handler(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    return validation_problem(exc.errors(), _instance(request))
+
+
+async def _database_unavailable_handler(request: Request, exc: Exception) -> JSONResponse:
+    # A dropped or refused database connection is a dependency outage, not a bug: 503 and the driver's reason.
+    log.error("database unavailable on %s %s: %s", request.method, request.url.path, exc)
+    return problem_response(503, type_=problem_type_uri("service-unavailable"),
+                            title=PROBLEM_TYPES["service-unavailable"][0],
+                            detail="The database is not reachable; retry later.", instance=_instance(request),
+                            headers={"Retry-After": "5"})
+
+
+async def _unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
+    request_id = str(uuid.uuid4())
+    log.error("unhandled error %s on %s %s", request_id, request.method, request.url.path, exc_info=exc)
+    return problem_response(500, type_=problem_type_uri("internal-error"), title=PROBLEM_TYPES["internal-error"][0],
+                            detail=f"An unexpected error occurred ({type(exc).__name__}); it was logged under "
+                                   f"request_id {request_id}.",
+                            instance=_instance(request), request_id=request_id)
+
+
+def install_problem_handlers(app: FastAPI) -> None:
+    """Route every error class through problem+json (the ``Exception`` handler also covers Starlette's 500)."""
+    app.add_exception_handler(ProblemError, _problem_error_handler)
+    app.add_exception_handler(StarletteHTTPException, _http_exception_handler)
+    app.add_exception_handler(RequestValidationError, _validation_handler)
+    app.add_exception_handler(OperationalError, _database_unavailable_handler)
+    app.add_exception_handler(Exception, _unhandled_handler)

@@ -1,0 +1,139 @@
+"""The Celery producer side: enqueue jobs **by task name**, with the job ID as the only payload, after commit.
+
+The API never imports ``worker``: it sends the message ``rff.run_job([job_id])`` to ``settings.long_queue`` and
+the worker (which builds its consumer app from the same :func:`celery_config`) resolves the name. The database
+row is the system of record; the message only says "look at job X". A message that is lost (broker down at
+enqueue time, worker killed) is re-sent by the sweeper, which finds pending jobs whose ``enqueued_at`` is old
+or missing.
+
+Both sides must agree on the broker options, above all Redis's ``visibility_timeout``: an unacknowledged
+late-ack message older than it is redelivered to another worker, so it must exceed the longest job
+(``job_time_limit_s``) by a margin. The serverless ``sqla+sqlite`` broker is different: kombu's SQLAlchemy
+transport passes every transport option to ``create_engine``, so its polling interval is set on the transport
+class instead (kombu's default of 1 s would add a second to every job).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from celery import Celery
+
+from service.settings import Settings
+
+__all__ = [
+    "RUN_JOB_TASK",
+    "SWEEP_TASK",
+    "VISIBILITY_MARGIN_S",
+    "Enqueue",
+    "celery_config",
+    "enqueue_job",
+    "producer",
+]
+
+RUN_JOB_TASK = "rff.run_job"
+"""Task name of a training or unlearning job; args ``[job_id]``."""
+
+SWEEP_TASK = "rff.sweep"
+"""Task name of the sweeper (re-enqueues jobs whose message was lost, fails poison jobs); no args."""
+
+VISIBILITY_MARGIN_S = 600
+"""How much longer than the hard job time limit a Redis message stays invisible before redelivery."""
+
+Enqueue = Callable[[Settings, str], None]
+"""Signature of the function the API calls after commit: ``enqueue(settings, job_id)``."""
+
+log = logging.getLogger(__name__)
+
+_producers: dict[tuple[int, str], Celery] = {}
+_lock = threading.Lock()
+
+
+def _is_redis(url: str) -> bool:
+    return url.startswith(("redis://", "rediss://", "redis+socket://"))
+
+
+def _configure_sqla_transport(settings: Settings) -> None:
+    # Class attribute on purpose: the SQLAlchemy transport forwards transport options to create_engine, which
+    # would reject ``polling_interval`` (DESIGN.md, "Facts measured").
+    from kombu.transport.sqlalchemy import Transport
+
+    Transport.polling_interval = settings.broker_poll_interval_s
+
+
+def celery_config(settings: Settings) -> dict[str, Any]:
+    """The Celery configuration both the producer (API) and the consumer (worker) are built from.
+
+    For the ``sqla+`` broker this also sets kombu's SQLAlchemy transport polling interval (a process-wide class
+    attribute), since that transport cannot take it as an option.
+    """
+    url = settings.resolved_broker_url
+    visibility = settings.job_time_limit_s + VISIBILITY_MARGIN_S
+    config: dict[str, Any] = {
+        "broker_url": url,
+        "broker_connection_retry_on_startup": True,
+        "task_serializer": "json",
+        "accept_content": ["json"],
+        "result_serializer": "json",
+        # Job state lives in SQL; Celery results would only duplicate it (and PENDING also means "unknown").
+        "result_backend": None,
+        "task_ignore_result": True,
+        "task_default_queue": settings.long_queue,
+        "task_routes": {RUN_JOB_TASK: {"queue": settings.long_queue}, SWEEP_TASK: {"queue": settings.short_queue}},
+        # At-least-once delivery with one reserved message per process: tasks are idempotent on the job row.
+        "task_acks_late": True,
+        "worker_prefetch_multiplier": 1,
+        # A killed child (OOM, segfault) is acked, not redelivered in a loop; the sweeper's lease/attempt
+        # counter re-runs or fails the job instead.
+        "task_reject_on_worker_lost": False,
+        "worker_cancel_long_running_tasks_on_connection_loss": True,
+        "task_time_limit": settings.job_time_limit_s,
+        "task_soft_time_limit": int(settings.job_time_limit_s * 0.95),
+        "enable_utc": True,
+        "timezone": "UTC",
+    }
+    if _is_redis(url):
+        # Celery's Redis docs: set all three, or the shortest one wins.
+        config["broker_transport_options"] = {"visibility_timeout": visibility}
+        config["result_backend_transport_options"] = {"visibility_timeout": visibility}
+        config["visibility_timeout"] = visibility
+    elif url.startswith("sqla+"):
+        config["broker_transport_options"] = {}
+        _configure_sqla_transport(settings)
+    return config
+
+
+def producer(settings: Settings) -> Celery:
+    """This process's producer app for the settings' broker (one per process and broker URL; rebuilt after fork)."""
+    key = (os.getpid(), settings.resolved_broker_url)
+    app = _producers.get(key)
+    if app is None:
+        with _lock:
+            app = _producers.get(key)
+            if app is None:
+                if settings.embedded_broker:
+                    settings.data_dir.mkdir(parents=True, exist_ok=True)
+                app = Celery("rff-producer", set_as_current=False)
+                app.conf.update(celery_config(settings))
+                _producers[key] = app
+    return app
+
+
+def enqueue_job(settings: Settings, job_id: str) -> None:
+    """Send ``rff.run_job([job_id])`` to the long queue. Call only after the job row is committed.
+
+    Retries the broker connection briefly, then raises: the caller logs it and leaves ``enqueued_at`` unset,
+    which the sweeper treats as a lost message.
+    """
+    producer(settings).send_task(
+        RUN_JOB_TASK,
+        args=[job_id],
+        queue=settings.long_queue,
+        retry=True,
+        retry_policy={"max_retries": 2, "interval_start": 0.0, "interval_step": 0.2, "interval_max": 0.5},
+    )
+    log.info("enqueued job %s on %s", job_id, settings.long_queue)
