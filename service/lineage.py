@@ -6,10 +6,19 @@ Dataset versions form a line: uploads create version 1, each unlearning job crea
 forgotten trajectories. Model versions form a line per model (parent → child), each pointing at the dataset
 version it is trained on.
 
-Purging (:func:`purge_trajectories`) marks the trajectory rows deleted — the raw ID is nulled, only the keyed hash
-stays — and empties the bundles of every older dataset version that held them, and of every ancestor model version
-whose weights were trained on them. The blobs to delete are *returned*: the caller removes them from the store
-only after its transaction commits, so a crash never leaves the database pointing at missing files.
+Purging (:func:`purge_trajectories`) happens once no consumer needs the old data any more. When an unlearning job
+finishes, the forgotten trajectories leave the dataset's line (``deleted_in`` = the new version) at once. Their raw
+data — the bundles of the older dataset versions and the trajectory rows' raw IDs — is removed as soon as no
+*consumer* still needs an older version that holds them, a consumer being the newest version of some model or an
+unfinished job. "Forget me everywhere" over two models trained on the same data thus purges when the second
+model's job finishes, not the first (the second still needs the forget set to unlearn it). A model nobody asked
+to unlearn keeps its training data alive, and the rows say so (live, with ``deleted_in`` set). Purged rows keep
+only the keyed hash. Ancestor model versions whose weights were trained on the data are emptied too. The blobs to
+delete are *returned*: the caller removes them from the store only after its transaction commits, so a crash
+never leaves the database pointing at missing files.
+
+A derived dataset version with the same content (fingerprint) as an existing version of the dataset is reused,
+not duplicated: the second model's job lands on the version the first job created, keeping the line linear.
 
 This module never imports torch: checkpoints are validated from their safetensors headers and ``state.json``.
 """
@@ -72,8 +81,10 @@ __all__ = [
     "materialize_dataset_version",
     "materialize_model_version",
     "move_alias",
+    "needed_dataset_versions",
     "newest_model_version",
     "purge_trajectories",
+    "referenced_blobs",
     "register_dataset_version",
     "register_model_version",
     "register_uploaded_checkpoint",
@@ -218,10 +229,16 @@ def register_dataset_version(
             loaded = data
             native_dir = _save_native(data, Path(tmp))
         bundle = store.put_bundle(native_dir)
-    number = (session.execute(select(func.max(DatasetVersion.version)).where(
-        DatasetVersion.dataset_id == dataset.id)).scalar_one_or_none() or 0) + 1
     if parent is not None and parent.dataset_id != dataset.id:
         raise LineageError("the parent version belongs to another dataset")
+    if parent is not None:
+        same = session.execute(select(DatasetVersion).where(
+            DatasetVersion.dataset_id == dataset.id, DatasetVersion.fingerprint == loaded.fingerprint(),
+            DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars().first()
+        if same is not None:
+            return same
+    number = (session.execute(select(func.max(DatasetVersion.version)).where(
+        DatasetVersion.dataset_id == dataset.id)).scalar_one_or_none() or 0) + 1
     version = DatasetVersion(tenant_id=tenant_id, dataset_id=dataset.id, version=number,
                              parent_version_id=None if parent is None else parent.id, source_format=source_format,
                              bundle=bundle, fingerprint=loaded.fingerprint(), env_id=loaded.env_id,
@@ -527,31 +544,65 @@ def forget_ids_for_job(session: Session, job: Job) -> tuple[str, ...]:
                  if t.external_id is not None and t.status == TrajectoryStatus.ACTIVE and is_member(t, dv, numbers))
 
 
+def needed_dataset_versions(session: Session, dataset_id: str, *, finishing_jobs: Sequence[str] = ()) -> set[str]:
+    """Dataset versions of ``dataset_id`` some consumer still needs: the newest version of any model, or an
+    unfinished job other than ``finishing_jobs``."""
+    from service.models import JobStatus
+
+    versions = set(session.execute(select(DatasetVersion.id).where(DatasetVersion.dataset_id == dataset_id)).scalars())
+    newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
+              .group_by(ModelVersion.model_id).subquery())
+    needed = set(session.execute(select(ModelVersion.dataset_version_id).join(
+        newest, (ModelVersion.model_id == newest.c.model_id) & (ModelVersion.version == newest.c.v))).scalars())
+    jobs = select(Job.dataset_version_id).where(Job.status.in_((JobStatus.PENDING, JobStatus.RUNNING)))
+    if finishing_jobs:
+        jobs = jobs.where(Job.id.not_in(list(finishing_jobs)))
+    needed.update(session.execute(jobs).scalars())
+    return needed & versions
+
+
 def purge_trajectories(
     session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, dataset: Dataset,
     trajectories: Sequence[Trajectory], new_version: DatasetVersion, request_id: str | None, job_id: str | None,
-    actor: str, superseded_models: Sequence[ModelVersion] = (),
+    actor: str, superseded_models: Sequence[ModelVersion] = (), finishing_jobs: Sequence[str] = (),
 ) -> list[str]:
-    """Mark ``trajectories`` deleted in ``new_version``, empty the bundles that held their raw data (older dataset
-    versions, and ``superseded_models``: the model versions whose weights were trained on them) and return the
-    blob digests to delete from the store after commit."""
+    """Take ``trajectories`` out of the dataset's line at ``new_version`` and purge what no consumer needs any more
+    (see the module docstring): older dataset-version bundles, the rows' raw IDs, ``superseded_models``' weights.
+    ``finishing_jobs`` (default: ``job_id``) are the jobs completing in this transaction. Returns the blob
+    digests to delete from the store after commit."""
     now = utcnow()
-    keys = []
+    finishing = tuple(finishing_jobs) or ((job_id,) if job_id else ())
     for t in trajectories:
         if t.dataset_id != dataset.id:
             raise LineageError("a trajectory of another dataset was passed to purge")
-        t.status, t.external_id = TrajectoryStatus.DELETED, None
-        t.deleted_in_version_id, t.deleted_at = new_version.id, now
-        keys.append(t.id_key)
+        if t.deleted_in_version_id is None:
+            t.deleted_in_version_id, t.deleted_at = new_version.id, now
+    session.flush()
+    needed = needed_dataset_versions(session, dataset.id, finishing_jobs=finishing)
+    numbers = _version_numbers(session, dataset.id)
+    older = list(session.execute(select(DatasetVersion).where(
+        DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < new_version.version,
+        DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars())
+    still_needed = [dv for dv in older if dv.id in needed]
     candidates: set[str] = set()
     purged_versions = []
-    older = session.execute(select(DatasetVersion).where(
-        DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < new_version.version,
-        DatasetVersion.bundle.is_not(None))).scalars()
     for dv in older:
-        candidates.update((dv.bundle or {}).values())
-        dv.bundle, dv.purged_at = None, now
-        purged_versions.append(dv.id)
+        if dv.id not in needed:
+            candidates.update((dv.bundle or {}).values())
+            dv.bundle, dv.purged_at = None, now
+            purged_versions.append(dv.id)
+    # Every row of the dataset whose last holding version is gone loses its raw ID: this also finishes rows an
+    # earlier job could only take out of the line while another model still used them.
+    erased, kept = [], []
+    pending_rows = session.execute(select(Trajectory).where(
+        Trajectory.dataset_id == dataset.id, Trajectory.status == TrajectoryStatus.ACTIVE,
+        Trajectory.deleted_in_version_id.is_not(None))).scalars()
+    for t in pending_rows:
+        if any(is_member(t, dv, numbers) for dv in still_needed):
+            kept.append(t.id_key)
+        else:
+            t.status, t.external_id = TrajectoryStatus.DELETED, None
+            erased.append(t.id_key)
     purged_models = []
     for mv in superseded_models:
         if mv.bundle:
@@ -561,10 +612,11 @@ def purge_trajectories(
     session.flush()
     doomed = sorted(candidates - referenced_blobs(session))
     append_event(session, tenant_id=tenant_id, event_type="trajectories.purged", actor=actor, job_id=job_id,
-                 request_id=request_id, trajectory_keys=keys,
+                 request_id=request_id, trajectory_keys=[t.id_key for t in trajectories],
                  payload={"dataset_id": dataset.id, "new_dataset_version_id": new_version.id,
                           "purged_dataset_versions": purged_versions, "purged_model_versions": purged_models,
-                          "blobs_deleted": len(doomed)})
+                          "erased_trajectory_keys": sorted(erased), "retained_for_other_models": sorted(kept),
+                          "versions_still_in_use": [dv.id for dv in still_needed], "blobs_deleted": len(doomed)})
     return doomed
 
 

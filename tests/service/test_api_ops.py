@@ -227,7 +227,7 @@ def test_the_api_process_never_imports_torch(sqlite_settings, tmp_path) -> None:
     data = tmp_path / "upload.npz"
     data.write_bytes(npz_bytes(tmp_path, ["x1", "x2"]))
     script = textwrap.dedent(f"""
-        import resource, sys, warnings
+        import sys, warnings
         warnings.simplefilter("ignore")
         from fastapi.testclient import TestClient
         from service.api.app import create_app
@@ -241,7 +241,9 @@ def test_the_api_process_never_imports_torch(sqlite_settings, tmp_path) -> None:
                         data={{"format": "npz", "name": "d"}}, files={{"file": ("f", open({str(data)!r}, "rb"))}})
         assert r.status_code == 201, r.text
         assert client.get("/openapi.json").status_code == 200
-        print("torch" in sys.modules, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+        # VmHWM is this process image's peak; ru_maxrss would carry the forking pytest parent's peak over exec
+        hwm_kb = int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1])
+        print("torch" in sys.modules, hwm_kb // 1024)
     """)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env,

@@ -1,0 +1,60 @@
+"""The deletion certificate: a self-contained JSON body an auditor can check against the database and the log.
+
+The body states what was erased (trajectory IDs as keyed hashes only), from which model (versions and weights
+SHA-256 before and after), which dataset versions (before, after, and the purged ones), how (method and resolved
+config, gradient steps), with what evidence (a per-layer Fisher summary, auditor results before and after,
+evaluation returns), and the audit event that recorded it (``seq`` and ``hash``: the chain anchors the
+certificate). ``body_sha256 = SHA-256(canonical_json(body))``; the body is normalised through canonical JSON
+before it is stored, so the stored body re-hashes to exactly that value.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from service.security import canonical_json
+
+__all__ = ["CERTIFICATE_FORMAT", "auditor_summary", "body_sha256", "evaluation_summary", "fisher_summary",
+           "normalise"]
+
+CERTIFICATE_FORMAT = "rff-deletion-certificate/1"
+
+_EVAL_KEYS = ("suite", "episodes", "mean_return", "std_return", "mean_normalized")
+
+
+def normalise(value: Any) -> Any:
+    """``value`` as the database will give it back: canonical JSON round trip (sorted keys, no NaN)."""
+    return json.loads(canonical_json(value))
+
+
+def body_sha256(body: Mapping[str, Any]) -> str:
+    return hashlib.sha256(canonical_json(body)).hexdigest()
+
+
+def fisher_summary(layers: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per layer: scalars kept, nested statistics reduced to their mean, lists (top-k) dropped."""
+    out = []
+    for row in layers:
+        stats = row.get("stats", {})
+        summary: dict[str, Any] = {}
+        for key, value in stats.items():
+            if isinstance(value, Mapping):
+                if "mean" in value:
+                    summary[f"{key}_mean"] = value["mean"]
+            elif isinstance(value, int | float | str | bool) or value is None:
+                summary[key] = value
+        out.append({"layer": str(row.get("layer")), **summary})
+    return out
+
+
+def auditor_summary(audits: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    return [{"auditor": a.get("auditor"), "subject": a.get("subject"), "positive_rate": a.get("positive_rate"),
+             "auc": a.get("auc")} for a in audits]
+
+
+def evaluation_summary(evaluations: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    return [{"subject": e.get("subject"), **{k: (e.get("metrics") or {}).get(k) for k in _EVAL_KEYS}}
+            for e in evaluations]

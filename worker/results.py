@@ -1,0 +1,415 @@
+"""Writing a finished run's results: everything in ONE transaction, blob deletion after it commits.
+
+For an unlearning run, under the model lock and the job-row locks (ownership re-checked: a worker whose lease was
+taken away writes nothing, :class:`~worker.lease.LeaseLost`; a run whose base is no longer the model's newest
+version writes nothing either, :class:`BaseSuperseded`):
+
+1. the new dataset version without the forgotten trajectories (``register_dataset_version``);
+2. the new model version (``register_model_version``: parent = base, method, resolved config, weights SHA-256;
+   aliases that pointed at the base move to it) — registered *before* the purge, so blobs it shares with the
+   purged versions are seen as still in use;
+3. the purge, once per deletion request of the run (``purge_trajectories``): trajectory rows marked deleted
+   (raw ID nulled), the bundles of the older dataset versions and of the model versions trained on the data
+   (the base and its ancestors on this dataset) emptied; it returns the blob digests to delete;
+4. evidence rows (Fisher statistics, auditor reports, evaluations), one ``unlearning.completed`` audit event
+   and one certificate per job of the run (merged jobs included), the jobs succeeded with their result links.
+
+Only after the commit are the returned blobs removed from the store (:func:`delete_blobs`): a crash between the
+two leaves unreferenced blobs, never a database row pointing at a deleted file.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.audit_log import append_event
+from service.db import session_scope
+from service.lineage import newest_model_version, purge_trajectories, register_dataset_version, register_model_version
+from service.models import (
+    AuditorReport,
+    Certificate,
+    Dataset,
+    DatasetVersion,
+    DeletionRequest,
+    DeletionRequestTrajectory,
+    Evaluation,
+    FisherStat,
+    Job,
+    JobStatus,
+    Model,
+    ModelVersion,
+    Trajectory,
+    TrajectoryStatus,
+    new_id,
+    utcnow,
+)
+from service.settings import Settings
+from service.storage import ArtifactStore
+from worker.certificate import (
+    CERTIFICATE_FORMAT,
+    auditor_summary,
+    body_sha256,
+    evaluation_summary,
+    fisher_summary,
+    normalise,
+)
+from worker.claim import RunPlan, fail_in_session, job_actor, lock_jobs
+from worker.lease import LeaseLost
+
+__all__ = [
+    "BaseSuperseded",
+    "Written",
+    "complete_unchanged",
+    "delete_blobs",
+    "fail_run",
+    "requeue_run",
+    "write_train_results",
+    "write_unlearn_results",
+]
+
+log = logging.getLogger(__name__)
+
+KEY_SCHEME = "HMAC-SHA256(secret_key, 'trajectory' 0x00 dataset_id 0x00 trajectory_id), hex"
+
+
+class BaseSuperseded(RuntimeError):
+    """The model got a newer version while this run computed (a stale lease's holder finished first)."""
+
+
+@dataclass(frozen=True)
+class Written:
+    """What a successful result transaction committed."""
+
+    output_version_id: str
+    output_dataset_version_id: str | None
+    certificate_ids: tuple[str, ...]
+    doomed_blobs: tuple[str, ...]
+
+
+def _locked_run(session: Session, plan: RunPlan) -> list[Job]:
+    """Lock the model, then the run's jobs, and check this process still holds all of them."""
+    session.execute(select(Model.id).where(Model.id == plan.model_id).with_for_update())
+    jobs = lock_jobs(session, plan.group)
+    lost = [j.id for j in jobs if j.status != JobStatus.RUNNING or j.lease_owner != plan.owner]
+    if lost or len(jobs) != len(plan.group):
+        raise LeaseLost(f"job(s) {', '.join(lost) or plan.job_id} are no longer leased to {plan.owner}")
+    return jobs
+
+
+def _request_rows(session: Session, job: Job, dataset_id: str) -> list[Trajectory]:
+    if job.deletion_request_id is None:
+        return []
+    return list(session.execute(select(Trajectory).join(
+        DeletionRequestTrajectory, DeletionRequestTrajectory.trajectory_id == Trajectory.id).where(
+        DeletionRequestTrajectory.request_id == job.deletion_request_id, Trajectory.dataset_id == dataset_id)
+        .order_by(Trajectory.position)).scalars().all())
+
+
+def _ancestors_on(session: Session, version: ModelVersion, dataset_id: str) -> list[ModelVersion]:
+    """``version`` and its ancestors trained on ``dataset_id`` that still hold weights: the weights that were
+    trained on the forgotten trajectories."""
+    out: list[ModelVersion] = []
+    current: ModelVersion | None = version
+    seen: set[str] = set()
+    while current is not None and current.id not in seen:
+        seen.add(current.id)
+        dv = session.get(DatasetVersion, current.dataset_version_id) if current.dataset_version_id else None
+        if dv is not None and dv.dataset_id == dataset_id and current.bundle:
+            out.append(current)
+        current = session.get(ModelVersion, current.parent_version_id) if current.parent_version_id else None
+    return out
+
+
+def _version_ref(version: ModelVersion) -> dict[str, Any]:
+    return {"version_id": version.id, "version": version.version, "weights_sha256": version.weights_sha256}
+
+
+def _dataset_ref(version: DatasetVersion) -> dict[str, Any]:
+    return {"version_id": version.id, "version": version.version, "fingerprint": version.fingerprint,
+            "num_trajectories": version.num_trajectories}
+
+
+def _certify(session: Session, *, job: Job, run_job_id: str, now: datetime, model: Model, dataset: Dataset,
+             before: ModelVersion, after: ModelVersion, dv_before: DatasetVersion, dv_after: DatasetVersion,
+             all_keys: Sequence[str], erased_keys: Sequence[str], earlier_keys: Sequence[str],
+             method: str, method_config: dict[str, Any], unlearning: dict[str, Any], evidence: dict[str, Any],
+             purged: dict[str, list[str]]) -> Certificate:
+    """The job's ``unlearning.completed`` event, then its certificate anchored on that event."""
+    request = session.get(DeletionRequest, job.deletion_request_id) if job.deletion_request_id else None
+    certificate_id = new_id()
+    event = append_event(
+        session, tenant_id=job.tenant_id, event_type="unlearning.completed", actor=job_actor(job.id),
+        trajectory_keys=erased_keys, model_id=model.id, model_version_id=after.id,
+        request_id=job.deletion_request_id, job_id=job.id,
+        payload={"run_job_id": run_job_id, "certificate_id": certificate_id, "method": method,
+                 "method_config_sha256": body_sha256({"config": method_config}),
+                 "model_version_before": before.id, "model_version_after": after.id,
+                 "weights_sha256_before": before.weights_sha256, "weights_sha256_after": after.weights_sha256,
+                 "dataset_id": dataset.id, "dataset_version_before": dv_before.id,
+                 "dataset_version_after": dv_after.id, "erased_count": len(erased_keys),
+                 "erased_earlier_count": len(earlier_keys), "unchanged": after.id == before.id, **purged})
+    body = normalise({
+        "format": CERTIFICATE_FORMAT,
+        "certificate_id": certificate_id,
+        "issued_at": now.isoformat(),
+        "tenant_id": job.tenant_id,
+        "deletion_request": None if request is None else {
+            "id": request.id, "reason": request.reason, "selector": request.selector,
+            "created_at": request.created_at.isoformat()},
+        "job": {"id": job.id, "run_job_id": run_job_id, "merged_into_job_id": job.merged_into_job_id,
+                "attempts": job.attempts},
+        "trajectories": {"dataset_id": dataset.id, "key_scheme": KEY_SCHEME, "keyed_hashes": sorted(all_keys),
+                         "erased_by_this_job": sorted(erased_keys), "erased_earlier": sorted(earlier_keys)},
+        "model": {"id": model.id, "name": model.name, "before": _version_ref(before), "after": _version_ref(after)},
+        "dataset": {"id": dataset.id, "name": dataset.name, "before": _dataset_ref(dv_before),
+                    "after": _dataset_ref(dv_after), **purged},
+        "method": {"name": method, "config": method_config},
+        "unlearning": unlearning,
+        **evidence,
+        "audit_event": {"seq": event.seq, "hash": event.hash, "event_type": event.event_type},
+    })
+    certificate = Certificate(id=certificate_id, tenant_id=job.tenant_id,
+                              deletion_request_id=job.deletion_request_id, job_id=job.id, body=body,
+                              body_sha256=body_sha256(body), audit_seq=event.seq, audit_hash=event.hash,
+                              created_at=now)
+    session.add(certificate)
+    return certificate
+
+
+def _succeed(job: Job, now: datetime, result: dict[str, Any], output_version_id: str) -> None:
+    job.status = JobStatus.SUCCEEDED
+    job.phase = "completed"
+    job.progress = 1.0
+    job.eta_s = 0.0
+    job.finished_at = now
+    job.lease_expires_at = None
+    job.output_version_id = output_version_id
+    job.error = None
+    job.result = normalise(result)
+
+
+def write_unlearn_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
+                          phases: list[dict[str, Any]]) -> Written:
+    """Commit an ``rff_core.jobs.UnlearnJobOutput`` for the run (see the module docstring)."""
+    assert plan.base_version is not None
+    now = utcnow()
+    with session_scope(settings) as session:
+        jobs = _locked_run(session, plan)
+        newest = newest_model_version(session, plan.model_id)
+        if newest is None or newest.id != plan.base_version.id:
+            raise BaseSuperseded(f"model {plan.model_id} now has version {getattr(newest, 'id', None)}, not the "
+                                 f"base {plan.base_version.id} this run started from")
+        primary = jobs[0]
+        actor = job_actor(primary.id)
+        model = session.get(Model, plan.model_id)
+        base = session.get(ModelVersion, plan.base_version.id)
+        dv_before = session.get(DatasetVersion, plan.dataset_version.id)
+        assert model is not None and base is not None and dv_before is not None
+        dataset = session.get(Dataset, dv_before.dataset_id)
+        assert dataset is not None
+        forget = set(plan.forget_ids)
+
+        # Who asked for what, captured before the purge nulls the raw IDs.
+        per_job: dict[str, dict[str, Any]] = {}
+        assigned: set[str] = set()
+        for job in jobs:
+            rows = _request_rows(session, job, dataset.id)
+            live = [r for r in rows if r.status == TrajectoryStatus.ACTIVE and r.external_id in forget]
+            per_job[job.id] = {
+                "all": [r.id_key for r in rows],
+                "erased": [r.id_key for r in live],
+                "earlier": [r.id_key for r in rows if r.status == TrajectoryStatus.DELETED],
+                "purge": [r for r in live if r.id not in assigned],
+            }
+            assigned.update(r.id for r in live)
+
+        dv_after = register_dataset_version(session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
+                                            data=output.retained_dataset_dir, source_format="native",
+                                            parent=dv_before, job_id=primary.id, actor=actor)
+        options_config = dict(base.config or {})
+        config = {"agent": options_config.get("agent", options_config),
+                  "unlearning": {"method": output.method, "config": output.method_config,
+                                 "base_version_id": base.id, "job_id": primary.id,
+                                 "forget_count": len(plan.forget_ids)}}
+        superseded = _ancestors_on(session, base, dataset.id)
+        after = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
+                                       checkpoint_dir=output.checkpoint_dir, parent=base, dataset_version=dv_after,
+                                       method=output.method, config=normalise(config),
+                                       holdout_ids=plan.holdout_ids, job_id=primary.id, actor=actor)
+        holding = list(session.execute(select(DatasetVersion).where(
+            DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < dv_after.version,
+            DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars())
+        doomed: set[str] = set()
+        finishing = [j.id for j in jobs]
+        for index, job in enumerate(jobs):
+            if index > 0 and not per_job[job.id]["purge"]:
+                continue
+            doomed.update(purge_trajectories(
+                session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
+                trajectories=per_job[job.id]["purge"], new_version=dv_after, request_id=job.deletion_request_id,
+                job_id=job.id, actor=actor, superseded_models=superseded if index == 0 else (),
+                finishing_jobs=finishing))
+        # What the purge really removed: a version another model still trains on stays until its own job.
+        purged = {
+            "purged_dataset_version_ids": [dv.id for dv in holding if dv.bundle is None],
+            "retained_dataset_version_ids": [dv.id for dv in holding if dv.bundle is not None],
+            "purged_model_version_ids": [m.id for m in superseded if not m.bundle],
+        }
+
+        for layer in output.fisher_layers:
+            session.add(FisherStat(tenant_id=plan.tenant_id, job_id=primary.id, model_version_id=after.id,
+                                   layer=str(layer["layer"])[:200], stats=normalise(layer.get("stats", {}))))
+        subject_version = {"before": base.id, "after": after.id}
+        for audit in output.audits:
+            session.add(AuditorReport(tenant_id=plan.tenant_id, job_id=primary.id,
+                                      model_version_id=subject_version[audit["subject"]],
+                                      auditor=str(audit["auditor"]), subject=str(audit["subject"]),
+                                      positive_rate=audit.get("positive_rate"), auc=audit.get("auc"),
+                                      report=normalise(audit.get("report", {}))))
+        for evaluation in output.evaluations:
+            session.add(Evaluation(tenant_id=plan.tenant_id, job_id=primary.id,
+                                   model_version_id=subject_version[evaluation["subject"]],
+                                   subject=str(evaluation["subject"]), metrics=normalise(evaluation["metrics"])))
+
+        result = output.result
+        unlearning = {"gradient_steps": result.get("gradient_steps"), "wall_time_s": output.wall_time_s,
+                      "skipped": bool(result.get("unlearning_skipped")),
+                      "adjustments": result.get("adjustments", []),
+                      "forget_count": len(plan.forget_ids)}
+        evidence = {"fisher": fisher_summary(output.fisher_layers), "auditors": auditor_summary(output.audits),
+                    "evaluations": evaluation_summary(output.evaluations)}
+        certificate_ids = []
+        for job in jobs:
+            info = per_job[job.id]
+            certificate = _certify(session, job=job, run_job_id=primary.id, now=now, model=model, dataset=dataset,
+                                   before=base, after=after, dv_before=dv_before, dv_after=dv_after,
+                                   all_keys=info["all"], erased_keys=info["erased"], earlier_keys=info["earlier"],
+                                   method=output.method, method_config=output.method_config,
+                                   unlearning=unlearning, evidence=evidence, purged=purged)
+            certificate_ids.append(certificate.id)
+            _succeed(job, now, {
+                "output_version_id": after.id, "output_version": after.version,
+                "output_dataset_version_id": dv_after.id, "certificate_id": certificate.id,
+                "run_job_id": primary.id, "merged_job_ids": [j.id for j in jobs[1:]] if job is primary else [],
+                "weights_sha256_before": output.weights_sha256_before,
+                "weights_sha256_after": output.weights_sha256_after,
+                "gradient_steps": result.get("gradient_steps"), "unlearning_skipped": unlearning["skipped"],
+                "wall_time_s": output.wall_time_s, "phases": phases, "blobs_purged": len(doomed),
+            }, after.id)
+        session.flush()
+        written = Written(after.id, dv_after.id, tuple(certificate_ids), tuple(sorted(doomed)))
+    log.info("job %s: model version %s, dataset version %s, %d certificate(s), %d blob(s) to delete",
+             plan.job_id, written.output_version_id, written.output_dataset_version_id,
+             len(written.certificate_ids), len(written.doomed_blobs))
+    return written
+
+
+def write_train_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
+                        train_config: dict[str, Any], phases: list[dict[str, Any]]) -> Written:
+    """Commit an ``rff_core.jobs.TrainJobOutput``: the model's new version (parent None, method ``train``, the
+    held-out IDs), its evaluation, a ``training.completed`` event, the job succeeded."""
+    now = utcnow()
+    with session_scope(settings) as session:
+        jobs = _locked_run(session, plan)
+        job = jobs[0]
+        model = session.get(Model, plan.model_id)
+        dv = session.get(DatasetVersion, plan.dataset_version.id)
+        assert model is not None and dv is not None
+        version = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
+                                         checkpoint_dir=output.checkpoint_dir, parent=None, dataset_version=dv,
+                                         method="train", config=normalise({"agent": output.config,
+                                                                           "train": train_config}),
+                                         holdout_ids=output.holdout_ids, job_id=job.id, actor=job_actor(job.id))
+        if output.evaluation is not None:
+            session.add(Evaluation(tenant_id=plan.tenant_id, job_id=job.id, model_version_id=version.id,
+                                   subject="after", metrics=normalise(output.evaluation)))
+        append_event(session, tenant_id=plan.tenant_id, event_type="training.completed", actor=job_actor(job.id),
+                     model_id=model.id, model_version_id=version.id, job_id=job.id,
+                     payload={"dataset_version_id": dv.id, "weights_sha256": version.weights_sha256,
+                              "gradient_steps": output.gradient_steps, "holdout_count": len(output.holdout_ids),
+                              "config_sha256": body_sha256(version.config)})
+        _succeed(job, now, {"output_version_id": version.id, "output_version": version.version,
+                            "dataset_version_id": dv.id, "weights_sha256": version.weights_sha256,
+                            "gradient_steps": output.gradient_steps, "wall_time_s": output.wall_time_s,
+                            "holdout_count": len(output.holdout_ids), "evaluation": output.evaluation,
+                            "phases": phases}, version.id)
+        session.flush()
+        written = Written(version.id, None, (), ())
+    return written
+
+
+def complete_unchanged(session: Session, settings: Settings, group: Sequence[Job], base: ModelVersion,
+                       dv: DatasetVersion, now: datetime) -> None:
+    """Complete jobs whose requests name nothing the model's current data holds (an earlier job erased it, or
+    it was never in this model's dataset): no computation, the current version is the output, and each request
+    still gets its certificate saying so (in the caller's transaction)."""
+    model = session.get(Model, base.model_id)
+    dataset = session.get(Dataset, dv.dataset_id)
+    assert model is not None and dataset is not None
+    method_config = dict(group[0].config or {})
+    for job in group:
+        rows = _request_rows(session, job, dataset.id)
+        certificate = _certify(
+            session, job=job, run_job_id=group[0].id, now=now, model=model, dataset=dataset, before=base,
+            after=base, dv_before=dv, dv_after=dv, all_keys=[r.id_key for r in rows], erased_keys=[],
+            earlier_keys=[r.id_key for r in rows if r.status == TrajectoryStatus.DELETED],
+            method=job.method, method_config=method_config,
+            unlearning={"gradient_steps": 0, "wall_time_s": 0.0, "skipped": True, "adjustments": [],
+                        "forget_count": 0,
+                        "reason": "the model's current dataset version holds none of the named trajectories"},
+            evidence={"fisher": [], "auditors": [], "evaluations": []},
+            purged={"purged_dataset_version_ids": [], "purged_model_version_ids": []})
+        if job is not group[0]:
+            job.merged_into_job_id = group[0].id
+        _succeed(job, now, {"output_version_id": base.id, "output_version": base.version,
+                            "output_dataset_version_id": dv.id, "certificate_id": certificate.id,
+                            "run_job_id": group[0].id, "unchanged": True, "phases": []}, base.id)
+    session.flush()
+
+
+def fail_run(settings: Settings, plan: RunPlan, error: dict[str, Any]) -> bool:
+    """Fail the run's jobs with ``error`` (``job.failed`` each) if this process still holds them; nothing else is
+    written. False if the lease was already gone (then the new holder owns the job's fate)."""
+    now = utcnow()
+    with session_scope(settings) as session:
+        try:
+            jobs = _locked_run(session, plan)
+        except LeaseLost:
+            return False
+        for job in jobs:
+            fail_in_session(session, job, error if job.id == plan.job_id else {**error, "run_job_id": plan.job_id},
+                            now)
+    return True
+
+
+def requeue_run(settings: Settings, plan: RunPlan, reason: str) -> bool:
+    """Give the run's jobs back as pending (lease released, merges undone), e.g. after :class:`BaseSuperseded`;
+    the caller re-enqueues them. False if the lease was already gone."""
+    now = utcnow()
+    with session_scope(settings) as session:
+        try:
+            jobs = _locked_run(session, plan)
+        except LeaseLost:
+            return False
+        for job in jobs:
+            job.status, job.phase, job.lease_expires_at, job.lease_owner = JobStatus.PENDING, "requeued", None, None
+            job.merged_into_job_id, job.enqueued_at, job.eta_s = None, now, None
+            append_event(session, tenant_id=job.tenant_id, event_type="job.requeued", actor=job_actor(job.id),
+                         model_id=job.model_id, request_id=job.deletion_request_id, job_id=job.id,
+                         payload={"reason": reason, "attempts": job.attempts})
+    return True
+
+
+def delete_blobs(store: ArtifactStore, digests: Sequence[str]) -> list[str]:
+    """Remove purged blobs after the commit (idempotent)."""
+    removed = store.delete(digests)
+    if removed:
+        log.info("deleted %d purged blob(s) from the artifact store", len(removed))
+    return removed

@@ -1,0 +1,166 @@
+"""The job lifecycle, run in a prefork child: claim → materialise → compute → write results (or fail).
+
+::
+
+    claim_job (one transaction: idempotence, per-model serialisation, rebase, merge, lease)
+      │ run
+      ├─ Heartbeat thread renews the lease every lease_s / 3
+      ├─ materialise the base checkpoint and the dataset version into temporary directories
+      ├─ rff_core.jobs.unlearn_job / train_job, with a ProgressRecorder writing phase / progress / ETA
+      ├─ success → results.write_*_results (ONE transaction), then the purged blobs are deleted
+      ├─ exception → results.fail_run: job failed with a problem, ``job.failed``, nothing else
+      └─ lease lost → nothing written (the new holder decides)
+
+A crash (the child or the whole worker killed) writes nothing either: the lease expires and the sweeper
+re-enqueues the job or, after ``max_attempts``, fails it. Temporary directories live under the artifact store's
+``tmp/`` and are removed on every path that returns.
+
+Torch is imported here only through ``rff_core.jobs``, inside :func:`_compute_unlearn` / :func:`_compute_train`,
+i.e. in the child that runs the job.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from service.lineage import materialize_dataset_version, materialize_model_version
+from service.security import trajectory_key
+from service.settings import Settings
+from service.storage import ArtifactStore
+from worker.claim import TRAIN, Claim, RunPlan, claim_job
+from worker.lease import Heartbeat, LeaseLost, make_owner
+from worker.problems import problem_for_exception
+from worker.progress import ProgressRecorder
+from worker.results import (
+    BaseSuperseded,
+    Written,
+    delete_blobs,
+    fail_run,
+    requeue_run,
+    write_train_results,
+    write_unlearn_results,
+)
+from worker.specs import train_options, unlearn_options
+
+__all__ = ["Outcome", "run_job"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one delivery did: ``skip`` | ``defer`` | ``failed`` | ``completed`` | ``succeeded`` | ``lost`` |
+    ``requeued``."""
+
+    action: str
+    job_id: str
+    reason: str
+    retry_in_s: float | None = None
+    output_version_id: str | None = None
+    merged: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@contextmanager
+def _work_dir(store: ArtifactStore, job_id: str) -> Iterator[Path]:
+    path = Path(tempfile.mkdtemp(prefix=f"job-{job_id}-", dir=store.root / "tmp"))
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> Outcome:
+    """Run (or decline) one delivery of job ``job_id``."""
+    claim: Claim = claim_job(settings, job_id, make_owner(task_id))
+    if claim.action != "run":
+        log.info("job %s: %s (%s)", job_id, claim.action, claim.reason)
+        return Outcome(claim.action, job_id, claim.reason, retry_in_s=claim.retry_in_s, merged=claim.merged)
+    plan = claim.plan
+    assert plan is not None
+    store = ArtifactStore(settings.resolved_artifact_root)
+    heartbeat = Heartbeat(settings, plan.group, plan.owner).start()
+    recorder = ProgressRecorder(settings, plan.group, plan.owner, heartbeat.lost)
+    try:
+        with _work_dir(store, job_id) as work:
+            recorder.phase("materializing", 0.0)
+            if plan.kind == TRAIN:
+                options = train_options(plan.config)
+                output = _compute_train(settings, store, plan, options, work, recorder)
+                recorder.phase("writing-results", 0.98)
+                heartbeat.stop()  # from here the result transaction's row locks protect the job
+                written = write_train_results(settings, store, plan, output, asdict(options), recorder.history)
+            else:
+                output = _compute_unlearn(settings, store, plan, work, recorder)
+                recorder.phase("writing-results", 0.98)
+                heartbeat.stop()
+                written = write_unlearn_results(settings, store, plan, output, recorder.history)
+        delete_blobs(store, written.doomed_blobs)
+        return _succeeded(plan, written)
+    except LeaseLost as exc:
+        log.warning("job %s: %s; writing nothing", job_id, exc)
+        return Outcome("lost", job_id, str(exc))
+    except BaseSuperseded as exc:
+        log.warning("job %s: %s; requeueing it to rebase", job_id, exc)
+        requeued = requeue_run(settings, plan, str(exc))
+        return Outcome("requeued" if requeued else "lost", job_id, str(exc), retry_in_s=0.0 if requeued else None,
+                       merged=plan.group[1:])
+    except Exception as exc:  # the job failed; SystemExit/KeyboardInterrupt (shutdown) leave it to the lease
+        log.exception("job %s failed in phase %s", job_id, recorder.current_phase)
+        error = problem_for_exception(exc, phase=recorder.current_phase,
+                                      time_limit_s=int(settings.job_time_limit_s * 0.95))
+        heartbeat.stop()
+        if fail_run(settings, plan, error):
+            return Outcome("failed", job_id, str(error["detail"]))
+        return Outcome("lost", job_id, "failed after the lease was lost; the new holder decides")
+    finally:
+        heartbeat.stop()
+
+
+def _succeeded(plan: RunPlan, written: Written) -> Outcome:
+    return Outcome("succeeded", plan.job_id, "results written", output_version_id=written.output_version_id,
+                   merged=plan.group[1:])
+
+
+def _compute_unlearn(settings: Settings, store: ArtifactStore, plan: RunPlan, work: Path,
+                     recorder: ProgressRecorder) -> Any:
+    from rff_core.jobs import UnlearnJobSpec, unlearn_job  # torch: only here, in the child
+
+    assert plan.base_version is not None
+    options = unlearn_options(plan.config, settings)
+    dataset_id = plan.dataset_version.dataset_id
+    secret = settings.secret_key
+
+    def redact(trajectory_id: str) -> str:
+        # Reports name trajectories; the database and the log keep only keyed hashes.
+        return trajectory_key(secret, dataset_id, trajectory_id)
+
+    with materialize_model_version(store, plan.base_version) as checkpoint, \
+            materialize_dataset_version(store, plan.dataset_version) as data:
+        spec = UnlearnJobSpec(checkpoint_dir=checkpoint, dataset_dir=data, forget_ids=plan.forget_ids,
+                              holdout_ids=plan.holdout_ids, method=plan.method, method_config=options.method_config,
+                              out_dir=work / "out", seed=options.seed, device=settings.device, audit=options.audit,
+                              audit_overrides=options.audit_overrides, eval_episodes=options.eval_episodes,
+                              threads=settings.worker_threads, redact=redact)
+        return unlearn_job(spec, progress=recorder)
+
+
+def _compute_train(settings: Settings, store: ArtifactStore, plan: RunPlan, options: Any, work: Path,
+                   recorder: ProgressRecorder) -> Any:
+    from rff_core.jobs import TrainJobSpec, train_job  # torch: only here, in the child
+
+    with materialize_dataset_version(store, plan.dataset_version) as data:
+        spec = TrainJobSpec(dataset_dir=data, out_dir=work / "train", steps=options.steps, seed=options.seed,
+                            device=settings.device, holdout=options.holdout,
+                            agent_overrides=options.agent_overrides, eval_episodes=options.eval_episodes,
+                            threads=settings.worker_threads)
+        return train_job(spec, progress=recorder)

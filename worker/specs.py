@@ -1,0 +1,105 @@
+"""What a job row asks for, read from ``Job.config`` and checked before any work (no torch here).
+
+``unlearn`` jobs (``Job.method`` names the unlearning method) accept either form:
+
+* the method config itself, e.g. ``{"steps": 75}`` (what a deletion request's ``method_config`` is), or
+* ``{"method_config": {...}, "seed": 0, "audit": true, "audit_overrides": {...}, "eval_episodes": 0}``, where
+  every key but ``method_config`` is optional; ``audit_overrides`` are ``rff_core.jobs.DEFAULT_AUDIT`` entries.
+
+The structured form is recognised by its ``method_config`` key (no method has a field of that name). What a job
+does not say comes from the deployment's settings: ``eval_episodes``, and the audit's ``trajauditor``,
+``shadow_count`` and ``shadow_steps`` (``RFF_AUDIT_*``), so operators size the per-request evidence in one place.
+
+``train`` jobs: ``{"steps": 1000, "seed": 0, "holdout": 0.1, "agent_overrides": {...}, "eval_episodes": 0}``,
+``steps`` required (no evaluation unless ``eval_episodes`` says so). Unknown keys are refused with the list of
+valid ones, so a typo fails the job at once instead of being silently ignored. The method config's own fields
+are checked by rff_core (the job fails with its message).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from service.settings import Settings
+
+__all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "train_options", "unlearn_options"]
+
+_UNLEARN_KEYS = ("method_config", "seed", "audit", "audit_overrides", "eval_episodes")
+_TRAIN_KEYS = ("steps", "seed", "holdout", "agent_overrides", "eval_episodes")
+
+
+class JobConfigError(ValueError):
+    """The job's config is malformed; the message names the field."""
+
+
+@dataclass(frozen=True)
+class UnlearnOptions:
+    method_config: dict[str, Any]
+    seed: int = 0
+    audit: bool = True
+    audit_overrides: dict[str, Any] = field(default_factory=dict)
+    eval_episodes: int = 0
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    steps: int
+    seed: int = 0
+    holdout: float = 0.1
+    agent_overrides: dict[str, Any] = field(default_factory=dict)
+    eval_episodes: int = 0
+
+
+def _int(config: Mapping[str, Any], key: str, default: int, *, minimum: int) -> int:
+    value = config.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise JobConfigError(f"job config field {key!r} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _mapping(config: Mapping[str, Any], key: str) -> dict[str, Any]:
+    value = config.get(key, {})
+    if not isinstance(value, Mapping):
+        raise JobConfigError(f"job config field {key!r} must be an object, got {type(value).__name__}")
+    return dict(value)
+
+
+def _check_keys(config: Mapping[str, Any], valid: tuple[str, ...], kind: str) -> None:
+    unknown = sorted(set(config) - set(valid))
+    if unknown:
+        raise JobConfigError(f"unknown {kind} job config field(s): {', '.join(unknown)}; valid: {', '.join(valid)}")
+
+
+def _audit_defaults(settings: Settings) -> dict[str, Any]:
+    return {"trajauditor": settings.audit_trajauditor, "shadow_count": settings.audit_shadow_count,
+            "shadow_steps": settings.audit_shadow_steps}
+
+
+def unlearn_options(config: Mapping[str, Any] | None, settings: Settings) -> UnlearnOptions:
+    config = dict(config or {})
+    if "method_config" not in config:
+        return UnlearnOptions(method_config=config, audit_overrides=_audit_defaults(settings),
+                              eval_episodes=settings.eval_episodes)
+    _check_keys(config, _UNLEARN_KEYS, "unlearn")
+    audit = config.get("audit", True)
+    if not isinstance(audit, bool):
+        raise JobConfigError(f"job config field 'audit' must be true or false, got {audit!r}")
+    return UnlearnOptions(method_config=_mapping(config, "method_config"), seed=_int(config, "seed", 0, minimum=0),
+                          audit=audit, audit_overrides={**_audit_defaults(settings),
+                                                        **_mapping(config, "audit_overrides")},
+                          eval_episodes=_int(config, "eval_episodes", settings.eval_episodes, minimum=0))
+
+
+def train_options(config: Mapping[str, Any] | None) -> TrainOptions:
+    config = dict(config or {})
+    _check_keys(config, _TRAIN_KEYS, "train")
+    if "steps" not in config:
+        raise JobConfigError("train job config needs 'steps' (gradient steps, an integer >= 1)")
+    holdout = config.get("holdout", 0.1)
+    if isinstance(holdout, bool) or not isinstance(holdout, int | float) or not 0.0 <= float(holdout) < 1.0:
+        raise JobConfigError(f"job config field 'holdout' must be a fraction in [0, 1), got {holdout!r}")
+    return TrainOptions(steps=_int(config, "steps", 1, minimum=1), seed=_int(config, "seed", 0, minimum=0),
+                        holdout=float(holdout), agent_overrides=_mapping(config, "agent_overrides"),
+                        eval_episodes=_int(config, "eval_episodes", 0, minimum=0))

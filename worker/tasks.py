@@ -1,0 +1,43 @@
+"""The two Celery tasks, thin on purpose: each takes IDs only and hands over to a plain function.
+
+* ``rff.run_job(job_id)`` → :func:`worker.runner.run_job`; a job deferred because its model is busy (or handed
+  back to rebase) is re-sent here with a countdown — the job row, not the message, carries the state.
+* ``rff.sweep()`` → :func:`worker.sweeper.sweep`.
+
+The job modules are imported inside the task bodies: importing them pulls in torch, which must happen in the
+prefork child, never in the parent (see :mod:`worker.app`).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from celery import Task
+
+from service.queue import RUN_JOB_TASK, SWEEP_TASK
+from service.settings import get_settings
+from worker.app import app
+
+__all__ = ["run_job", "sweep"]
+
+log = logging.getLogger(__name__)
+
+
+@app.task(name=RUN_JOB_TASK, bind=True, acks_late=True, ignore_result=True)
+def run_job(self: Task, job_id: str) -> dict[str, Any]:
+    from worker.runner import run_job as run
+
+    settings = get_settings()
+    outcome = run(settings, str(job_id), task_id=self.request.id)
+    if outcome.action in ("defer", "requeued"):
+        for job in (outcome.job_id, *(outcome.merged if outcome.action == "requeued" else ())):
+            self.apply_async(args=[job], countdown=outcome.retry_in_s or 0.0, queue=settings.long_queue)
+    return outcome.as_dict()
+
+
+@app.task(name=SWEEP_TASK, ignore_result=True)
+def sweep() -> dict[str, Any]:
+    from worker.sweeper import sweep as run_sweep
+
+    return run_sweep(get_settings()).as_dict()
