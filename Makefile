@@ -16,8 +16,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The whole story through the embedded service: serve, key, upload, train, delete, certificate, audit check.
 demo: install
-	$(BIN)/rff demo
+	$(BIN)/rff service-demo --out runs/service-demo
 
 # The service tests use the real PostgreSQL (127.0.0.1:5432) and Redis (127.0.0.1:6379); start them if down.
 services:
@@ -32,6 +33,7 @@ lint: install
 bench: install
 	$(BIN)/python benchmarks/train_throughput.py
 	$(BIN)/python benchmarks/unlearn_speed.py
+	$(BIN)/python benchmarks/api_load.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
