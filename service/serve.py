@@ -79,7 +79,7 @@ def _children(args: argparse.Namespace, settings: Settings) -> list[list[str]]:
            str(args.port), "--workers", str(args.api_workers), "--log-level", args.log_level]
     out = [api]
     if not args.no_worker:
-        out.append([py, "-m", "celery", "-A", "worker.app", "worker", "--pool", "prefork", "--concurrency",
+        out.append([py, "-m", "celery", "-A", "worker.app", "--quiet", "worker", "--pool", "prefork", "--concurrency",
                     str(args.concurrency), "-Q", f"{settings.long_queue},{settings.short_queue}", "--beat",
                     "--schedule", str(settings.data_dir / "celerybeat-schedule"), "--loglevel",
                     args.log_level.upper(), "--hostname", f"rff-embedded-{os.getpid()}@%h"])

@@ -1,0 +1,144 @@
+"""The embedded default end to end, as a user runs it: ``rff serve`` (API + prefork worker + beat, SQLite and
+the serverless broker under a temporary data dir), ``rff create-key``, then only HTTP: upload a dataset, train a
+model (a job), POST a deletion request with an Idempotency-Key, poll the job, read the certificate, check the
+audit chain, and see the forgotten ID answer 410."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from rff_core.data import Episode, TrajectoryDataset
+from rff_core.data.formats import to_npz
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _dataset() -> TrajectoryDataset:
+    rng = np.random.default_rng(1)
+    episodes = []
+    for k in range(12):
+        length = 8
+        obs = rng.standard_normal((length + 1, 17)).astype(np.float32)
+        timeouts = np.zeros(length, dtype=bool)
+        timeouts[-1] = True
+        episodes.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (length, 6)).astype(np.float32),
+                                rewards=rng.standard_normal(length).astype(np.float32), next_observations=obs[1:],
+                                terminals=np.zeros(length, dtype=bool), timeouts=timeouts, id=f"operator-7/run-{k}"))
+    return TrajectoryDataset.from_episodes("teleop", "HalfCheetah-v5", episodes)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _poll(client: httpx.Client, location: str, timeout_s: float = 240) -> dict:
+    deadline, seen = time.monotonic() + timeout_s, []
+    while time.monotonic() < deadline:
+        job = client.get(location).json()
+        seen.append((job["status"], job["phase"], job["progress"]))
+        if job["status"] in ("succeeded", "failed", "cancelled"):
+            job["_seen"] = seen
+            return job
+        time.sleep(0.3)
+    pytest.fail(f"job {location} did not finish; last states {seen[-5:]}")
+
+
+@pytest.fixture
+def served(tmp_path: Path):  # type: ignore[no-untyped-def]
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RFF_")}
+    env.update({"RFF_DATA_DIR": str(tmp_path / "svc"), "RFF_ENV": "development", "RFF_WORKER_THREADS": "1",
+                "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0", "RFF_AUDIT_SHADOW_COUNT": "1",
+                "RFF_AUDIT_SHADOW_STEPS": "2"})
+    proc = subprocess.Popen([sys.executable, "-m", "rff_core.cli", "serve", "--port", str(port)], cwd=ROOT, env=env,
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            deadline = time.monotonic() + 90
+            while time.monotonic() < deadline:
+                assert proc.poll() is None, proc.stderr.read().decode()[-3000:]  # type: ignore[union-attr]
+                try:
+                    if client.get("/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                time.sleep(0.3)
+            else:
+                pytest.fail("rff serve did not become ready")
+            key = subprocess.run([sys.executable, "-m", "rff_core.cli", "create-key", "--tenant", "e2e"], cwd=ROOT,
+                                 env=env, check=True, capture_output=True, text=True).stdout.split()[-1]
+            client.headers["Authorization"] = f"Bearer {key}"
+            yield client
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def test_embedded_service_end_to_end(served: httpx.Client, tmp_path: Path) -> None:
+    client = served
+    npz = to_npz(_dataset(), tmp_path / "teleop.npz")
+    with open(npz, "rb") as fh:
+        r = client.post("/v1/datasets", data={"format": "npz", "name": "teleop"},
+                        files={"file": ("teleop.npz", fh, "application/octet-stream")})
+    assert r.status_code == 201, r.text
+    dataset = r.json()
+    version_id = dataset["latest_version"]["id"]
+    model = client.post("/v1/models", json={"name": "arm-policy"}).json()
+    r = client.post(f"/v1/models/{model['id']}/train",
+                    json={"dataset_version_id": version_id, "steps": 6,
+                          "agent_overrides": {"hidden_dim": 16, "batch_size": 16}})
+    assert r.status_code == 202 and r.headers["location"].startswith("/v1/jobs/")
+    trained = _poll(client, r.headers["location"])
+    assert trained["status"] == "succeeded", trained.get("error")
+    before = client.get(f"/v1/models/{model['id']}/versions").json()["items"]
+    assert [v["version"] for v in before] == [1]
+
+    forget = ["operator-7/run-2", "operator-7/run-5"]
+    body = {"trajectory_ids": forget, "reason": "GDPR Art. 17: operator 7 withdrew consent",
+            "method_config": {"steps": 4, "fisher_batches": 1, "fisher_batch_size": 16, "tau_batches": 1,
+                              "td_warmup_steps": 2}}
+    idem = {"Idempotency-Key": str(uuid.uuid4())}
+    r = client.post("/v1/deletion-requests", json=body, headers=idem)
+    assert r.status_code == 202, r.text
+    accepted = r.json()
+    replay = client.post("/v1/deletion-requests", json=body, headers=idem)
+    assert replay.status_code == 202 and replay.json() == accepted and replay.headers["location"] == \
+        r.headers["location"]
+    job = _poll(client, r.headers["location"])
+    assert job["status"] == "succeeded", job.get("error")
+    assert job["progress"] == 1.0 and any(s == "running" for s, _, _ in job["_seen"])
+
+    cert = client.get(f"/v1/deletion-requests/{accepted['request_id']}/certificate").json()
+    assert cert["complete"] is True and len(cert["certificates"]) == 1
+    c = cert["certificates"][0]
+    canonical = json.dumps(c["body"], sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
+    assert hashlib.sha256(canonical).hexdigest() == c["body_sha256"]
+    assert "operator-7" not in json.dumps(c["body"])  # keyed hashes only, never the raw IDs
+    verify = client.get("/v1/audit/verify").json()
+    assert verify["ok"] is True and verify["head_seq"] >= c["audit_seq"]
+
+    versions = client.get(f"/v1/models/{model['id']}/versions").json()["items"]
+    assert sorted(v["version"] for v in versions) == [1, 2]
+    gone = client.get(f"/v1/datasets/{dataset['id']}/trajectories/{forget[0]}")
+    assert gone.status_code == 410 and gone.headers["content-type"].startswith("application/problem+json")
+    again = client.post("/v1/deletion-requests", json=body, headers={"Idempotency-Key": str(uuid.uuid4())})
+    assert again.status_code == 409 and again.headers["content-type"].startswith("application/problem+json")
