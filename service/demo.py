@@ -25,7 +25,7 @@ from typing import Any
 
 import httpx
 
-__all__ = ["run_service_demo"]
+__all__ = ["certificate_rows", "run_service_demo"]
 
 
 def _wait_ready(client: httpx.Client, proc: subprocess.Popen[bytes], timeout_s: float = 120) -> None:
@@ -72,6 +72,40 @@ def _poll(client: httpx.Client, location: str, label: str) -> dict[str, Any]:
 def _table(rows: list[tuple[str, str]]) -> str:
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def certificate_rows(body: dict[str, Any], verify: dict[str, Any], forgotten_now: str) -> list[tuple[str, str]]:
+    """The certificate's evidence as (label, value) rows for the terminal."""
+    audits = {(a["auditor"], a["subject"]): a for a in body.get("auditors", [])}
+    returns = {e["subject"]: e for e in body.get("evaluations", [])}
+
+    def rate(auditor: str, subject: str) -> str:
+        a = audits.get((auditor, subject))
+        return "—" if a is None or a.get("positive_rate") is None else f"{100 * a['positive_rate']:.0f}%"
+
+    def ret(subject: str) -> str:
+        e = returns.get(subject)
+        return "—" if e is None else f"{e['mean_return']:.0f} (normalised {e['mean_normalized']:.1f})"
+
+    model, data, unl = body["model"], body["dataset"], body["unlearning"]
+    return [
+        ("request", f"{body['deletion_request']['id']}: {body['deletion_request']['reason']}"),
+        ("trajectories", f"{len(body['trajectories']['erased_by_this_job'])} erased (keyed hashes only)"),
+        ("method", f"{body['method']['name']}, {unl['gradient_steps']} gradient steps, {unl['wall_time_s']:.1f} s, "
+                   f"{len(unl['adjustments'])} stabiliser adjustments"),
+        ("model version", f"v{model['before']['version']} {model['before']['weights_sha256'][:16]}… → "
+                          f"v{model['after']['version']} {model['after']['weights_sha256'][:16]}…"),
+        ("dataset version", f"v{data['before']['version']} ({data['before']['num_trajectories']} traj.) → "
+                            f"v{data['after']['version']} ({data['after']['num_trajectories']} traj.)"),
+        ("TrajAuditor on D_f", f"{rate('trajauditor', 'before')} → {rate('trajauditor', 'after')} positive"),
+        ("policy audit on D_f", f"{rate('policy_membership', 'before')} → {rate('policy_membership', 'after')} "
+                                "positive"),
+        ("return", f"{ret('before')} → {ret('after')}"),
+        ("chain position", f"event {body['audit_event']['seq']}, hash {body['audit_event']['hash'][:16]}…"),
+        ("forgotten ID now", forgotten_now),
+        ("audit chain", f"{'intact' if verify.get('ok') else 'BROKEN'}, {verify.get('checked')} events, head "
+                        f"{str(verify.get('head_hash'))[:16]}…"),
+    ]
 
 
 def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, forget: int = 3) -> int:
@@ -145,17 +179,13 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
     timings["total_s"] = time.perf_counter() - t_start
-    print(json.dumps(cert, indent=2, sort_keys=True)[:6000])
-    print()
-    body_cert = cert.get("body", cert)
-    rows = [("train job", f"{train['id']} ({train.get('attempts', 1)} attempt)"),
-            ("unlearning job", f"{job['id']} → model version {job.get('result', {}).get('output_version_id')}"),
-            ("weights before", str(body_cert.get("weights_sha256_before", body_cert.get("before", {})))),
-            ("weights after", str(body_cert.get("weights_sha256_after", body_cert.get("after", {})))),
-            ("forgotten ID now", f"{after.status_code} {after.json().get('title', '')}"),
-            ("audit chain", f"{'intact' if verify.get('ok') else 'BROKEN'}, {verify.get('checked')} events, head "
-                            f"{str(verify.get('head_hash'))[:16]}…"),
-            ("timings", ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))]
+    body = cert["certificates"][0]["body"]
+    print(f"\nDeletion certificate {body['certificate_id']} ({body['format']}; full JSON in "
+          f"{out / 'service_demo_results.json'})")
+    rows = certificate_rows(body, verify, f"{after.status_code} {after.json().get('title', '')}")
+    rows += [("train job", f"{train['id']} ({train.get('attempts', 1)} attempt)"),
+             ("unlearning job", f"{job['id']} ({job.get('attempts', 1)} attempt)"),
+             ("timings (s)", ", ".join(f"{k.removesuffix('_s')} {v:.0f}" for k, v in timings.items()))]
     print(_table(rows))
     (out / "service_demo_results.json").write_text(json.dumps({"certificate": cert, "verify": verify,
                                                                "timings": timings}, indent=2, sort_keys=True))
