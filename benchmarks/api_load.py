@@ -179,7 +179,13 @@ def _rss_mb(pid: int) -> tuple[float, bool]:
 _WRK_LUA = """
 local ids = {%s}
 local counter = 0
-local thread_tag = tostring(math.random(1, 1e9))
+local threads = 0
+-- setup() runs in the main state once per thread: give each thread its own tag (math.random is not seeded per
+-- thread, so random tags would collide and turn requests into idempotency conflicts).
+function setup(thread)
+  threads = threads + 1
+  thread:set("thread_tag", "t" .. threads .. "-" .. os.time())
+end
 request = function()
   counter = counter + 1
   local id = ids[math.random(1, #ids)]
@@ -240,10 +246,10 @@ async def _python_load(port: int, key: str, ids: list[str], seconds: int, connec
 def _enqueue_to_start(env: dict[str, str], settings: Any, samples: int, work: Path) -> dict[str, Any]:
     """Latency from enqueue to the worker's claim, with real train jobs on a 2-step tiny agent."""
     from service.db import session_scope
-    from service.models import Job, Model, ModelVersion
+    from service.models import Job, Model, ModelVersion, utcnow
     from service.queue import enqueue_job
 
-    worker = subprocess.Popen([sys.executable, "-m", "celery", "-A", "worker.app", "worker", "--pool", "prefork",
+    worker = subprocess.Popen([sys.executable, "-m", "celery", "-A", "worker.app", "--quiet", "worker", "--pool", "prefork",
                                "--concurrency", "1", "-Q", f"{settings.long_queue},{settings.short_queue}",
                                "--loglevel", "WARNING", "--hostname", f"bench-{uuid.uuid4().hex[:6]}@%h"],
                               env=env, cwd=ROOT, start_new_session=True)
@@ -258,7 +264,8 @@ def _enqueue_to_start(env: dict[str, str], settings: Any, samples: int, work: Pa
             with session_scope(settings) as s:
                 job = Job(tenant_id=tenant_id, kind="train", model_id=model_id, dataset_version_id=dv_id,
                           method="train", config={"steps": 1, "seed": 0, "agent_overrides": {"hidden_dim": 8,
-                                                                                             "batch_size": 8}})
+                                                                                             "batch_size": 8}},
+                          enqueued_at=utcnow())
                 s.add(job)
                 s.flush()
                 job_id = job.id
@@ -327,6 +334,7 @@ def main() -> int:
         redis.Redis.from_url(REDIS_URL).flushdb()
         results["enqueue_to_start"]["redis"] = _enqueue_to_start(env, settings, args.samples, work)
         emb_dir = work / "embedded"
+        emb_dir.mkdir(parents=True, exist_ok=True)
         emb = Settings(env="test", data_dir=emb_dir, database_url=db_url, secret_key=SECRET,
                        artifact_root=work / "svc" / "artifacts")
         emb_env = {**env, "RFF_DATA_DIR": str(emb_dir)}

@@ -13,6 +13,11 @@ show on its own is a wholesale rewrite by someone who holds the database: publis
 certificate) to anchor it externally.
 
 Trajectory IDs appear only as keyed hashes (:func:`service.security.trajectory_key`).
+
+The head lock serialises every appender until its transaction commits, so a hot path should hold it as briefly
+as possible: ``append_event(..., defer=True)`` queues the event on the session and appends it (with every other
+deferred event of the transaction) just before the commit, so the lock covers only those inserts and the commit.
+Use it where the caller does not need the event's seq or hash.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import event, select
 from sqlalchemy.orm import Session
 
 from service.models import AuditChainHead, AuditEvent, new_id, utcnow
@@ -59,8 +64,49 @@ def append_event(
     model_version_id: str | None = None,
     request_id: str | None = None,
     job_id: str | None = None,
+    defer: bool = False,
+) -> AuditEvent | None:
+    """Append one event in the caller's transaction (it becomes visible, with the new head, at commit).
+
+    With ``defer`` the event is appended just before the commit (see the module docstring) and None is returned.
+    """
+    fields = {"tenant_id": tenant_id, "event_type": event_type, "actor": actor, "payload": payload,
+              "trajectory_keys": tuple(trajectory_keys), "model_id": model_id, "model_version_id": model_version_id,
+              "request_id": request_id, "job_id": job_id}
+    if defer:
+        session.info.setdefault(_DEFERRED, []).append(fields)
+        return None
+    return _append(session, **fields)
+
+
+_DEFERRED = "rff_audit_deferred"
+
+
+@event.listens_for(Session, "before_commit")
+def _append_deferred(session: Session) -> None:
+    pending = session.info.pop(_DEFERRED, None)
+    for fields in pending or ():
+        _append(session, **fields)
+
+
+@event.listens_for(Session, "after_rollback")
+def _drop_deferred(session: Session) -> None:
+    session.info.pop(_DEFERRED, None)
+
+
+def _append(
+    session: Session,
+    *,
+    tenant_id: str,
+    event_type: str,
+    actor: str,
+    payload: dict[str, Any] | None,
+    trajectory_keys: Iterable[str],
+    model_id: str | None,
+    model_version_id: str | None,
+    request_id: str | None,
+    job_id: str | None,
 ) -> AuditEvent:
-    """Append one event in the caller's transaction (it becomes visible, with the new head, at commit)."""
     head = session.execute(
         select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update()
     ).scalar_one_or_none()

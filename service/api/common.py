@@ -181,7 +181,7 @@ def enqueue_committed(state: AppState, jobs: Sequence[Job]) -> list[str]:
             continue
         state.metrics.enqueued.labels(job.kind).inc()
         sent.append(job.id)
-    if sent:
+    if any(job.id in sent and job.enqueued_at is None for job in jobs):
         # Only this column: the worker may already be updating the row's other columns.
         with session_scope(state.settings) as session:
             session.execute(update(Job).where(Job.id.in_(sent), Job.enqueued_at.is_(None))

@@ -314,7 +314,9 @@ def test_enqueue_failure_still_accepts_and_leaves_the_job_for_the_sweeper(db, tm
     assert r.status_code == 202
     with session_scope(db) as s:
         job = s.get(Job, r.json()["jobs"][0]["id"])
-        assert job.status == "pending" and job.enqueued_at is None
+        # committed and pending, stamped at commit: the sweeper re-sends it once enqueue_grace_s has passed, as
+        # for any lost message (tests/worker/test_worker_sweeper.py)
+        assert job.status == "pending" and job.enqueued_at is not None and job.started_at is None
     assert 'rff_job_enqueue_failures_total{kind="unlearn"} 1.0' in client.get("/metrics").text
 
 

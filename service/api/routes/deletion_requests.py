@@ -62,6 +62,7 @@ from service.models import (
     ModelVersion,
     Trajectory,
     TrajectoryStatus,
+    utcnow,
 )
 from service.problems import ProblemError
 from service.security import trajectory_key
@@ -210,6 +211,9 @@ def _create(session: Session, settings: Settings, principal: Principal,
     resolved = list({t.id: t for t in _resolve(session, settings, principal, body)}.values())
     versions, found, not_held = _versions(session, principal, body, resolved)
 
+    # Stamped in this transaction (saves a second commit per request): if the send after the commit fails, the
+    # sweeper re-sends the job once enqueue_grace_s has passed, exactly as for a message lost later.
+    now = utcnow()
     request = DeletionRequest(tenant_id=principal.tenant_id, api_key_id=principal.key_id, reason=body.reason,
                               selector=None if body.selector is None else body.selector.model_dump(mode="json"),
                               model_id=body.model_id, method=body.method, method_config=dict(body.method_config or {}),
@@ -219,13 +223,14 @@ def _create(session: Session, settings: Settings, principal: Principal,
     session.add_all([DeletionRequestTrajectory(request_id=request.id, trajectory_id=t.id) for t in found])
     jobs = [Job(tenant_id=principal.tenant_id, kind="unlearn", deletion_request_id=request.id, model_id=v.model_id,
                 base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
-                config=dict(body.method_config or {}), status=JobStatus.PENDING, phase="queued")
+                config=dict(body.method_config or {}), status=JobStatus.PENDING, phase="queued",
+                enqueued_at=now)
             for v in versions]
     session.add_all(jobs)
     session.flush()
     append_event(session, tenant_id=principal.tenant_id, event_type="deletion_request.received",
                  actor=principal.actor, request_id=request.id, model_id=body.model_id,
-                 trajectory_keys=[t.id_key for t in found],
+                 trajectory_keys=[t.id_key for t in found], defer=True,
                  payload={"method": body.method, "method_config": request.method_config,
                           "selector": request.selector, "dataset_id": body.dataset_id,
                           "num_trajectories": len(found), "not_held_count": len(not_held),
@@ -234,7 +239,7 @@ def _create(session: Session, settings: Settings, principal: Principal,
     for job in jobs:
         append_event(session, tenant_id=principal.tenant_id, event_type="job.created", actor=principal.actor,
                      request_id=request.id, job_id=job.id, model_id=job.model_id,
-                     model_version_id=job.base_version_id,
+                     model_version_id=job.base_version_id, defer=True,
                      payload={"kind": "unlearn", "method": job.method, "dataset_version_id": job.dataset_version_id})
     not_held_ids = list(dict.fromkeys(t.external_id or t.id_key for t in not_held))
     accepted = DeletionRequestAccepted(
