@@ -80,6 +80,25 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "service-unavailable": ("Service unavailable", "A dependency (database or broker) is not reachable."),
     "internal-error": ("Internal server error",
                        "An unexpected error; it was logged under 'request_id'. Retrying may help."),
+    # What a job can end with (stored in the job's ``error`` by the worker, served by GET /v1/jobs/{id}).
+    "invalid-job-config": ("Invalid job configuration",
+                           "A field of the job's method or training config is unknown or out of range; the detail "
+                           "names it. Submit a new request with a valid config."),
+    "job-input-rejected": ("The job's inputs were rejected",
+                           "rff_core refused the inputs (e.g. a request naming every trajectory the model was "
+                           "trained on); the detail says why."),
+    "job-error": ("The job failed", "An unexpected error inside the job; nothing was written. The detail names it."),
+    "job-timeout": ("The job exceeded its time limit",
+                    "The job ran past RFF_JOB_TIME_LIMIT_S (soft limit: 95 %) and was stopped; nothing was written."),
+    "job-lease-expired": ("The job's worker stopped too many times",
+                          "The worker running the job died RFF_MAX_ATTEMPTS times (killed, out of memory); the job "
+                          "is not retried again."),
+    "model-has-no-version": ("The model has no version to start from",
+                             "Unlearning needs a trained or registered model version."),
+    "training-data-purged": ("The model's training data was purged",
+                             "The dataset version the model was trained on no longer exists, so it cannot be "
+                             "unlearned; retrain it on the current dataset version."),
+    "unknown-job-kind": ("Unknown job kind", "The job row names a kind the worker does not run."),
 }
 
 

@@ -11,21 +11,16 @@ from typing import Any
 
 from celery.exceptions import SoftTimeLimitExceeded
 
+from service.problems import PROBLEM_TYPES
 from worker.specs import JobConfigError
 
-__all__ = ["JOB_PROBLEMS", "poison_problem", "problem", "problem_for_exception"]
+__all__ = ["JOB_PROBLEMS", "JOB_PROBLEM_SLUGS", "poison_problem", "problem", "problem_for_exception"]
 
-JOB_PROBLEMS: dict[str, str] = {
-    "invalid-job-config": "Invalid job configuration",
-    "job-input-rejected": "The job's inputs were rejected",
-    "job-error": "The job failed",
-    "job-timeout": "The job exceeded its time limit",
-    "job-lease-expired": "The job's worker stopped too many times",
-    "model-has-no-version": "The model has no version to start from",
-    "training-data-purged": "The model's training data was purged",
-    "unknown-job-kind": "Unknown job kind",
-}
-"""slug → title of every problem a job can end with."""
+JOB_PROBLEM_SLUGS = ("invalid-job-config", "job-input-rejected", "job-error", "job-timeout", "job-lease-expired",
+                     "model-has-no-version", "training-data-purged", "unknown-job-kind")
+JOB_PROBLEMS: dict[str, str] = {slug: PROBLEM_TYPES[slug][0] for slug in JOB_PROBLEM_SLUGS}
+"""slug → title of every problem a job can end with (titles and descriptions live in service.problems, which
+the API serves at ``/problems/<slug>``)."""
 
 
 def problem(slug: str, detail: str, **extensions: Any) -> dict[str, Any]:
