@@ -1,0 +1,46 @@
+"""docker-compose.yml and the Dockerfile describe the production shape with names that exist in the code: the
+API factory, the Celery app, the queues of the settings, the `rff migrate` command (no Docker engine here, so
+the files are checked, not run)."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import yaml
+
+from rff_core.cli import build_parser
+from service.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _compose() -> dict:
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def test_compose_has_the_production_services_wired_to_real_code() -> None:
+    services = _compose()["services"]
+    assert {"postgres", "redis", "migrate", "api", "worker", "worker-short", "flower"} <= set(services)
+    settings = Settings(_env_file=None)
+    api = services["api"]["command"]
+    module, factory = api[api.index("--factory") + 1].split(":")
+    assert callable(getattr(importlib.import_module(module), factory))
+    for name, queue in (("worker", settings.long_queue), ("worker-short", settings.short_queue)):
+        cmd = services[name]["command"]
+        assert cmd[cmd.index("-A") + 1] == "worker.app" and cmd[cmd.index("-Q") + 1] == queue
+    assert "--beat" in services["worker-short"]["command"]  # the sweeper's schedule runs somewhere
+    assert services["migrate"]["command"] == ["rff", "migrate"]
+    assert build_parser().parse_args(["migrate"]).func.__name__ == "_cmd_migrate"
+    env = services["api"]["environment"]
+    assert env["RFF_ENV"] == "production" and env["RFF_DATABASE_URL"].startswith("postgresql+psycopg://")
+    assert "noeviction" in services["redis"]["command"]  # kombu's bindings must never be evicted
+    for name in ("api", "worker", "worker-short"):
+        assert services[name]["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
+
+
+def test_dockerfile_pins_torch_before_the_project() -> None:
+    text = (ROOT / "Dockerfile").read_text()
+    assert text.index("torch==2.13.0") < text.index('pip install ".[')
+    for package in ("rff_core", "service", "worker", "migrations"):
+        assert f"COPY {package} {package}" in text
