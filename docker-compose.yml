@@ -46,7 +46,7 @@ services:
 
   migrate:
     <<: *rff
-    command: ["rff", "migrate"]
+    command: ["rff-service", "migrate"]
     depends_on:
       postgres:
         condition: service_healthy

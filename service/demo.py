@@ -123,13 +123,13 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
     timings: dict[str, float] = {}
 
     print(f"[1/6] starting the embedded service on 127.0.0.1:{port} (state in {state})")
-    proc = subprocess.Popen([sys.executable, "-m", "rff_core.cli", "serve", "--port", str(port)], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "service.serve", "serve", "--port", str(port)], env=env,
                             start_new_session=True)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
             _wait_ready(client, proc)
             print("[2/6] creating a tenant and an admin API key")
-            key = subprocess.run([sys.executable, "-m", "rff_core.cli", "create-key", "--tenant", "demo"], env=env,
+            key = subprocess.run([sys.executable, "-m", "service.serve", "create-key", "--tenant", "demo"], env=env,
                                  check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
             client.headers["Authorization"] = f"Bearer {key}"
 

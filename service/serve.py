@@ -177,7 +177,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="rff-service")
+    parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, migrate, "
+                                     "create-key, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -65,7 +65,7 @@ def served(tmp_path: Path):  # type: ignore[no-untyped-def]
     env.update({"RFF_DATA_DIR": str(tmp_path / "svc"), "RFF_ENV": "development", "RFF_WORKER_THREADS": "1",
                 "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0", "RFF_AUDIT_SHADOW_COUNT": "1",
                 "RFF_AUDIT_SHADOW_STEPS": "2"})
-    proc = subprocess.Popen([sys.executable, "-m", "rff_core.cli", "serve", "--port", str(port)], cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "service.serve", "serve", "--port", str(port)], cwd=ROOT, env=env,
                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
@@ -80,7 +80,7 @@ def served(tmp_path: Path):  # type: ignore[no-untyped-def]
                 time.sleep(0.3)
             else:
                 pytest.fail("rff serve did not become ready")
-            key = subprocess.run([sys.executable, "-m", "rff_core.cli", "create-key", "--tenant", "e2e"], cwd=ROOT,
+            key = subprocess.run([sys.executable, "-m", "service.serve", "create-key", "--tenant", "e2e"], cwd=ROOT,
                                  env=env, check=True, capture_output=True, text=True).stdout.split()[-1]
             client.headers["Authorization"] = f"Bearer {key}"
             yield client

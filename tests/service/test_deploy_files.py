@@ -4,12 +4,14 @@ the files are checked, not run)."""
 
 from __future__ import annotations
 
+import argparse
 import importlib
 from pathlib import Path
 
 import yaml
 
 from rff_core.cli import build_parser
+from service.serve import register
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -30,8 +32,11 @@ def test_compose_has_the_production_services_wired_to_real_code() -> None:
         cmd = services[name]["command"]
         assert cmd[cmd.index("-A") + 1] == "worker.app" and cmd[cmd.index("-Q") + 1] == queue
     assert "--beat" in services["worker-short"]["command"]  # the sweeper's schedule runs somewhere
-    assert services["migrate"]["command"] == ["rff", "migrate"]
-    assert build_parser().parse_args(["migrate"]).func.__name__ == "_cmd_migrate"
+    assert services["migrate"]["command"] == ["rff-service", "migrate"]
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    assert parser.parse_args(["migrate"]).func.__name__ == "_cmd_migrate"
+    assert build_parser().parse_args(["migrate"]).func.__name__ == "_cmd_migrate"  # `rff migrate` too
     env = services["api"]["environment"]
     assert env["RFF_ENV"] == "production" and env["RFF_DATABASE_URL"].startswith("postgresql+psycopg://")
     assert "noeviction" in services["redis"]["command"]  # kombu's bindings must never be evicted
