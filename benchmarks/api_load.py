@@ -249,8 +249,8 @@ def _enqueue_to_start(env: dict[str, str], settings: Any, samples: int, work: Pa
     from service.models import Job, Model, ModelVersion, utcnow
     from service.queue import enqueue_job
 
-    worker = subprocess.Popen([sys.executable, "-m", "celery", "-A", "worker.app", "--quiet", "worker", "--pool", "prefork",
-                               "--concurrency", "1", "-Q", f"{settings.long_queue},{settings.short_queue}",
+    worker = subprocess.Popen([sys.executable, "-m", "celery", "-A", "worker.app", "--quiet", "worker", "--pool",
+                               "prefork", "--concurrency", "1", "-Q", f"{settings.long_queue},{settings.short_queue}",
                                "--loglevel", "WARNING", "--hostname", f"bench-{uuid.uuid4().hex[:6]}@%h"],
                               env=env, cwd=ROOT, start_new_session=True)
     try:
