@@ -28,7 +28,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from sqlalchemy import event, select
+from sqlalchemy import event, insert, select
 from sqlalchemy.orm import Session
 
 from service.models import AuditChainHead, AuditEvent, new_id, utcnow
@@ -85,8 +85,8 @@ _DEFERRED = "rff_audit_deferred"
 @event.listens_for(Session, "before_commit")
 def _append_deferred(session: Session) -> None:
     pending = session.info.pop(_DEFERRED, None)
-    for fields in pending or ():
-        _append(session, **fields)
+    if pending:
+        _append_many(session, pending)
 
 
 @event.listens_for(Session, "after_rollback")
@@ -94,47 +94,54 @@ def _drop_deferred(session: Session) -> None:
     session.info.pop(_DEFERRED, None)
 
 
-def _append(
-    session: Session,
-    *,
-    tenant_id: str,
-    event_type: str,
-    actor: str,
-    payload: dict[str, Any] | None,
-    trajectory_keys: Iterable[str],
-    model_id: str | None,
-    model_version_id: str | None,
-    request_id: str | None,
-    job_id: str | None,
-) -> AuditEvent:
+def _lock_head(session: Session) -> AuditChainHead:
+    # populate_existing: a head loaded by an earlier transaction of this session must not be trusted.
     head = session.execute(
-        select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update()
+        select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update().execution_options(
+            populate_existing=True)
     ).scalar_one_or_none()
     if head is None:  # a database created without the migration's seed row (tests on create_all)
         head = AuditChainHead(chain=CHAIN, last_seq=0, last_hash=GENESIS)
         session.add(head)
         session.flush()
-    # Normalise through JSON so the hashed value is exactly what the database gives back.
-    clean_payload = json.loads(canonical_json(payload or {}))
-    event = AuditEvent(
-        seq=head.last_seq + 1,
-        id=new_id(),
-        tenant_id=tenant_id,
-        created_at=utcnow().isoformat(timespec="microseconds"),
-        event_type=event_type,
-        actor=actor,
-        model_id=model_id,
-        model_version_id=model_version_id,
-        request_id=request_id,
-        job_id=job_id,
-        trajectory_keys=sorted(set(trajectory_keys)),
-        payload=clean_payload,
-        prev_hash=head.last_hash,
-    )
-    event.hash = event_hash(_row_fields(event))
+    return head
+
+
+def _chained_row(head: AuditChainHead, fields: dict[str, Any]) -> dict[str, Any]:
+    """The next event's column values after ``head`` (hash included); advances ``head`` in memory."""
+    row: dict[str, Any] = {
+        "seq": head.last_seq + 1,
+        "id": new_id(),
+        "tenant_id": fields["tenant_id"],
+        "created_at": utcnow().isoformat(timespec="microseconds"),
+        "event_type": fields["event_type"],
+        "actor": fields["actor"],
+        "model_id": fields["model_id"],
+        "model_version_id": fields["model_version_id"],
+        "request_id": fields["request_id"],
+        "job_id": fields["job_id"],
+        "trajectory_keys": sorted(set(fields["trajectory_keys"])),
+        # Normalise through JSON so the hashed value is exactly what the database gives back.
+        "payload": json.loads(canonical_json(fields["payload"] or {})),
+        "prev_hash": head.last_hash,
+    }
+    row["hash"] = event_hash(row)
+    head.last_seq, head.last_hash = row["seq"], row["hash"]
+    return row
+
+
+def _append_many(session: Session, pending: Sequence[dict[str, Any]]) -> None:
+    """Append the deferred events under one head lock: one multi-row INSERT, one UPDATE of the head (at the
+    commit's flush), so the lock is held for three round trips whatever the number of events."""
+    head = _lock_head(session)
+    rows = [_chained_row(head, fields) for fields in pending]
+    session.execute(insert(AuditEvent.__table__), rows)  # Core: one INSERT even when columns are None
+
+
+def _append(session: Session, **fields: Any) -> AuditEvent:
+    head = _lock_head(session)
+    event = AuditEvent(**_chained_row(head, fields))
     session.add(event)
-    head.last_seq = event.seq
-    head.last_hash = event.hash
     session.flush()
     return event
 

@@ -54,10 +54,13 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 
         return engine
     if "poolclass" not in kwargs:
-        # As many connections as the API's worker threads (anyio's default limiter: 40), so a request never waits
-        # for the pool; connections are recycled rather than pinged on every checkout (a round trip each).
-        kwargs.setdefault("pool_size", 20)
-        kwargs.setdefault("max_overflow", 20)
+        # As many pooled connections as the API's worker threads (anyio's default limiter: 40), so a request never
+        # waits for the pool. They must be kept, not overflow: an overflow connection is closed when returned, so
+        # under load every request beyond pool_size paid a new connection (a PostgreSQL backend fork). The pool
+        # opens connections lazily, so a lightly used process (a worker) keeps few. Connections are recycled
+        # rather than pinged on every checkout (a round trip each).
+        kwargs.setdefault("pool_size", 40)
+        kwargs.setdefault("max_overflow", 10)
         kwargs.setdefault("pool_recycle", 1800)
     return create_engine(url, **kwargs)
 

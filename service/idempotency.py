@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.db import session_scope
+from service.db import get_engine, is_sqlite, session_scope
 from service.models import IdempotencyKey, utcnow
 from service.problems import ProblemError
 from service.security import canonical_json
@@ -94,15 +94,25 @@ def _replay_or_refuse(row: IdempotencyKey, route: str, fp: str) -> StoredRespons
     return None
 
 
+def _insert_claim(settings: Settings, values: dict[str, Any]) -> None:
+    """Insert a claim row, committed on its own. On PostgreSQL a single autocommitted statement (one round trip
+    instead of BEGIN, INSERT, COMMIT); SQLite keeps the session's BEGIN IMMEDIATE transaction."""
+    if is_sqlite(settings.resolved_database_url):
+        with session_scope(settings) as session:
+            session.execute(insert(IdempotencyKey), [values])
+        return
+    with get_engine(settings).connect() as conn:
+        conn.execution_options(isolation_level="AUTOCOMMIT").execute(insert(IdempotencyKey), [values])
+
+
 def claim(settings: Settings, *, tenant_id: str, key: str, route: str, fp: str) -> StoredResponse | None:
     """Claim ``key`` for this request. Returns the stored response to replay, or None when the caller may run.
 
     Raises 422 (key reused with another request) or 409 (same request still in flight).
     """
     try:
-        with session_scope(settings) as session:
-            session.add(IdempotencyKey(tenant_id=tenant_id, key=key, route=route, fingerprint=fp, completed=False))
-            session.flush()
+        _insert_claim(settings, {"tenant_id": tenant_id, "key": key, "route": route, "fingerprint": fp,
+                                 "completed": False, "created_at": utcnow()})
         return None
     except IntegrityError:
         pass

@@ -72,6 +72,7 @@ __all__ = [
     "Resolution",
     "collect_garbage",
     "current_versions_holding",
+    "current_versions_holding_rows",
     "dataset_version_members",
     "extract_archive",
     "forget_ids_for_job",
@@ -274,11 +275,16 @@ def register_dataset_version(
 
 def is_member(trajectory: Trajectory, version: DatasetVersion, versions: dict[str, int]) -> bool:
     """Membership rule of the module docstring; ``versions`` maps dataset-version ids to their numbers."""
-    if trajectory.dataset_id != version.dataset_id:
+    return _holds(trajectory, version.dataset_id, version.version, versions)
+
+
+def _holds(trajectory: Trajectory, dataset_id: str, number: int, versions: dict[str, int]) -> bool:
+    """:func:`is_member` for version ``number`` of ``dataset_id``, without a loaded DatasetVersion row."""
+    if trajectory.dataset_id != dataset_id:
         return False
-    if versions[trajectory.added_in_version_id] > version.version:
+    if versions[trajectory.added_in_version_id] > number:
         return False
-    return trajectory.deleted_in_version_id is None or versions[trajectory.deleted_in_version_id] > version.version
+    return trajectory.deleted_in_version_id is None or versions[trajectory.deleted_in_version_id] > number
 
 
 def _version_numbers(session: Session, dataset_id: str) -> dict[str, int]:
@@ -361,24 +367,49 @@ def current_versions_holding(session: Session, *, tenant_id: str, trajectories: 
                              model_id: str | None = None) -> list[ModelVersion]:
     """The newest version of each of the tenant's models (or of ``model_id``) whose dataset version holds any of
     ``trajectories``."""
+    return [v for v, _ in current_versions_holding_rows(session, tenant_id=tenant_id, trajectories=trajectories,
+                                                        model_id=model_id)]
+
+
+def current_versions_holding_rows(session: Session, *, tenant_id: str, trajectories: Iterable[Trajectory],
+                                  model_id: str | None = None) -> list[tuple[ModelVersion, list[Trajectory]]]:
+    """:func:`current_versions_holding`, each version with the rows of ``trajectories`` its dataset version holds.
+
+    One query (instead of three per model): every version of the trajectories' datasets, each outer-joined with
+    the newest version of the tenant's models trained on it; membership is then checked in Python with
+    :func:`is_member`'s rule, on the rows as the caller holds them.
+    """
     by_dataset: dict[str, list[Trajectory]] = {}
     for t in trajectories:
         by_dataset.setdefault(t.dataset_id, []).append(t)
-    query = select(Model).where(Model.tenant_id == tenant_id)
+    if not by_dataset:
+        return []
+    newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
+              .group_by(ModelVersion.model_id).subquery())
+    current = (select(ModelVersion.id).join(newest, (ModelVersion.model_id == newest.c.model_id)
+                                            & (ModelVersion.version == newest.c.v))
+               .join(Model, Model.id == ModelVersion.model_id).where(Model.tenant_id == tenant_id))
     if model_id is not None:
-        query = query.where(Model.id == model_id)
-    out = []
-    for model in session.execute(query.order_by(Model.created_at)).scalars():
-        newest = newest_model_version(session, model.id)
-        if newest is None or newest.dataset_version_id is None:
+        current = current.where(Model.id == model_id)
+    rows = session.execute(
+        select(DatasetVersion.id, DatasetVersion.dataset_id, DatasetVersion.version, ModelVersion, Model.created_at)
+        .select_from(DatasetVersion)
+        .outerjoin(ModelVersion, (ModelVersion.dataset_version_id == DatasetVersion.id)
+                   & ModelVersion.id.in_(current.scalar_subquery()))
+        .outerjoin(Model, Model.id == ModelVersion.model_id)
+        .where(DatasetVersion.dataset_id.in_(list(by_dataset)))).all()
+    numbers: dict[str, dict[str, int]] = {}
+    for dv_id, ds_id, number, _, _ in rows:
+        numbers.setdefault(ds_id, {})[dv_id] = number
+    found = []
+    for _, ds_id, number, version, created_at in rows:
+        if version is None:
             continue
-        dv = session.get(DatasetVersion, newest.dataset_version_id)
-        if dv is None or dv.dataset_id not in by_dataset:
-            continue
-        numbers = _version_numbers(session, dv.dataset_id)
-        if any(is_member(t, dv, numbers) for t in by_dataset[dv.dataset_id]):
-            out.append(newest)
-    return out
+        held = [t for t in by_dataset[ds_id] if _holds(t, ds_id, number, numbers[ds_id])]
+        if held:
+            found.append((created_at, version.model_id, version, held))
+    found.sort(key=lambda f: (f[0], f[1]))  # the models' creation order, as before
+    return [(version, held) for _, _, version, held in found]
 
 
 def validate_checkpoint_dir(directory: Path) -> dict[str, Any]:

@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from service.api.pagination import PageTokenCodec, effective_page_size
 from service.auth import Principal, authenticate
-from service.db import get_sessionmaker
+from service.db import get_sessionmaker, is_sqlite
 from service.metrics import Metrics
 from service.problems import ProblemError
 from service.queue import Enqueue
@@ -108,6 +108,10 @@ def get_principal(
         detail = ("The Authorization header must use the Bearer scheme ('Authorization: Bearer <key>')."
                   if authorization else "No API key: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'.")
         raise ProblemError(401, "unauthenticated", detail, headers=_CHALLENGE)
+    if not is_sqlite(settings.resolved_database_url):
+        # A lone SELECT needs no transaction: autocommit saves the BEGIN and ROLLBACK round trips. The
+        # connection goes back to the pool (isolation reset) at the rollback below.
+        session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
     principal = authenticate(session, settings, raw.strip())
     # End the read transaction now: on SQLite every transaction takes the write lock (BEGIN IMMEDIATE), and a
     # route may open its own transactions (idempotency claim, enqueue stamp) while this session sits idle.

@@ -53,7 +53,6 @@ from service.models import (
     AuditChainHead,
     Certificate,
     Dataset,
-    DatasetVersion,
     DeletionRequest,
     DeletionRequestTrajectory,
     Job,
@@ -62,6 +61,7 @@ from service.models import (
     ModelVersion,
     Trajectory,
     TrajectoryStatus,
+    new_id,
     utcnow,
 )
 from service.problems import ProblemError
@@ -149,26 +149,15 @@ def _resolve(session: Session, settings: Settings, principal: Principal,
     return live
 
 
-def _held(session: Session, versions: Sequence[ModelVersion], found: Sequence[Trajectory]) -> set[str]:
-    """IDs of the rows in ``found`` that some version's dataset version holds."""
-    held: set[str] = set()
-    for v in versions:
-        dv = session.get(DatasetVersion, v.dataset_version_id) if v.dataset_version_id else None
-        if dv is None:
-            continue
-        numbers = dict(session.execute(select(DatasetVersion.id, DatasetVersion.version).where(
-            DatasetVersion.dataset_id == dv.dataset_id)).tuples().all())
-        held.update(t.id for t in found if lineage.is_member(t, dv, numbers))
-    return held
-
-
 def _versions(session: Session, principal: Principal, body: DeletionRequestCreate, found: Sequence[Trajectory]
               ) -> tuple[list[ModelVersion], list[Trajectory], list[Trajectory]]:
     """The model versions to unlearn, the trajectory rows the request covers, and the rows none of the versions
     holds (copies of a named ID in data no current model version is trained on)."""
-    versions = lineage.current_versions_holding(session, tenant_id=principal.tenant_id, trajectories=found,
-                                                model_id=body.model_id)
-    held = _held(session, versions, found)
+    # One query gives the versions and, per version, the rows its dataset version holds.
+    rows = lineage.current_versions_holding_rows(session, tenant_id=principal.tenant_id, trajectories=found,
+                                                 model_id=body.model_id)
+    versions = [v for v, _ in rows]
+    held = {t.id for _, ts in rows for t in ts}
     if body.model_id is None:
         if not versions:
             raise ProblemError(422, "no-model-holds-trajectories",
@@ -214,20 +203,20 @@ def _create(session: Session, settings: Settings, principal: Principal,
     # Stamped in this transaction (saves a second commit per request): if the send after the commit fails, the
     # sweeper re-sends the job once enqueue_grace_s has passed, exactly as for a message lost later.
     now = utcnow()
-    request = DeletionRequest(tenant_id=principal.tenant_id, api_key_id=principal.key_id, reason=body.reason,
+    # IDs are assigned here, not at flush, so the rows need no flush of their own: the ORM flushes once.
+    request = DeletionRequest(id=new_id(), tenant_id=principal.tenant_id, api_key_id=principal.key_id,
+                              reason=body.reason,
                               selector=None if body.selector is None else body.selector.model_dump(mode="json"),
                               model_id=body.model_id, method=body.method, method_config=dict(body.method_config or {}),
                               num_trajectories=len(found))
     session.add(request)
-    session.flush()
     session.add_all([DeletionRequestTrajectory(request_id=request.id, trajectory_id=t.id) for t in found])
-    jobs = [Job(tenant_id=principal.tenant_id, kind="unlearn", deletion_request_id=request.id, model_id=v.model_id,
-                base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
+    jobs = [Job(id=new_id(), tenant_id=principal.tenant_id, kind="unlearn", deletion_request_id=request.id,
+                model_id=v.model_id, base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
                 config=dict(body.method_config or {}), status=JobStatus.PENDING, phase="queued",
                 enqueued_at=now)
             for v in versions]
     session.add_all(jobs)
-    session.flush()
     append_event(session, tenant_id=principal.tenant_id, event_type="deletion_request.received",
                  actor=principal.actor, request_id=request.id, model_id=body.model_id,
                  trajectory_keys=[t.id_key for t in found], defer=True,
