@@ -486,13 +486,14 @@ def register_model_version(
                           "dataset_version_id": version.dataset_version_id, "weights_sha256": version.weights_sha256})
     moved_by = f"job:{job_id}" if job_id else actor
     if parent is None:
-        move_alias(session, tenant_id=tenant_id, model=model, alias=DEFAULT_ALIAS, version=version, moved_by=moved_by)
+        move_alias(session, tenant_id=tenant_id, model=model, alias=DEFAULT_ALIAS, version=version, moved_by=moved_by,
+                   job_id=job_id)
     else:
         pointing = session.execute(select(ModelAlias).where(ModelAlias.model_id == model.id,
                                                             ModelAlias.model_version_id == parent.id)).scalars()
         for alias in list(pointing):
             move_alias(session, tenant_id=tenant_id, model=model, alias=alias.alias, version=version,
-                       moved_by=moved_by)
+                       moved_by=moved_by, job_id=job_id)
     return version
 
 
@@ -529,7 +530,7 @@ def _dataset_dims(store: ArtifactStore, version: DatasetVersion) -> tuple[int, i
 
 
 def move_alias(session: Session, *, tenant_id: str, model: Model, alias: str, version: ModelVersion,
-               moved_by: str) -> AliasMove:
+               moved_by: str, job_id: str | None = None) -> AliasMove:
     """Point ``alias`` at ``version`` and append the move to the alias history and the audit log."""
     if version.model_id != model.id:
         raise LineageError("the version belongs to another model")
@@ -544,7 +545,7 @@ def move_alias(session: Session, *, tenant_id: str, model: Model, alias: str, ve
     session.add(move)
     session.flush()
     append_event(session, tenant_id=tenant_id, event_type="model.alias_moved", actor=moved_by, model_id=model.id,
-                 model_version_id=version.id, payload={"alias": alias, "from_version_id": previous,
+                 model_version_id=version.id, job_id=job_id, payload={"alias": alias, "from_version_id": previous,
                                                        "to_version_id": version.id})
     return move
 

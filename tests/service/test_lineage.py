@@ -16,7 +16,7 @@ from rff_core.data.formats import to_npz
 from service import lineage
 from service.audit_log import verify_chain
 from service.db import session_scope
-from service.models import AliasMove, Dataset, Model, ModelAlias, Tenant, TrajectoryStatus
+from service.models import AliasMove, AuditEvent, Dataset, Model, ModelAlias, Tenant, TrajectoryStatus
 from service.storage import ArtifactStore
 
 
@@ -110,7 +110,7 @@ def test_model_lineage_aliases_and_purge(pg_settings, world, tmp_path: Path) -> 
         m2 = lineage.register_model_version(s, store, pg_settings, tenant_id=tenant_id, model=model,
                                             checkpoint_dir=_fake_checkpoint(tmp_path / "c2", b"b"), parent=m1,
                                             dataset_version=v2, method="rff", config={}, holdout_ids=["user-5"],
-                                            job_id=None, actor="job:x")
+                                            job_id="job-x", actor="job:x")
         doomed = lineage.purge_trajectories(s, store, pg_settings, tenant_id=tenant_id, dataset=s.get(Dataset, ds_id),
                                             trajectories=found, new_version=v2, request_id=None, job_id=None,
                                             actor="job:x", superseded_models=[m1])
@@ -119,6 +119,8 @@ def test_model_lineage_aliases_and_purge(pg_settings, world, tmp_path: Path) -> 
         assert s.get(ModelAlias, (model.id, "production")).model_version_id == m2.id
         assert [(a.from_version_id, a.to_version_id) for a in s.query(AliasMove).order_by(AliasMove.moved_at)] == [
             (None, m1.id), (m1.id, m2.id)]
+        moved = s.query(AuditEvent).filter_by(event_type="model.alias_moved").order_by(AuditEvent.seq).all()
+        assert [(e.job_id, e.actor) for e in moved] == [(None, "key:t"), ("job-x", "job:job-x")]
         t = found[0]
         assert t.status == TrajectoryStatus.DELETED and t.external_id is None and t.deleted_in_version_id == v2.id
         assert v1.bundle is None and v1.purged_at is not None and m1.bundle == {}
