@@ -88,7 +88,7 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert alias is not None and alias.model_version_id == v1.id
             assert [e.event_type for e in s.execute(select(AuditEvent).where(AuditEvent.job_id == train_id)
                                                     .order_by(AuditEvent.seq)).scalars()] == [
-                "job.started", "model.version_created", "training.completed"]
+                "job.started", "model.version_created", "model.alias_moved", "training.completed"]
         assert [p["phase"] for p in train.result["phases"]][:2] == ["materializing", "loading"]
         assert train.result["phases"][-1]["phase"] == "writing-results"
 
@@ -195,7 +195,7 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert body["audit_event"] == {"seq": event.seq, "hash": event.hash, "event_type": event.event_type}
             types = [e.event_type for e in s.execute(select(AuditEvent).where(AuditEvent.job_id == job_id)
                                                      .order_by(AuditEvent.seq)).scalars()]
-            assert types == ["job.started", "dataset.version_created", "model.version_created",
+            assert types == ["job.started", "dataset.version_created", "model.version_created", "model.alias_moved",
                              "trajectories.purged", "unlearning.completed"]
             assert verify_chain(s).ok
         assert not list((settings.resolved_artifact_root / "tmp").iterdir())  # temporary directories removed
