@@ -29,7 +29,6 @@ import os
 import platform
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -47,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 
 from rff_core.data import Episode, TrajectoryDataset  # noqa: E402
 from rff_core.reporting import format_table, write_json  # noqa: E402
+from service.serve import stop_process_groups, wait_ready  # noqa: E402
 
 PG_ADMIN = os.environ.get("RFF_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 REDIS_URL = os.environ.get("RFF_BENCH_REDIS_URL", "redis://127.0.0.1:6379/14")
@@ -132,28 +132,16 @@ def _start_api(env: dict[str, str], port: int, workers: int) -> subprocess.Popen
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.api.app:create_app", "--host",
                              "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning",
                              "--no-access-log"], env=env, cwd=ROOT, start_new_session=True)
-    import httpx
-
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200:
-                return proc
-        except httpx.TransportError:
-            pass
-        time.sleep(0.3)
-    proc.kill()
-    raise RuntimeError("the API did not become ready")
+    try:
+        wait_ready(f"http://127.0.0.1:{port}", proc, 60)
+    except RuntimeError:
+        stop_process_groups([proc], 5.0)
+        raise
+    return proc
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    stop_process_groups([proc], 20.0)
 
 
 def _process_tree(pid: int) -> list[int]:

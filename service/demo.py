@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -25,21 +24,9 @@ from typing import Any
 
 import httpx
 
+from service.serve import stop_process_groups, wait_ready
+
 __all__ = ["certificate_rows", "run_service_demo"]
-
-
-def _wait_ready(client: httpx.Client, proc: subprocess.Popen[bytes], timeout_s: float = 120) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"rff serve exited with {proc.returncode} before it was ready")
-        try:
-            if client.get("/readyz").status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.5)
-    raise RuntimeError("the service did not become ready in time")
 
 
 def _check(response: httpx.Response, *expected: int) -> dict[str, Any]:
@@ -127,7 +114,7 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
                             start_new_session=True)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
-            _wait_ready(client, proc)
+            wait_ready(f"http://127.0.0.1:{port}", proc, 120)
             print("[2/6] creating a tenant and an admin API key")
             key = subprocess.run([sys.executable, "-m", "service.serve", "create-key", "--tenant", "demo"], env=env,
                                  check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
@@ -172,12 +159,7 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
             verify = _check(client.get("/v1/audit/verify"), 200)
             after = client.get(f"/v1/datasets/{ds['id']}/trajectories/{ids[0]}")
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
+        stop_process_groups([proc], 60.0)
     timings["total_s"] = time.perf_counter() - t_start
     body = cert["certificates"][0]["body"]
     print(f"\nDeletion certificate {body['certificate_id']} ({body['format']}; full JSON in "

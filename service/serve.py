@@ -25,7 +25,7 @@ from pathlib import Path
 
 from service.settings import Settings, get_settings
 
-__all__ = ["migrate", "prestart", "register", "serve", "wait_for_database"]
+__all__ = ["migrate", "prestart", "register", "serve", "stop_process_groups", "wait_for_database", "wait_ready"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,6 +49,38 @@ def wait_for_database(settings: Settings, *, attempts: int = 60, delay_s: float 
         finally:
             engine.dispose()
     raise RuntimeError(f"the database at {settings.resolved_database_url} did not answer: {last}")
+
+
+def wait_ready(base_url: str, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+    """Poll ``GET /readyz`` until it answers 200; RuntimeError if ``proc`` exits first or the time runs out."""
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the service process exited with {proc.returncode} before it was ready")
+        try:
+            if httpx.get(f"{base_url}/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    raise RuntimeError(f"the service at {base_url} did not become ready within {timeout_s:.0f} s")
+
+
+def stop_process_groups(procs: Sequence[subprocess.Popen[bytes]], grace_s: float = 30.0) -> None:
+    """SIGTERM the process group of every child still running (a warm shutdown: Celery re-queues unacknowledged
+    late-ack messages), wait up to ``grace_s`` for all of them together, then SIGKILL what is left."""
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
 
 
 def migrate(settings: Settings, revision: str = "head") -> None:
@@ -114,16 +146,7 @@ def serve(args: argparse.Namespace) -> int:
                 break
             time.sleep(0.5)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)  # warm shutdown: Celery re-queues unacked late-ack messages
-        deadline = time.monotonic() + 30
-        for p in procs:
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+        stop_process_groups(procs, 30.0)
     return code
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -22,6 +21,7 @@ import pytest
 
 from rff_core.data import Episode, TrajectoryDataset
 from rff_core.data.formats import to_npz
+from service.serve import stop_process_groups, wait_ready
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -69,28 +69,17 @@ def served(tmp_path: Path):  # type: ignore[no-untyped-def]
                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
-            deadline = time.monotonic() + 90
-            while time.monotonic() < deadline:
-                assert proc.poll() is None, proc.stderr.read().decode()[-3000:]  # type: ignore[union-attr]
-                try:
-                    if client.get("/readyz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                time.sleep(0.3)
-            else:
-                pytest.fail("rff serve did not become ready")
+            try:
+                wait_ready(f"http://127.0.0.1:{port}", proc, 90)
+            except RuntimeError as exc:
+                log = proc.stderr.read().decode()[-3000:] if proc.poll() is not None else ""  # type: ignore[union-attr]
+                pytest.fail(f"rff serve did not become ready: {exc}\n{log}")
             key = subprocess.run([sys.executable, "-m", "service.serve", "create-key", "--tenant", "e2e"], cwd=ROOT,
                                  env=env, check=True, capture_output=True, text=True).stdout.split()[-1]
             client.headers["Authorization"] = f"Bearer {key}"
             yield client
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        stop_process_groups([proc], 60.0)
 
 
 def test_embedded_service_end_to_end(served: httpx.Client, tmp_path: Path) -> None:
