@@ -32,6 +32,7 @@ __all__ = [
     "config_for_dataset",
     "evaluate_run",
     "parse_overrides",
+    "task_return_range",
     "train_run",
 ]
 
@@ -141,7 +142,7 @@ def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[
 def _periodic_evaluation(dataset: TrajectoryDataset, run_dir: Path, episodes: int) -> Any:
     """An in-training evaluation hook; it acts with its own generator so training RNG streams are untouched."""
     suite = get_suite(dataset.env_id)
-    return_range = _return_range(dataset) if suite.multi_task else None
+    return_range = task_return_range(dataset) if suite.multi_task else None
 
     def evaluate(agent: DiffusionQL) -> None:
         generator = torch.Generator(device=agent.device).manual_seed(agent.step)
@@ -157,7 +158,8 @@ def _periodic_evaluation(dataset: TrajectoryDataset, run_dir: Path, episodes: in
     return evaluate
 
 
-def _return_range(dataset: TrajectoryDataset) -> TaskReturnRange:
+def task_return_range(dataset: TrajectoryDataset) -> TaskReturnRange:
+    """The behaviour data's per-task return range, which normalises multi-task returns."""
     ranges = sorted((int(k), v) for k, v in dataset.task_return_ranges().items())
     return TaskReturnRange(
         tasks=tuple(k for k, _ in ranges),
@@ -194,7 +196,7 @@ def evaluate_run(
     suite = get_suite(info["env_id"])
     return_range = None
     if suite.multi_task and "dataset_path" in info:
-        return_range = _return_range(TrajectoryDataset.load(info["dataset_path"]))
+        return_range = task_return_range(TrajectoryDataset.load(info["dataset_path"]))
     t0 = time.perf_counter()
     result = evaluate_policy(
         agent.act, suite.name, episodes=episodes, seed=seed, record_positions=record_positions,

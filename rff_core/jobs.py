@@ -116,11 +116,11 @@ def _suite_name(dataset: TrajectoryDataset) -> str | None:
 
 
 def _evaluate(agent: Any, dataset: TrajectoryDataset, episodes: int, seed: int) -> dict[str, Any]:
-    from rff_core.commands import _return_range
+    from rff_core.commands import task_return_range
     from rff_core.evaluation import evaluate_policy
 
     suite = get_suite(dataset.env_id)
-    return_range = _return_range(dataset) if suite.multi_task else None
+    return_range = task_return_range(dataset) if suite.multi_task else None
     generator = torch.Generator(device=agent.device).manual_seed(seed)
     result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
                              seed=seed, return_range=return_range)

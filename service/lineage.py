@@ -91,6 +91,7 @@ __all__ = [
     "register_uploaded_checkpoint",
     "resolve_trajectories",
     "validate_checkpoint_dir",
+    "version_numbers",
 ]
 
 DATASET_FORMATS = ("native", "minari", "hdf5", "npz")
@@ -287,7 +288,8 @@ def _holds(trajectory: Trajectory, dataset_id: str, number: int, versions: dict[
     return trajectory.deleted_in_version_id is None or versions[trajectory.deleted_in_version_id] > number
 
 
-def _version_numbers(session: Session, dataset_id: str) -> dict[str, int]:
+def version_numbers(session: Session, dataset_id: str) -> dict[str, int]:
+    """``{dataset-version id: version number}`` of one dataset: the map :func:`is_member` reads."""
     rows = session.execute(select(DatasetVersion.id, DatasetVersion.version).where(
         DatasetVersion.dataset_id == dataset_id)).all()
     return {row[0]: row[1] for row in rows}
@@ -295,7 +297,7 @@ def _version_numbers(session: Session, dataset_id: str) -> dict[str, int]:
 
 def dataset_version_members(session: Session, version: DatasetVersion) -> list[Trajectory]:
     """The trajectory rows of ``version``, in dataset order."""
-    numbers = _version_numbers(session, version.dataset_id)
+    numbers = version_numbers(session, version.dataset_id)
     rows = session.execute(select(Trajectory).where(Trajectory.dataset_id == version.dataset_id).order_by(
         Trajectory.position)).scalars()
     return [t for t in rows if is_member(t, version, numbers)]
@@ -568,7 +570,7 @@ def forget_ids_for_job(session: Session, job: Job) -> tuple[str, ...]:
         return ()
     dv = session.get(DatasetVersion, job.dataset_version_id)
     assert dv is not None
-    numbers = _version_numbers(session, dv.dataset_id)
+    numbers = version_numbers(session, dv.dataset_id)
     rows = session.execute(select(Trajectory).join(
         DeletionRequestTrajectory, DeletionRequestTrajectory.trajectory_id == Trajectory.id).where(
         DeletionRequestTrajectory.request_id == job.deletion_request_id).order_by(Trajectory.position)).scalars()
@@ -611,7 +613,7 @@ def purge_trajectories(
             t.deleted_in_version_id, t.deleted_at = new_version.id, now
     session.flush()
     needed = needed_dataset_versions(session, dataset.id, finishing_jobs=finishing)
-    numbers = _version_numbers(session, dataset.id)
+    numbers = version_numbers(session, dataset.id)
     older = list(session.execute(select(DatasetVersion).where(
         DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < new_version.version,
         DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars())

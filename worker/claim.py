@@ -31,7 +31,13 @@ from sqlalchemy.orm import Session
 
 from service.audit_log import append_event
 from service.db import session_scope
-from service.lineage import forget_ids_for_job, holdout_ids_for_version, is_member, newest_model_version
+from service.lineage import (
+    forget_ids_for_job,
+    holdout_ids_for_version,
+    is_member,
+    newest_model_version,
+    version_numbers,
+)
 from service.models import (
     DatasetVersion,
     DeletionRequestTrajectory,
@@ -188,8 +194,7 @@ def _erased_members(session: Session, job: Job, dv: DatasetVersion) -> list[str]
     """Keyed hashes of the job's requested trajectories that ``dv`` holds but whose rows are already purged."""
     if job.deletion_request_id is None:
         return []
-    numbers = dict(session.execute(select(DatasetVersion.id, DatasetVersion.version).where(
-        DatasetVersion.dataset_id == dv.dataset_id)).tuples().all())
+    numbers = version_numbers(session, dv.dataset_id)
     rows = session.execute(select(Trajectory).join(
         DeletionRequestTrajectory, DeletionRequestTrajectory.trajectory_id == Trajectory.id).where(
         DeletionRequestTrajectory.request_id == job.deletion_request_id, Trajectory.dataset_id == dv.dataset_id,
