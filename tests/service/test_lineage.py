@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_api_support import write_checkpoint
 
 from rff_core.data import Episode, TrajectoryDataset
 from rff_core.data.formats import to_npz
@@ -34,22 +35,9 @@ def _dataset(n: int = 6) -> TrajectoryDataset:
     return TrajectoryDataset.from_episodes("lineage", "HalfCheetah-v5", eps)
 
 
-def _fake_checkpoint(root: Path, tag: bytes) -> Path:
-    """A structurally valid checkpoint (safetensors headers + state.json hashes), without torch."""
-    import hashlib
-    import json
-    import struct
-
-    root.mkdir(parents=True)
-    sha = {}
-    for name in ("weights.safetensors", "training.safetensors"):
-        header = json.dumps({"__metadata__": {"tag": tag.decode()}}).encode()
-        data = struct.pack("<Q", len(header)) + header
-        (root / name).write_bytes(data)
-        sha[name] = hashlib.sha256(data).hexdigest()
-    (root / "state.json").write_text(json.dumps({"format": "rff-diffusion-ql/1", "config": {"obs_dim": 3,
-                                                 "act_dim": 2}, "step": 1, "sha256": sha}))
-    return root
+def _checkpoint(root: Path, seed: int) -> Path:
+    """A structurally valid checkpoint for this test's 3/2-dimensional data (built without torch)."""
+    return write_checkpoint(root, seed=seed, obs_dim=3, act_dim=2)
 
 
 @pytest.fixture
@@ -93,7 +81,7 @@ def test_model_lineage_aliases_and_purge(pg_settings, world, tmp_path: Path) -> 
         s.flush()
         v1 = s.get(lineage.DatasetVersion, v1_id)
         m1 = lineage.register_model_version(s, store, pg_settings, tenant_id=tenant_id, model=model,
-                                            checkpoint_dir=_fake_checkpoint(tmp_path / "c1", b"a"), parent=None,
+                                            checkpoint_dir=_checkpoint(tmp_path / "c1", 1), parent=None,
                                             dataset_version=v1, method="train", config={}, holdout_ids=["user-5"],
                                             job_id=None, actor="key:t")
         assert s.get(ModelAlias, (model.id, "production")).model_version_id == m1.id
@@ -108,7 +96,7 @@ def test_model_lineage_aliases_and_purge(pg_settings, world, tmp_path: Path) -> 
                                               data=retained, source_format="derived", parent=v1, job_id=None,
                                               actor="job:x")
         m2 = lineage.register_model_version(s, store, pg_settings, tenant_id=tenant_id, model=model,
-                                            checkpoint_dir=_fake_checkpoint(tmp_path / "c2", b"b"), parent=m1,
+                                            checkpoint_dir=_checkpoint(tmp_path / "c2", 2), parent=m1,
                                             dataset_version=v2, method="rff", config={}, holdout_ids=["user-5"],
                                             job_id="job-x", actor="job:x")
         doomed = lineage.purge_trajectories(s, store, pg_settings, tenant_id=tenant_id, dataset=s.get(Dataset, ds_id),
@@ -159,7 +147,7 @@ def test_bad_uploads_are_refused_with_the_reason(tmp_path: Path) -> None:
         for f in saved.iterdir():
             zf.write(f, f"ds/{f.name}")
     assert lineage.import_dataset_file(native, "native", "renamed").name == "renamed"
-    ckpt = _fake_checkpoint(tmp_path / "ck", b"z")
+    ckpt = _checkpoint(tmp_path / "ck", 3)
     (ckpt / "weights.safetensors").write_bytes(b"\x00" * 16)
     with pytest.raises(lineage.LineageError, match=r"invalid safetensors header|does not match"):
         lineage.validate_checkpoint_dir(ckpt)
