@@ -30,6 +30,7 @@ __all__ = [
     "TrainRequest",
     "behaviour_summary",
     "config_for_dataset",
+    "evaluate_agent",
     "evaluate_run",
     "parse_overrides",
     "task_return_range",
@@ -139,18 +140,25 @@ def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[
     return agent, result, summary
 
 
-def _periodic_evaluation(dataset: TrajectoryDataset, run_dir: Path, episodes: int) -> Any:
-    """An in-training evaluation hook; it acts with its own generator so training RNG streams are untouched."""
+def evaluate_agent(agent: DiffusionQL, dataset: TrajectoryDataset, *, episodes: int, generator_seed: int,
+                   seed: int = 100) -> dict[str, Any]:
+    """Seeded rollouts of ``agent`` in ``dataset``'s environment (multi-task suites normalised by the data's
+    per-task return range). It acts with its own generator, so the agent's training RNG streams are untouched."""
     suite = get_suite(dataset.env_id)
     return_range = task_return_range(dataset) if suite.multi_task else None
+    generator = torch.Generator(device=agent.device).manual_seed(generator_seed)
+    result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
+                             seed=seed, return_range=return_range)
+    return {"mean_return": result.mean_return, "std_return": result.std_return,
+            "mean_normalized": result.mean_normalized, "per_task": {str(k): v for k, v in result.per_task.items()}}
+
+
+def _periodic_evaluation(dataset: TrajectoryDataset, run_dir: Path, episodes: int) -> Any:
+    """An in-training evaluation hook, appending one row per call to evals.jsonl."""
 
     def evaluate(agent: DiffusionQL) -> None:
-        generator = torch.Generator(device=agent.device).manual_seed(agent.step)
         t0 = time.perf_counter()
-        result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
-                                 return_range=return_range)
-        row = {"step": agent.step, "mean_return": result.mean_return, "std_return": result.std_return,
-               "mean_normalized": result.mean_normalized, "per_task": {str(k): v for k, v in result.per_task.items()},
+        row = {"step": agent.step, **evaluate_agent(agent, dataset, episodes=episodes, generator_seed=agent.step),
                "wall_time_s": time.perf_counter() - t0}
         with (Path(run_dir) / EVALS_FILE).open("a") as fh:
             fh.write(json.dumps(row) + "\n")

@@ -116,17 +116,10 @@ def _suite_name(dataset: TrajectoryDataset) -> str | None:
 
 
 def _evaluate(agent: Any, dataset: TrajectoryDataset, episodes: int, seed: int) -> dict[str, Any]:
-    from rff_core.commands import task_return_range
-    from rff_core.evaluation import evaluate_policy
+    from rff_core.commands import evaluate_agent
 
-    suite = get_suite(dataset.env_id)
-    return_range = task_return_range(dataset) if suite.multi_task else None
-    generator = torch.Generator(device=agent.device).manual_seed(seed)
-    result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
-                             seed=seed, return_range=return_range)
-    return {"suite": suite.name, "episodes": episodes, "mean_return": result.mean_return,
-            "std_return": result.std_return, "mean_normalized": result.mean_normalized,
-            "per_task": {str(k): v for k, v in result.per_task.items()}}
+    return {"suite": get_suite(dataset.env_id).name, "episodes": episodes,
+            **evaluate_agent(agent, dataset, episodes=episodes, generator_seed=seed, seed=seed)}
 
 
 # ---------------------------------------------------------------------------------------------------- training
