@@ -6,8 +6,10 @@ on Redis and on the embedded broker, and the API process's resident memory.
 2. For 1 and 2 uvicorn workers: ``wrk`` (C, from Debian's package; a Python asyncio client is the fallback, and
    the table says which) POSTs ``/v1/deletion-requests`` naming one random trajectory each, with a unique
    ``Idempotency-Key``, for ``--seconds`` over ``--connections`` connections. Every POST does the full work:
-   auth, keyed-hash lookup, lineage query, request + job + audit-event rows (the hash chain serialises appends),
-   commit, enqueue to Redis. Nothing consumes the queue during the load.
+   auth (cached for ``RFF_AUTH_CACHE_S``), idempotency claim, keyed-hash lookup, lineage query, request + job
+   rows and audit events (to the outbox; each API process's chainer moves them into the hash chain, and the
+   run checks that none is left behind), commit, enqueue to Redis. Requests are taken in batches by each API
+   process's intake threads (``service.api.intake``). Nothing consumes the queue during the load.
 3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
 4. Enqueue-to-start: a real worker (``celery -A worker.app worker``) on Redis and on the embedded
    ``sqla+sqlite`` broker; ``--samples`` jobs are enqueued one at a time and the latency is the job row's
@@ -126,6 +128,28 @@ def seed(settings: Any, n_traj: int, work: Path) -> tuple[str, list[str]]:
                                        dataset_version=dv, method="train", config={}, holdout_ids=(), job_id=None,
                                        actor="bench")
     return key, list(data.ids)
+
+
+def _audit_check(settings: Any) -> dict[str, Any]:
+    """After an API run: every accepted request's two events are chained, none is left in the outbox, and the
+    chain verifies."""
+    from sqlalchemy import func, select
+
+    from service.audit_log import pending_count, verify_chain
+    from service.db import session_scope
+    from service.models import AuditEvent, DeletionRequest
+
+    with session_scope(settings) as s:
+        requests = s.execute(select(func.count()).select_from(DeletionRequest)).scalar_one()
+        received = s.execute(select(func.count()).select_from(AuditEvent).where(
+            AuditEvent.event_type == "deletion_request.received")).scalar_one()
+        left = pending_count(s)
+        chain = verify_chain(s)
+    if received != requests or left or not chain.ok:
+        raise RuntimeError(f"audit log incomplete after the load: {requests} requests, {received} received events "
+                           f"chained, {left} left in the outbox, chain ok: {chain.ok} ({chain.reason})")
+    return {"requests_in_db": requests, "audit_chain_ok": chain.ok, "audit_events_checked": chain.checked,
+            "outbox_left": left}
 
 
 def _start_api(env: dict[str, str], port: int, workers: int) -> subprocess.Popen[bytes]:
@@ -319,6 +343,7 @@ def main() -> int:
                 results["load"].append(row)
             finally:
                 _stop(api)
+            row.update(_audit_check(settings))
         redis.Redis.from_url(REDIS_URL).flushdb()
         results["enqueue_to_start"]["redis"] = _enqueue_to_start(env, settings, args.samples, work)
         emb_dir = work / "embedded"
@@ -337,7 +362,8 @@ def main() -> int:
 
     rows = [{"uvicorn workers": r["uvicorn_workers"], "generator": r["generator"],
              "req/s": f"{r['requests_per_s']:.0f}", "p50 ms": f"{r['p50_ms']:.1f}", "p99 ms": f"{r['p99_ms']:.1f}",
-             "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}", "torch": r["torch_loaded"]}
+             "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}", "torch": r["torch_loaded"],
+             "audit chain": "ok" if r["audit_chain_ok"] else "BAD"}
             for r in results["load"]]
     print(format_table(rows, title="POST /v1/deletion-requests (PostgreSQL + Redis)"))
     e = results["enqueue_to_start"]

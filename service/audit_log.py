@@ -14,30 +14,44 @@ certificate) to anchor it externally.
 
 Trajectory IDs appear only as keyed hashes (:func:`service.security.trajectory_key`).
 
-The head lock serialises every appender until its transaction commits, so a hot path should hold it as briefly
-as possible: ``append_event(..., defer=True)`` queues the event on the session and appends it (with every other
-deferred event of the transaction) just before the commit, so the lock covers only those inserts and the commit.
-Use it where the caller does not need the event's seq or hash.
+The head lock serialises every appender until its transaction commits. A hot path must not take it: with
+``append_event(..., defer=True)`` the event is written to ``audit_outbox`` in the caller's transaction (one
+multi-row INSERT just before the commit, no lock), so it is durable exactly when the caller's other rows are.
+:func:`chain_pending` then moves outbox rows into the chain in batches, under one head lock per batch::
+
+    outbox rows r_1 … r_k (position order)  →  events seq_{n+1} … seq_{n+k}, chained as above; rows deleted
+
+in one transaction, so an event is chained exactly once. Who chains: every API process runs a chainer thread
+(:mod:`service.audit_chainer`), woken after each commit that queued events; every direct (non-deferred) append
+chains the pending outbox first, so the chain keeps causal order (a worker's ``job.started`` never precedes
+the ``deletion_request.received`` committed before it); readers of the log (events, verification,
+certificates) chain what is pending before they read; the sweeper does too. An event's ``created_at`` is when
+it was queued, not when it was chained. The gap this leaves: until it is chained (milliseconds under load, at
+most the chainer's poll interval after a crash) an outbox row is protected by the database's permissions and
+the no-UPDATE trigger only, not by the hash chain.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from sqlalchemy import event, insert, select
+from sqlalchemy import delete, event, func, insert, select
 from sqlalchemy.orm import Session
 
-from service.models import AuditChainHead, AuditEvent, new_id, utcnow
+from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcnow
 from service.security import canonical_json
 
-__all__ = ["CHAIN", "GENESIS", "ChainVerification", "append_event", "event_hash", "verify_chain"]
+__all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "ChainVerification", "append_event", "chain_pending", "event_hash",
+           "on_queued", "pending_count", "verify_chain"]
 
 CHAIN = "main"
 GENESIS = "0" * 64
+CHAIN_BATCH = 1000
+"""Outbox rows chained per transaction by :func:`chain_pending`."""
 _HASHED_FIELDS = ("seq", "id", "tenant_id", "created_at", "event_type", "actor", "model_id", "model_version_id",
                   "request_id", "job_id", "trajectory_keys", "payload", "prev_hash")
 
@@ -68,37 +82,65 @@ def append_event(
 ) -> AuditEvent | None:
     """Append one event in the caller's transaction (it becomes visible, with the new head, at commit).
 
-    With ``defer`` the event is appended just before the commit (see the module docstring) and None is returned.
+    With ``defer`` the event goes to the outbox at commit and is chained later (see the module docstring);
+    None is returned.
     """
-    fields = {"tenant_id": tenant_id, "event_type": event_type, "actor": actor, "payload": payload,
-              "trajectory_keys": tuple(trajectory_keys), "model_id": model_id, "model_version_id": model_version_id,
-              "request_id": request_id, "job_id": job_id}
+    fields = {"id": new_id(), "tenant_id": tenant_id, "created_at": utcnow().isoformat(timespec="microseconds"),
+              "event_type": event_type, "actor": actor,
+              # Normalised through JSON so the hashed value is exactly what the database gives back.
+              "payload": json.loads(canonical_json(payload or {})),
+              "trajectory_keys": sorted(set(trajectory_keys)), "model_id": model_id,
+              "model_version_id": model_version_id, "request_id": request_id, "job_id": job_id}
     if defer:
         session.info.setdefault(_DEFERRED, []).append(fields)
         return None
-    return _append(session, **fields)
+    head = _lock_head(session)
+    _chain_outbox(session, head)  # causal order: what was committed before this event precedes it
+    row = AuditEvent(**_chained_row(head, fields))
+    session.add(row)
+    session.flush()
+    return row
 
 
 _DEFERRED = "rff_audit_deferred"
+_QUEUED = "rff_audit_queued"
+_listeners: list[Callable[[], None]] = []
+
+
+def on_queued(listener: Callable[[], None]) -> Callable[[], None]:
+    """Call ``listener()`` after every commit that queued outbox events in this process (the chainer's wake-up);
+    returns a function that removes it."""
+    _listeners.append(listener)
+    return lambda: _listeners.remove(listener) if listener in _listeners else None
 
 
 @event.listens_for(Session, "before_commit")
-def _append_deferred(session: Session) -> None:
+def _write_deferred(session: Session) -> None:
     pending = session.info.pop(_DEFERRED, None)
     if pending:
-        _append_many(session, pending)
+        session.execute(insert(AuditOutbox.__table__), pending)  # Core: one multi-row INSERT
+        session.info[_QUEUED] = True
+
+
+@event.listens_for(Session, "after_commit")
+def _notify_queued(session: Session) -> None:
+    if session.info.pop(_QUEUED, False):
+        for listener in list(_listeners):
+            listener()
 
 
 @event.listens_for(Session, "after_rollback")
 def _drop_deferred(session: Session) -> None:
     session.info.pop(_DEFERRED, None)
+    session.info.pop(_QUEUED, None)
 
 
 def _lock_head(session: Session) -> AuditChainHead:
+    """The chain head, locked for the rest of this transaction."""
     # populate_existing: a head loaded by an earlier transaction of this session must not be trusted.
     head = session.execute(
-        select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update().execution_options(
-            populate_existing=True)
+        select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update()
+        .execution_options(populate_existing=True)
     ).scalar_one_or_none()
     if head is None:  # a database created without the migration's seed row (tests on create_all)
         head = AuditChainHead(chain=CHAIN, last_seq=0, last_hash=GENESIS)
@@ -109,41 +151,47 @@ def _lock_head(session: Session) -> AuditChainHead:
 
 def _chained_row(head: AuditChainHead, fields: dict[str, Any]) -> dict[str, Any]:
     """The next event's column values after ``head`` (hash included); advances ``head`` in memory."""
-    row: dict[str, Any] = {
-        "seq": head.last_seq + 1,
-        "id": new_id(),
-        "tenant_id": fields["tenant_id"],
-        "created_at": utcnow().isoformat(timespec="microseconds"),
-        "event_type": fields["event_type"],
-        "actor": fields["actor"],
-        "model_id": fields["model_id"],
-        "model_version_id": fields["model_version_id"],
-        "request_id": fields["request_id"],
-        "job_id": fields["job_id"],
-        "trajectory_keys": sorted(set(fields["trajectory_keys"])),
-        # Normalise through JSON so the hashed value is exactly what the database gives back.
-        "payload": json.loads(canonical_json(fields["payload"] or {})),
-        "prev_hash": head.last_hash,
-    }
+    row = {name: fields[name] for name in _HASHED_FIELDS if name not in ("seq", "prev_hash")}
+    row.update(seq=head.last_seq + 1, prev_hash=head.last_hash)
     row["hash"] = event_hash(row)
     head.last_seq, head.last_hash = row["seq"], row["hash"]
     return row
 
 
-def _append_many(session: Session, pending: Sequence[dict[str, Any]]) -> None:
-    """Append the deferred events under one head lock: one multi-row INSERT, one UPDATE of the head (at the
-    commit's flush), so the lock is held for three round trips whatever the number of events."""
-    head = _lock_head(session)
-    rows = [_chained_row(head, fields) for fields in pending]
-    session.execute(insert(AuditEvent.__table__), rows)  # Core: one INSERT even when columns are None
+_OUTBOX_FIELDS = [c for c in AuditOutbox.__table__.columns if c.name != "position"]
 
 
-def _append(session: Session, **fields: Any) -> AuditEvent:
-    head = _lock_head(session)
-    event = AuditEvent(**_chained_row(head, fields))
-    session.add(event)
-    session.flush()
-    return event
+def _chain_outbox(session: Session, head: AuditChainHead, limit: int | None = None) -> int:
+    """Chain outbox rows (oldest first) after ``head``, which the caller holds locked; returns how many.
+    Without ``limit``, every row visible now."""
+    chained = 0
+    while limit is None or chained < limit:
+        batch = CHAIN_BATCH if limit is None else min(CHAIN_BATCH, limit - chained)
+        rows = session.execute(select(AuditOutbox.position, *_OUTBOX_FIELDS).order_by(AuditOutbox.position)
+                               .limit(batch)).mappings().all()
+        if not rows:
+            break
+        session.execute(insert(AuditEvent.__table__), [_chained_row(head, dict(r)) for r in rows])
+        session.execute(delete(AuditOutbox).where(AuditOutbox.position.in_([r["position"] for r in rows])))
+        chained += len(rows)
+        if len(rows) < batch:
+            break
+    if chained:
+        session.flush()  # the head's new seq and hash
+    return chained
+
+
+def chain_pending(session: Session, *, limit: int | None = CHAIN_BATCH) -> int:
+    """Move up to ``limit`` outbox rows (None: all visible now) into the chain in the caller's transaction;
+    returns how many. Takes the head lock (until the caller commits) only when something is pending."""
+    if session.execute(select(AuditOutbox.position).limit(1)).first() is None:
+        return 0
+    return _chain_outbox(session, _lock_head(session), limit)
+
+
+def pending_count(session: Session) -> int:
+    """Events committed to the outbox and not yet chained."""
+    return int(session.execute(select(func.count()).select_from(AuditOutbox)).scalar_one())
 
 
 @dataclass(frozen=True)
@@ -156,6 +204,8 @@ class ChainVerification:
     head_hash: str
     first_bad_seq: int | None = None
     reason: str | None = None
+    pending: int = 0
+    """Events committed to the outbox but not yet chained when the check ran (not covered by it)."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -177,13 +227,18 @@ def _verify_rows(rows: Sequence[AuditEvent], expected_seq: int, expected_prev: s
 
 
 def verify_chain(session: Session, *, batch: int = 1000) -> ChainVerification:
-    """Recompute every hash in seq order and check the links and the head; stops at the first bad row."""
-    head = session.execute(select(AuditChainHead).where(AuditChainHead.chain == CHAIN)).scalar_one_or_none()
-    head_seq, head_hash = (head.last_seq, head.last_hash) if head else (0, GENESIS)
+    """Recompute every hash in seq order and check the links and the head; stops at the first bad row.
+
+    The rows checked are those up to the head as read first: events chained while the check runs are not
+    covered, and are not mistaken for rows inserted behind the head's back.
+    """
+    head_seq, head_hash = _head_now(session)
+    pending = pending_count(session)
     expected_seq, expected_prev, checked = 1, GENESIS, 0
     while True:
         rows = session.execute(
-            select(AuditEvent).where(AuditEvent.seq >= expected_seq).order_by(AuditEvent.seq).limit(batch)
+            select(AuditEvent).where(AuditEvent.seq >= expected_seq, AuditEvent.seq <= head_seq)
+            .order_by(AuditEvent.seq).limit(batch)
         ).scalars().all()
         if not rows:
             break
@@ -191,11 +246,22 @@ def verify_chain(session: Session, *, batch: int = 1000) -> ChainVerification:
         expected_seq, expected_prev, reason, bad = _verify_rows(rows, expected_seq, expected_prev)
         checked += expected_seq - before
         if reason is not None:
-            return ChainVerification(False, checked, head_seq, head_hash, bad, reason)
+            return ChainVerification(False, checked, head_seq, head_hash, bad, reason, pending)
         session.expunge_all()
     last_seq = expected_seq - 1
     if last_seq != head_seq or expected_prev != head_hash:
         return ChainVerification(False, checked, head_seq, head_hash, last_seq + 1,
                                  f"the chain ends at row {last_seq} but the head records row {head_seq}: rows were "
-                                 "removed from the end or the head was altered")
-    return ChainVerification(True, checked, head_seq, head_hash)
+                                 "removed from the end or the head was altered", pending)
+    beyond = session.execute(select(func.max(AuditEvent.seq))).scalar_one()
+    if beyond is not None and beyond > head_seq and beyond > _head_now(session)[0]:
+        return ChainVerification(False, checked, head_seq, head_hash, head_seq + 1,
+                                 f"rows {head_seq + 1}…{beyond} lie beyond the chain head: they were inserted "
+                                 "without the head being moved", pending)
+    return ChainVerification(True, checked, head_seq, head_hash, pending=pending)
+
+
+def _head_now(session: Session) -> tuple[int, str]:
+    row = session.execute(select(AuditChainHead.last_seq, AuditChainHead.last_hash)
+                          .where(AuditChainHead.chain == CHAIN)).first()
+    return (row[0], row[1]) if row else (0, GENESIS)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from sqlalchemy import select
+from sqlalchemy import Connection, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -57,12 +57,13 @@ def normalize_scopes(scopes: Iterable[str]) -> list[str]:
     return sorted(wanted)
 
 
-def authenticate(session: Session, settings: Settings, raw_key: str) -> Principal | None:
+def authenticate(db: Session | Connection, settings: Settings, raw_key: str) -> Principal | None:
     """The principal of a presented key, or None when it is malformed, unknown, wrong or revoked."""
     prefix = split_api_key(raw_key)
     if prefix is None:
         return None
-    row = session.execute(select(ApiKey).where(ApiKey.prefix == prefix)).scalar_one_or_none()
+    row = db.execute(select(ApiKey.id, ApiKey.tenant_id, ApiKey.key_hash, ApiKey.scopes, ApiKey.revoked_at)
+                     .where(ApiKey.prefix == prefix)).one_or_none()
     if row is None or row.revoked_at is not None:
         return None
     if not verify_api_key(settings.secret_key, raw_key, row.key_hash):

@@ -23,11 +23,14 @@ indefinitely (the table is small: one row per keyed request).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import delete, insert, select, update
+from sqlalchemy import bindparam, delete, insert, select, update
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -37,8 +40,8 @@ from service.problems import ProblemError
 from service.security import canonical_json
 from service.settings import Settings
 
-__all__ = ["HEADER", "MAX_KEY_LENGTH", "STALE_CLAIM_S", "StoredResponse", "claim", "fingerprint", "parse_key",
-           "record", "release"]
+__all__ = ["HEADER", "MAX_KEY_LENGTH", "STALE_CLAIM_S", "StoredResponse", "claim", "claim_many", "fingerprint",
+           "parse_key", "record", "record_many", "release"]
 
 HEADER = "Idempotency-Key"
 MAX_KEY_LENGTH = 255
@@ -136,6 +139,39 @@ def claim(settings: Settings, *, tenant_id: str, key: str, route: str, fp: str) 
     raise ProblemError(409, "idempotency-key-in-use",
                        f"A request with Idempotency-Key {key!r} is still being processed; retry after it completes.",
                        headers={"Retry-After": "1"})
+
+
+def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) -> set[tuple[str, str]]:
+    """Claim several ``(tenant_id, key, route, fingerprint)`` at once, committed on their own (one multi-row
+    ``INSERT … ON CONFLICT DO NOTHING``); returns the ``(tenant_id, key)`` pairs claimed. A pair not returned was
+    taken already (or twice in ``claims``): :func:`claim` it alone to learn whether to replay, refuse or take over.
+    """
+    if not claims:
+        return set()
+    now = utcnow()
+    values = [{"tenant_id": t, "key": k, "route": r, "fingerprint": fp, "completed": False, "created_at": now}
+              for t, k, r, fp in claims]
+    table = IdempotencyKey.__table__
+    dialect_insert = sqlite_insert if is_sqlite(settings.resolved_database_url) else pg_insert
+    stmt = dialect_insert(table).values(values).on_conflict_do_nothing().returning(table.c.tenant_id, table.c.key)
+    if is_sqlite(settings.resolved_database_url):
+        with session_scope(settings) as session:
+            return {(t, k) for t, k in session.execute(stmt)}
+    with get_engine(settings).connect() as conn:
+        return {(t, k) for t, k in conn.execution_options(isolation_level="AUTOCOMMIT").execute(stmt)}
+
+
+def record_many(session: Session, records: Sequence[tuple[str, str, StoredResponse]]) -> None:
+    """:func:`record` for several ``(tenant_id, key, response)`` in one executemany (Core: the ORM's bulk UPDATE
+    costs several times more per row)."""
+    if not records:
+        return
+    table = IdempotencyKey.__table__
+    stmt = (update(table).where(table.c.tenant_id == bindparam("t"), table.c.key == bindparam("k"))
+            .values(completed=True, response_status=bindparam("status"), response_body=bindparam("body"),
+                    response_headers=bindparam("headers")))
+    session.connection().execute(stmt, [{"t": t, "k": k, "status": r.status, "body": r.body, "headers": r.headers}
+                                        for t, k, r in records])
 
 
 def record(session: Session, *, tenant_id: str, key: str, response: StoredResponse) -> None:

@@ -73,6 +73,7 @@ __all__ = [
     "collect_garbage",
     "current_versions_holding",
     "current_versions_holding_rows",
+    "current_versions_holding_rows_many",
     "dataset_version_members",
     "extract_archive",
     "forget_ids_for_job",
@@ -90,6 +91,7 @@ __all__ = [
     "register_model_version",
     "register_uploaded_checkpoint",
     "resolve_trajectories",
+    "resolve_trajectories_many",
     "validate_checkpoint_dir",
     "version_numbers",
 ]
@@ -329,13 +331,20 @@ class Resolution:
 def resolve_trajectories(session: Session, settings: Settings, *, tenant_id: str, ids: Sequence[str],
                          dataset_id: str | None = None) -> Resolution:
     """Find each ID by its keyed hash in the tenant's datasets (optionally one dataset)."""
+    return resolve_trajectories_many(session, settings, tenant_id=tenant_id, id_lists=[ids], dataset_id=dataset_id)[0]
+
+
+def resolve_trajectories_many(session: Session, settings: Settings, *, tenant_id: str,
+                              id_lists: Sequence[Sequence[str]], dataset_id: str | None = None) -> list[Resolution]:
+    """:func:`resolve_trajectories` for several requests of one tenant at once: the same two queries (the tenant's
+    datasets, the rows of every keyed hash) whatever their number; one :class:`Resolution` per ID list."""
     query = select(Dataset.id).where(Dataset.tenant_id == tenant_id)
     if dataset_id is not None:
         query = query.where(Dataset.id == dataset_id)
     dataset_ids = list(session.execute(query).scalars())
     key_to_id: dict[str, str] = {}
-    for ds in dataset_ids:
-        for traj_id in ids:
+    for traj_id in dict.fromkeys(i for ids in id_lists for i in ids):
+        for ds in dataset_ids:
             key_to_id[trajectory_key(settings.secret_key, ds, traj_id)] = traj_id
     rows: list[Trajectory] = []
     keys = list(key_to_id)
@@ -347,15 +356,18 @@ def resolve_trajectories(session: Session, settings: Settings, *, tenant_id: str
     for row in rows:
         target = live if row.status == TrajectoryStatus.ACTIVE else gone
         target.setdefault(key_to_id[row.id_key], []).append(row)
-    out = Resolution()
-    for traj_id in dict.fromkeys(ids):
-        if traj_id in live:
-            out.found += live[traj_id]
-        elif traj_id in gone:
-            out.deleted += gone[traj_id]
-            out.deleted_ids.append(traj_id)
-        else:
-            out.unknown.append(traj_id)
+    out = []
+    for ids in id_lists:
+        resolution = Resolution()
+        for traj_id in dict.fromkeys(ids):
+            if traj_id in live:
+                resolution.found += live[traj_id]
+            elif traj_id in gone:
+                resolution.deleted += gone[traj_id]
+                resolution.deleted_ids.append(traj_id)
+            else:
+                resolution.unknown.append(traj_id)
+        out.append(resolution)
     return out
 
 
@@ -371,6 +383,21 @@ def current_versions_holding(session: Session, *, tenant_id: str, trajectories: 
     ``trajectories``."""
     return [v for v, _ in current_versions_holding_rows(session, tenant_id=tenant_id, trajectories=trajectories,
                                                         model_id=model_id)]
+
+
+def current_versions_holding_rows_many(session: Session, *, tenant_id: str,
+                                       trajectory_lists: Sequence[Sequence[Trajectory]], model_id: str | None = None
+                                       ) -> list[list[tuple[ModelVersion, list[Trajectory]]]]:
+    """:func:`current_versions_holding_rows` for several requests of one tenant in one query: it runs on the union
+    of their rows, and each request gets the versions holding any of its own rows, with only those rows."""
+    union = list({t.id: t for ts in trajectory_lists for t in ts}.values())
+    rows = current_versions_holding_rows(session, tenant_id=tenant_id, trajectories=union, model_id=model_id)
+    out = []
+    for ts in trajectory_lists:
+        mine = {t.id for t in ts}
+        held = [(v, [t for t in rows_held if t.id in mine]) for v, rows_held in rows]
+        out.append([(v, h) for v, h in held if h])
+    return out
 
 
 def current_versions_holding_rows(session: Session, *, tenant_id: str, trajectories: Iterable[Trajectory],

@@ -13,6 +13,7 @@ Tables and what they hold::
     jobs                         status, phase, progress, attempts, lease, timings, error, results
     fisher_stats, auditor_reports, evaluations   the evidence a job produced
     audit_events, audit_chain_head               append-only, hash-chained log (see :mod:`service.audit_log`)
+    audit_outbox                 events committed by the request path, waiting to be chained (see audit_log)
     certificates                 the deletion certificate of a finished request/job
 
 Every tenant-owned row carries ``tenant_id`` and every query filters on it: another tenant's IDs answer 404.
@@ -46,6 +47,7 @@ __all__ = [
     "ApiKey",
     "AuditChainHead",
     "AuditEvent",
+    "AuditOutbox",
     "AuditorReport",
     "Base",
     "Certificate",
@@ -347,8 +349,8 @@ class Evaluation(Base):
 
 
 class AuditChainHead(Base):
-    """One row per chain: the newest event's seq and hash. Appenders lock it (``SELECT … FOR UPDATE``), which
-    serialises appends across API and worker processes on PostgreSQL."""
+    """One row per chain: the newest event's seq and hash. Appenders and the outbox chainer lock it
+    (``SELECT … FOR UPDATE``), which serialises chain writes across API and worker processes on PostgreSQL."""
 
     __tablename__ = "audit_chain_head"
     chain: Mapped[str] = mapped_column(String(20), primary_key=True)
@@ -374,6 +376,27 @@ class AuditEvent(Base):
     payload: Mapped[dict[str, Any]] = mapped_column(default=dict)
     prev_hash: Mapped[str] = mapped_column(String(64))
     hash: Mapped[str] = mapped_column(String(64))
+
+
+class AuditOutbox(Base):
+    """An event committed with its request's transaction but not yet in the chain: the chainer
+    (:func:`service.audit_log.chain_pending`) moves outbox rows into ``audit_events`` in ``position`` order and
+    deletes them in the same transaction. Rows are never updated (a trigger refuses it)."""
+
+    __tablename__ = "audit_outbox"
+    position: Mapped[int] = mapped_column(BigInteger().with_variant(Integer, "sqlite"), primary_key=True,
+                                          autoincrement=True)
+    id: Mapped[str] = mapped_column(String(36), unique=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(String(36))
+    created_at: Mapped[str] = mapped_column(String(40))
+    event_type: Mapped[str] = mapped_column(String(60))
+    actor: Mapped[str] = mapped_column(String(100))
+    model_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    model_version_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    request_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    job_id: Mapped[str | None] = mapped_column(String(36), default=None)
+    trajectory_keys: Mapped[list[Any]] = mapped_column(default=list)
+    payload: Mapped[dict[str, Any]] = mapped_column(default=dict)
 
 
 class Certificate(Base):

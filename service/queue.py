@@ -33,6 +33,7 @@ __all__ = [
     "celery_config",
     "enqueue_job",
     "producer",
+    "warm_up",
 ]
 
 RUN_JOB_TASK = "rff.run_job"
@@ -123,6 +124,13 @@ def producer(settings: Settings) -> Celery:
     return app
 
 
+def warm_up(settings: Settings) -> None:
+    """Build the producer and load its broker transport now (no connection is made), so that the first request
+    does not pay for the imports."""
+    with producer(settings).connection_for_write() as conn:
+        conn.transport  # noqa: B018 — resolving the transport imports it
+
+
 def enqueue_job(settings: Settings, job_id: str) -> None:
     """Send ``rff.run_job([job_id])`` to the long queue. Call only after the job row is committed.
 
@@ -132,6 +140,9 @@ def enqueue_job(settings: Settings, job_id: str) -> None:
     producer(settings).send_task(
         RUN_JOB_TASK,
         args=[job_id],
+        # Given, so Celery skips building them with saferepr (a third of a send's CPU).
+        argsrepr=f"['{job_id}']",
+        kwargsrepr="{}",
         queue=settings.long_queue,
         retry=True,
         retry_policy={"max_retries": 2, "interval_start": 0.0, "interval_step": 0.2, "interval_max": 0.5},

@@ -168,6 +168,15 @@ def _cmd_create_key(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_chain_audit(args: argparse.Namespace) -> int:
+    from service.audit_chainer import chain_all
+
+    settings = get_settings()
+    wait_for_database(settings)
+    print(f"chained {chain_all(settings)} audit events from the outbox")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from service.demo import run_service_demo
 
@@ -175,7 +184,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Entry point of the ``rff.cli`` group: adds ``serve``, ``migrate``, ``create-key`` and ``service-demo``."""
+    """Entry point of the ``rff.cli`` group: adds ``serve``, ``migrate``, ``create-key``, ``chain-audit`` and
+    ``service-demo``."""
     p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
                                      "server)")
     p.add_argument("--host", default="127.0.0.1")
@@ -192,6 +202,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--tenant", default="default")
     p.add_argument("--scopes", default="admin", help="comma-separated: requester,operator,auditor,admin")
     p.set_defaults(func=_cmd_create_key)
+    p = sub.add_parser("chain-audit", help="move the audit events waiting in the outbox into the hash chain (API "
+                                           "processes and the sweeper do this on their own)")
+    p.set_defaults(func=_cmd_chain_audit)
     p = sub.add_parser("service-demo", help="the whole story through the embedded service (what `make demo` runs)")
     p.add_argument("--out", default="runs/service-demo")
     p.add_argument("--port", type=int, default=8765)
@@ -201,7 +214,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, migrate, "
-                                     "create-key, service-demo)")
+                                     "create-key, chain-audit, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))

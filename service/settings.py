@@ -95,6 +95,27 @@ class Settings(BaseSettings):
     worker_threads: int = Field(default=0, ge=0)
     """torch threads per worker process (0: torch's default), set in ``worker_process_init``."""
 
+    auth_cache_s: float = Field(default=2.0, ge=0)
+    """How long an API process remembers an authenticated key (0: never). A key revoked through another API
+    process keeps working here for at most this long (see service.api.auth_cache)."""
+
+    intake_threads: int = Field(default=2, ge=1)
+    """Threads per API process taking deletion requests in batches (two: one batch's round trips overlap the
+    next one's Python work)."""
+
+    intake_max_batch: int = Field(default=64, ge=1)
+    """At most this many deletion requests share one transaction."""
+
+    audit_chain_batch: int = Field(default=1000, ge=1)
+    """Outbox events the audit chainer moves into the hash chain per transaction (one head lock each)."""
+
+    audit_chain_poll_s: float = Field(default=0.5, gt=0)
+    """How often an API process's audit chainer looks for events another process left in the outbox (it is also
+    woken after each of its own commits that queued events)."""
+
+    audit_chain_min_interval_s: float = Field(default=0.05, ge=0)
+    """After chaining something, the chainer waits this long before its next round (larger batches under load)."""
+
     eval_episodes: int = Field(default=3, ge=0)
     """Episodes rolled out for the before/after evaluation of every unlearning job (0: no evaluation)."""
 

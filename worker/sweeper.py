@@ -13,7 +13,9 @@ or finishing is left to it) and fixed in one transaction, then re-enqueued after
   again; otherwise it fails as a poison job (``job-lease-expired``), so a job that kills its worker every time
   does not loop forever.
 
-Every recovery appends a ``job.recovered`` audit event (``reason``: ``message_lost`` | ``lease_expired``), every
+Each sweep first chains the audit events waiting in the outbox (:func:`service.audit_chainer.chain_all`), the
+safety net for events an API process committed and could not chain (it died). Every recovery appends a
+``job.recovered`` audit event (``reason``: ``message_lost`` | ``lease_expired``), every
 poisoned job ``job.failed``. :func:`sweep` is a plain function (tests call it directly); ``rff.sweep`` runs it on
 worker start and on beat's schedule.
 """
@@ -29,6 +31,7 @@ from typing import Any
 
 from sqlalchemy import and_, or_, select
 
+from service.audit_chainer import chain_all
 from service.audit_log import append_event
 from service.db import session_scope
 from service.models import AuditEvent, Job, JobStatus, utcnow
@@ -74,6 +77,9 @@ def sweep(settings: Settings, *, now: datetime | None = None,
     now = now or utcnow()
     grace = timedelta(seconds=settings.enqueue_grace_s)
     report = SweepReport()
+    chained = chain_all(settings)
+    if chained:
+        log.info("sweep: chained %d audit events left in the outbox", chained)
     with session_scope(settings) as session:
         stale = session.execute(select(Job).where(
             Job.status == JobStatus.PENDING, Job.merged_into_job_id.is_(None),

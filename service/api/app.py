@@ -10,6 +10,10 @@ attribute ``app`` is built from the environment's settings on first access, not 
 
 The API process never imports torch (resident memory stays small): it parses datasets with ``rff_core.data``
 and checks checkpoints from their headers, and enqueues work by task name.
+
+While the app runs (its lifespan), an :class:`service.audit_chainer.AuditChainer` thread moves the audit events
+its requests committed to the outbox into the hash chain, and the deletion-request intake's batch threads
+(:mod:`service.api.intake`) take the requests.
 """
 
 from __future__ import annotations
@@ -22,14 +26,19 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from service.api.auth_cache import AuthCache
+from service.api.common import enqueue_committed
 from service.api.deps import AppState
+from service.api.intake import Accepted, Intake, accept_batch
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import PageTokenCodec
 from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
+from service.audit_chainer import AuditChainer
+from service.batching import BatchRunner
 from service.db import dispose_engines
 from service.metrics import Metrics, MetricsMiddleware
 from service.problems import PROBLEM_JSON, install_problem_handlers
-from service.queue import Enqueue, enqueue_job
+from service.queue import Enqueue, enqueue_job, warm_up
 from service.settings import Settings, get_settings
 
 __all__ = ["UPLOAD_ROUTES", "create_app"]
@@ -79,19 +88,41 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
     settings = settings or get_settings()
     metrics = Metrics(settings)
 
+    chainer = AuditChainer(settings)
+    state: AppState
+
+    def committed(accepted: list[Accepted]) -> None:
+        state.metrics.deletion_requests.inc(len(accepted))
+        state.metrics.deletion_trajectories.inc(sum(a.trajectories for a in accepted))
+        enqueue_committed(state, [job for a in accepted for job in a.jobs])
+
+    intake: BatchRunner[Intake, Accepted] = BatchRunner(
+        lambda items: accept_batch(settings, items, committed), max_batch=settings.intake_max_batch,
+        threads=settings.intake_threads, name="rff-intake")
+
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        yield
-        dispose_engines()
+        chainer.start()
+        intake.start()
+        if enqueue is None:
+            warm_up(settings)
+        try:
+            yield
+        finally:
+            intake.stop()
+            chainer.stop()
+            dispose_engines()
 
     app = FastAPI(title="RFF unlearning service", version="1.0.0", description=_DESCRIPTION, lifespan=lifespan)
-    app.state.rff = AppState(settings=settings, enqueue=enqueue or enqueue_job, metrics=metrics,
-                             codec=PageTokenCodec(settings.secret_key))
+    state = app.state.rff = AppState(settings=settings, enqueue=enqueue or enqueue_job, metrics=metrics,
+                                     codec=PageTokenCodec(settings.secret_key), intake=intake,
+                                     auth_cache=AuthCache(settings.auth_cache_s))
     install_problem_handlers(app)
 
     # The routers carry the full /v1/... prefix themselves (not a nested /v1 router), so each route's own path
     # is its full template: what the metrics label requests by.
-    for router in (api_keys.router, datasets.router, deletion_requests.router, jobs.router, audit.router,
+    # The busiest route's router first: a request is matched against the routes in order.
+    for router in (deletion_requests.router, jobs.router, api_keys.router, datasets.router, audit.router,
                    models.router, models.versions_router, health.router):
         app.include_router(router)
 

@@ -8,17 +8,20 @@ key answers 401 with ``WWW-Authenticate``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from service.api.auth_cache import AuthCache
 from service.api.pagination import PageTokenCodec, effective_page_size
 from service.auth import Principal, authenticate
-from service.db import get_sessionmaker, is_sqlite
+from service.batching import BatchRunner
+from service.db import get_engine, get_sessionmaker, is_sqlite
 from service.metrics import Metrics
 from service.problems import ProblemError
 from service.queue import Enqueue
@@ -55,6 +58,9 @@ class AppState:
     enqueue: Enqueue
     metrics: Metrics
     codec: PageTokenCodec
+    intake: BatchRunner[Any, Any]
+    """Where deletion requests go (:mod:`service.api.intake`); started on first use."""
+    auth_cache: AuthCache
     _store: ArtifactStore | None = None
 
     @property
@@ -65,27 +71,36 @@ class AppState:
         return self._store
 
 
-def get_state(request: Request) -> AppState:
+# Dependencies that do no I/O are ``async def``: FastAPI runs a plain ``def`` dependency in the thread pool, and
+# each such hop (hand-off, GIL switch, wake-up) cost a request about a millisecond — several per request.
+async def get_state(request: Request) -> AppState:
     return request.app.state.rff  # type: ignore[no-any-return]
 
 
 StateDep = Annotated[AppState, Depends(get_state)]
 
 
-def get_settings(state: StateDep) -> Settings:
+async def get_settings(state: StateDep) -> Settings:
     return state.settings
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def get_session(settings: SettingsDep) -> Iterator[Session]:
-    """One session per request; routes commit explicitly, anything uncommitted is rolled back on close."""
+async def get_session(settings: SettingsDep) -> AsyncIterator[Session]:
+    """One session per request; routes commit explicitly, anything uncommitted is rolled back on close.
+
+    Creating a session does no I/O (it connects on first use), so only closing one that holds a connection
+    (a rollback and a pool check-in) goes to the thread pool.
+    """
     session = get_sessionmaker(settings)()
     try:
         yield session
     finally:
-        session.close()
+        if session.in_transaction():
+            await run_in_threadpool(session.close)
+        else:
+            session.close()
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
@@ -97,8 +112,8 @@ _header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKeyHe
 _CHALLENGE = {"WWW-Authenticate": 'Bearer realm="rff"'}
 
 
-def get_principal(
-    request: Request, settings: SettingsDep, session: SessionDep,
+async def get_principal(
+    request: Request, state: StateDep,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
     header_key: Annotated[str | None, Depends(_header)],
 ) -> Principal:
@@ -108,14 +123,12 @@ def get_principal(
         detail = ("The Authorization header must use the Bearer scheme ('Authorization: Bearer <key>')."
                   if authorization else "No API key: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'.")
         raise ProblemError(401, "unauthenticated", detail, headers=_CHALLENGE)
-    if not is_sqlite(settings.resolved_database_url):
-        # A lone SELECT needs no transaction: autocommit saves the BEGIN and ROLLBACK round trips. The
-        # connection goes back to the pool (isolation reset) at the rollback below.
-        session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
-    principal = authenticate(session, settings, raw.strip())
-    # End the read transaction now: on SQLite every transaction takes the write lock (BEGIN IMMEDIATE), and a
-    # route may open its own transactions (idempotency claim, enqueue stamp) while this session sits idle.
-    session.rollback()
+    raw = raw.strip()
+    principal = state.auth_cache.get(raw)
+    if principal is None:
+        principal = await run_in_threadpool(_authenticate, state.settings, raw)
+        if principal is not None:
+            state.auth_cache.put(raw, principal)
     if principal is None:
         raise ProblemError(401, "unauthenticated", "The API key is malformed, unknown or revoked.",
                            headers={"WWW-Authenticate": 'Bearer realm="rff", error="invalid_token"'})
@@ -123,10 +136,20 @@ def get_principal(
     return principal
 
 
+def _authenticate(settings: Settings, raw: str) -> Principal | None:
+    # Its own short connection, released before the route runs: on SQLite every transaction takes the write lock
+    # (BEGIN IMMEDIATE), and a route may open its own transactions (idempotency claim, enqueue stamp).
+    with get_engine(settings).connect() as conn:
+        if not is_sqlite(settings.resolved_database_url):
+            # A lone SELECT needs no transaction: autocommit saves the BEGIN and ROLLBACK round trips.
+            conn = conn.execution_options(isolation_level="AUTOCOMMIT")
+        return authenticate(conn, settings, raw)
+
+
 def require(*scopes: str) -> Callable[[Principal], Principal]:
     """A dependency passing principals holding any of ``scopes`` (``admin`` holds all)."""
 
-    def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+    async def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
         if not principal.has_any(scopes):
             needed = " or ".join(repr(s) for s in scopes)
             held = ", ".join(sorted(principal.scopes)) or "none"
@@ -151,7 +174,7 @@ class PageParams:
     token: str | None
 
 
-def page_params(
+async def page_params(
     settings: SettingsDep,
     page_size: Annotated[int | None, Query(ge=1, description="Items per page (default and maximum: see settings; "
                                                              "larger values are coerced to the maximum).")] = None,

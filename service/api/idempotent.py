@@ -19,14 +19,15 @@ from service.db import session_scope
 from service.models import Job
 from service.problems import PROBLEM_JSON, ProblemError
 
-__all__ = ["REPLAY_HEADER", "idempotent_call"]
+__all__ = ["REPLAY_HEADER", "idempotent_call", "respond"]
 
 REPLAY_HEADER = "Idempotent-Replayed"
 
 Work = Callable[[Session], tuple[idempotency.StoredResponse, Sequence[Job]]]
 
 
-def _respond(stored: idempotency.StoredResponse, *, replayed: bool) -> JSONResponse:
+def respond(stored: idempotency.StoredResponse, *, replayed: bool) -> JSONResponse:
+    """The HTTP answer of a stored response (``Idempotent-Replayed: true`` on a replay)."""
     headers = {k: v for k, v in stored.headers.items() if k.lower() != "content-type"}
     media_type = stored.headers.get("Content-Type", "application/json")
     if replayed:
@@ -43,7 +44,7 @@ def idempotent_call(state: AppState, principal: Principal, key: str | None, *, r
         stored = idempotency.claim(settings, tenant_id=principal.tenant_id, key=key, route=route,
                                    fp=idempotency.fingerprint(route, body))
         if stored is not None:
-            return _respond(stored, replayed=True)
+            return respond(stored, replayed=True)
     try:
         with session_scope(settings) as session:
             response, jobs = work(session)
@@ -61,4 +62,4 @@ def idempotent_call(state: AppState, principal: Principal, key: str | None, *, r
             idempotency.release(settings, tenant_id=principal.tenant_id, key=key)
         raise
     after_commit(jobs)
-    return _respond(response, replayed=False)
+    return respond(response, replayed=False)

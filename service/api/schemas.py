@@ -438,3 +438,5 @@ class ChainVerificationOut(BaseModel):
     head_hash: str
     first_bad_seq: int | None
     reason: str | None
+    pending: int = Field(description="Events committed but not yet chained when the check ran (not covered by it; "
+                                     "the check chains what is pending first, so this is only what arrived since).")

@@ -20,10 +20,12 @@ from test_api_support import (
 )
 
 from service import lineage
+from service.audit_chainer import chain_all
 from service.audit_log import append_event
 from service.db import session_scope
 from service.models import (
     AuditEvent,
+    AuditOutbox,
     Certificate,
     DatasetVersion,
     DeletionRequest,
@@ -103,6 +105,13 @@ def test_accepted_request_writes_everything_and_enqueues_after_commit(env) -> No
         assert sorted(named) == ["u1/ep0", "u2/ep0"]
         row = s.get(Job, job["id"])
         assert (row.kind, row.method, row.config, row.enqueued_at is not None) == ("unlearn", "rff", {}, True)
+        # The request committed its events to the outbox; the chainer (not running here: no lifespan) chains them.
+        queued = s.execute(select(AuditOutbox.event_type).where(AuditOutbox.request_id == request.id)
+                           .order_by(AuditOutbox.position)).scalars().all()
+        assert queued == ["deletion_request.received", "job.created"]
+    assert chain_all(settings) >= 2
+    with session_scope(settings) as s:
+        assert s.execute(select(AuditOutbox).where(AuditOutbox.request_id == request.id)).first() is None
         received = s.execute(select(AuditEvent).where(AuditEvent.event_type == "deletion_request.received",
                                                       AuditEvent.request_id == request.id)).scalar_one()
         keys = s.execute(select(Trajectory.id_key).where(Trajectory.external_id.in_(["u1/ep0", "u2/ep0"]),

@@ -60,9 +60,12 @@ def test_postgresql_upgrade_downgrade_upgrade(empty_pg: str) -> None:
         head = conn.execute(text("SELECT chain, last_seq, last_hash FROM audit_chain_head")).all()
         triggers = conn.execute(text("SELECT tgname FROM pg_trigger WHERE tgrelid = 'audit_events'::regclass "
                                      "AND NOT tgisinternal")).scalars().all()
+        outbox_triggers = conn.execute(text("SELECT tgname FROM pg_trigger WHERE tgrelid = "
+                                            "'audit_outbox'::regclass AND NOT tgisinternal")).scalars().all()
     engine.dispose()
     assert head == [("main", 0, "0" * 64)]  # the seeded genesis head
     assert triggers == ["audit_events_append_only"]
+    assert outbox_triggers == ["audit_outbox_no_update"]
 
 
 def test_sqlite_upgrade_downgrade_upgrade(tmp_path: Path) -> None:
@@ -72,4 +75,19 @@ def test_sqlite_upgrade_downgrade_upgrade(tmp_path: Path) -> None:
     with engine.connect() as conn:
         triggers = conn.execute(text("SELECT name FROM sqlite_master WHERE type = 'trigger'")).scalars().all()
     engine.dispose()
-    assert sorted(triggers) == ["audit_events_no_delete", "audit_events_no_update"]
+    assert sorted(triggers) == ["audit_events_no_delete", "audit_events_no_update", "audit_outbox_no_update"]
+
+
+def test_downgrade_refuses_to_drop_unchained_outbox_events(empty_pg: str) -> None:
+    migrate(empty_pg)
+    engine = create_engine(empty_pg)
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO audit_outbox (id, tenant_id, created_at, event_type, actor, trajectory_keys, "
+                          "payload) VALUES ('e1', 't1', '2026-12-16T00:00:00+00:00', 'test.event', 'key:x', '[]', "
+                          "'{}')"))
+    with pytest.raises(RuntimeError, match="1 audit events are waiting in audit_outbox"):
+        migrate(empty_pg, "0001", downgrade=True)
+    with engine.connect() as conn:  # nothing was dropped: the outbox and its row are still there
+        assert conn.execute(text("SELECT id FROM audit_outbox")).scalars().all() == ["e1"]
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0002"
+    engine.dispose()

@@ -45,7 +45,7 @@ def list_keys(principal: Admin, session: SessionDep, state: StateDep, page: Page
 
 @router.delete("/{key_id}", response_model=ApiKeyOut, operation_id="revokeApiKey", summary="Revoke an API key",
                responses=problems(401, 403, 404, 409))
-def revoke_key(key_id: str, principal: Admin, session: SessionDep) -> ApiKeyOut:
+def revoke_key(key_id: str, principal: Admin, session: SessionDep, state: StateDep) -> ApiKeyOut:
     row = get_owned(session, ApiKey, key_id, principal.tenant_id, "API key")
     if row.id == principal.key_id:
         raise ProblemError(409, "conflict", "An API key cannot revoke itself; revoke it with another admin key.")
@@ -54,4 +54,5 @@ def revoke_key(key_id: str, principal: Admin, session: SessionDep) -> ApiKeyOut:
         append_event(session, tenant_id=principal.tenant_id, event_type="api_key.revoked", actor=principal.actor,
                      payload={"api_key_id": row.id, "prefix": row.prefix})
         session.commit()
+    state.auth_cache.forget_key(row.id)
     return _out(row)

@@ -3,7 +3,8 @@
 Filtering by ``trajectory_id`` never stores or compares the raw ID: it is turned into its keyed hash under each
 of the tenant's datasets, and events whose ``trajectory_keys`` hold any of those hashes match (a JSONB
 ``?|`` on PostgreSQL, ``json_each`` on SQLite). The chain is one for the whole deployment, so verification
-reports its global head; the events themselves are filtered to the caller's tenant.
+reports its global head; the events themselves are filtered to the caller's tenant. Both first chain what is
+waiting in the outbox (:mod:`service.audit_log`), so every committed event is listed and checked.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from service.api.common import problems
 from service.api.deps import Auditor, PageDep, SessionDep, StateDep
 from service.api.pagination import paginate
 from service.api.schemas import AuditEventOut, ChainVerificationOut, PageOf
+from service.audit_chainer import chain_all
 from service.audit_log import verify_chain
 from service.models import AuditEvent, Dataset
 from service.security import trajectory_key
@@ -53,6 +55,7 @@ def list_audit_events(
                                                description="Events concerning this trajectory (matched by its "
                                                            "keyed hash in any of the tenant's datasets).")] = None,
 ) -> PageOf[AuditEventOut]:
+    chain_all(state.settings)  # what is committed is listed, even if the chainer has not reached it yet
     stmt = select(AuditEvent).where(AuditEvent.tenant_id == principal.tenant_id)
     for column, value in ((AuditEvent.model_id, model_id), (AuditEvent.request_id, request_id),
                           (AuditEvent.job_id, job_id), (AuditEvent.event_type, event_type)):
@@ -74,6 +77,7 @@ def list_audit_events(
 @router.get("/audit/verify", response_model=ChainVerificationOut, operation_id="verifyAuditChain",
             summary="Recompute the hash chain; report the first bad row (auditor scope)",
             responses=problems(401, 403))
-def verify(principal: Auditor, session: SessionDep) -> ChainVerificationOut:
+def verify(principal: Auditor, session: SessionDep, state: StateDep) -> ChainVerificationOut:
+    chain_all(state.settings)
     result = verify_chain(session)
     return ChainVerificationOut(**result.to_dict())

@@ -1,0 +1,60 @@
+"""The per-process authentication cache: entries expire, a revocation through the same process takes effect at
+once, one through another process within ``auth_cache_s``, and ``auth_cache_s = 0`` checks every request."""
+
+from __future__ import annotations
+
+import time
+
+from test_api_support import make_client, make_tenant
+
+from service.api.auth_cache import AuthCache
+from service.auth import Principal
+
+P = Principal(key_id="k1", tenant_id="t1", scopes=frozenset({"requester"}))
+
+
+def test_entries_expire_and_can_be_forgotten() -> None:
+    cache = AuthCache(0.2)
+    cache.put("rff_a_secret", P)
+    assert cache.get("rff_a_secret") == P and cache.get("rff_b_other") is None
+    cache.forget_key("k1")
+    assert cache.get("rff_a_secret") is None
+    cache.put("rff_a_secret", P)
+    time.sleep(0.25)
+    assert cache.get("rff_a_secret") is None
+
+
+def test_a_zero_ttl_caches_nothing_and_the_size_is_bounded() -> None:
+    off = AuthCache(0)
+    off.put("rff_a_secret", P)
+    assert off.get("rff_a_secret") is None
+    small = AuthCache(60, max_entries=2)
+    for i in range(3):
+        small.put(f"key-{i}", Principal(key_id=f"k{i}", tenant_id="t", scopes=frozenset()))
+    assert small.get("key-0") is None and small.get("key-2") is not None  # the oldest went first
+
+
+def _revoke_elsewhere(settings, ttl: float):  # type: ignore[no-untyped-def]
+    """A key used through app B (another API process), then revoked through app A."""
+    settings = settings.model_copy(update={"auth_cache_s": ttl})
+    a, _ = make_client(settings)
+    b, _ = make_client(settings)
+    tenant = make_tenant(settings)
+    key = a.post("/v1/api-keys", headers=tenant.headers(), json={"name": "n", "scopes": ["requester"]}).json()
+    h = {"Authorization": f"Bearer {key['key']}"}
+    assert a.get("/v1/jobs", headers=h).status_code == 200 and b.get("/v1/jobs", headers=h).status_code == 200
+    assert a.delete(f"/v1/api-keys/{key['id']}", headers=tenant.headers()).status_code == 200
+    return a, b, h
+
+
+def test_revocation_in_another_process_takes_effect_within_the_ttl(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    a, b, h = _revoke_elsewhere(pg_settings, 1.0)
+    assert a.get("/v1/jobs", headers=h).status_code == 401  # the revoking process forgot it at once
+    assert b.get("/v1/jobs", headers=h).status_code == 200  # the other still trusts it, for at most 1 s
+    time.sleep(1.1)
+    assert b.get("/v1/jobs", headers=h).status_code == 401
+
+
+def test_without_the_cache_revocation_is_immediate_everywhere(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    _, b, h = _revoke_elsewhere(pg_settings, 0)
+    assert b.get("/v1/jobs", headers=h).status_code == 401

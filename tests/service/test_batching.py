@@ -1,0 +1,79 @@
+"""BatchRunner: items that wait go together, each caller gets its own outcome, a failing batch fails only its
+items, and stopping handles what is queued."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+
+import pytest
+
+from service.batching import BatchRunner
+
+
+def test_items_waiting_while_a_batch_runs_go_together_in_order() -> None:
+    release = threading.Event()
+    seen: list[list[int]] = []
+
+    def handle(items: Sequence[int]) -> list[int]:
+        seen.append(list(items))
+        if items[0] == 0:
+            release.wait(10)  # hold the first batch so the others queue up behind it
+        return [i * 10 for i in items]
+
+    runner: BatchRunner[int, int] = BatchRunner(handle, max_batch=4, name="t")
+    first = runner.submit(0)
+    while not seen:
+        pass
+    futures = [runner.submit(i) for i in range(1, 7)]
+    release.set()
+    assert first.result(10) == 0
+    assert [f.result(10) for f in futures] == [10, 20, 30, 40, 50, 60]
+    runner.stop()
+    assert seen == [[0], [1, 2, 3, 4], [5, 6]]  # at most max_batch each, in submission order
+    assert (runner.batches, runner.items) == (3, 7)
+
+
+def test_each_caller_gets_its_own_outcome_and_a_crash_fails_only_its_batch() -> None:
+    def handle(items: Sequence[int]) -> list[int | BaseException]:
+        if -1 in items:
+            raise RuntimeError("the handler crashed")
+        return [ValueError(f"bad {i}") if i % 2 else i for i in items]
+
+    runner: BatchRunner[int, int] = BatchRunner(handle, max_batch=1, name="t")
+    ok, bad, crash, after = (runner.submit(i) for i in (2, 3, -1, 4))
+    assert ok.result(10) == 2
+    with pytest.raises(ValueError, match="bad 3"):
+        bad.result(10)
+    with pytest.raises(RuntimeError, match="crashed"):
+        crash.result(10)
+    assert after.result(10) == 4  # the runner goes on after a crashed batch
+    runner.stop()
+
+
+def test_a_wrong_number_of_outcomes_fails_the_batch() -> None:
+    runner: BatchRunner[int, int] = BatchRunner(lambda items: [], max_batch=8, name="t")
+    with pytest.raises(RuntimeError, match="0 outcomes for 1 items"):
+        runner.submit(1).result(10)
+    runner.stop()
+
+
+def test_stop_handles_what_is_queued_then_refuses_new_items() -> None:
+    gate = threading.Event()
+
+    def handle(items: Sequence[int]) -> list[int]:
+        gate.wait(10)
+        return list(items)
+
+    runner: BatchRunner[int, int] = BatchRunner(handle, max_batch=2, threads=2, name="t")
+    futures = [runner.submit(i) for i in range(5)]
+    gate.set()
+    runner.stop()
+    assert [f.result(0) for f in futures] == [0, 1, 2, 3, 4]
+    with pytest.raises(RuntimeError, match="stopped"):
+        runner.submit(9)
+
+
+def test_bad_sizes_are_refused() -> None:
+    with pytest.raises(ValueError):
+        BatchRunner(lambda items: items, max_batch=0)
