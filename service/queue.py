@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import uuid
 from collections.abc import Callable
 from typing import Any
 
@@ -131,20 +132,26 @@ def warm_up(settings: Settings) -> None:
         conn.transport  # noqa: B018 — resolving the transport imports it
 
 
+_RETRY_POLICY = {"max_retries": 2, "interval_start": 0.0, "interval_step": 0.2, "interval_max": 0.5}
+
+
 def enqueue_job(settings: Settings, job_id: str) -> None:
     """Send ``rff.run_job([job_id])`` to the long queue. Call only after the job row is committed.
 
     Retries the broker connection briefly, then raises: the caller logs it and leaves ``enqueued_at`` unset,
     which the sweeper treats as a lost message.
+
+    The message is Celery's (protocol 2, built by ``app.amqp.as_task_v2``) and is published the way Celery's
+    ``send_task`` publishes to a direct queue (the anonymous exchange, routing key = queue name), without
+    ``send_task``'s per-call option merging and ``saferepr`` of the arguments: half the CPU of a send, which the
+    API pays once per job.
     """
-    producer(settings).send_task(
-        RUN_JOB_TASK,
-        args=[job_id],
-        # Given, so Celery skips building them with saferepr (a third of a send's CPU).
-        argsrepr=f"['{job_id}']",
-        kwargsrepr="{}",
-        queue=settings.long_queue,
-        retry=True,
-        retry_policy={"max_retries": 2, "interval_start": 0.0, "interval_step": 0.2, "interval_max": 0.5},
-    )
+    app = producer(settings)
+    queue = app.amqp.queues[settings.long_queue]
+    message = app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id], argsrepr=f"['{job_id}']",
+                                  kwargsrepr="{}")
+    with app.producer_or_acquire() as prod:
+        prod.publish(message.body, exchange="", routing_key=queue.name, serializer="json",
+                     headers=message.headers, declare=[queue], delivery_mode=2, retry=True,
+                     retry_policy=_RETRY_POLICY, **message.properties)
     log.info("enqueued job %s on %s", job_id, settings.long_queue)

@@ -99,9 +99,10 @@ class Settings(BaseSettings):
     """How long an API process remembers an authenticated key (0: never). A key revoked through another API
     process keeps working here for at most this long (see service.api.auth_cache)."""
 
-    intake_threads: int = Field(default=2, ge=1)
-    """Threads per API process taking deletion requests in batches (two: one batch's round trips overlap the
-    next one's Python work)."""
+    intake_threads: int = Field(default=1, ge=1)
+    """Threads per API process taking deletion requests in batches. One gives the largest batches and the most
+    requests per second on 2 cores (140 against 102 req/s with 4, benchmarks/api_load.py); more overlap one
+    batch's round trips with another's Python work where the database is remote."""
 
     intake_max_batch: int = Field(default=64, ge=1)
     """At most this many deletion requests share one transaction."""
@@ -113,7 +114,7 @@ class Settings(BaseSettings):
     """How often an API process's audit chainer looks for events another process left in the outbox (it is also
     woken after each of its own commits that queued events)."""
 
-    audit_chain_min_interval_s: float = Field(default=0.05, ge=0)
+    audit_chain_min_interval_s: float = Field(default=0.25, ge=0)
     """After chaining something, the chainer waits this long before its next round (larger batches under load)."""
 
     eval_episodes: int = Field(default=3, ge=0)
