@@ -10,6 +10,8 @@ on Redis and on the embedded broker, and the API process's resident memory.
    rows and audit events (to the outbox; each API process's chainer moves them into the hash chain, and the
    run checks that none is left behind), commit, enqueue to Redis. Requests are taken in batches by each API
    process's intake threads (``service.api.intake``). Nothing consumes the queue during the load.
+   The same load against ``benchmarks/api_floor_app.py`` (the same route and body schema under the same server,
+   doing no work) gives the framework floor on this machine: the table reports each run as a fraction of it.
 3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
 4. Enqueue-to-start: a real worker (``celery -A worker.app worker``) on Redis and on the embedded
    ``sqla+sqlite`` broker; ``--samples`` jobs are enqueued one at a time and the latency is the job row's
@@ -152,12 +154,13 @@ def _audit_check(settings: Any) -> dict[str, Any]:
             "outbox_left": left}
 
 
-def _start_api(env: dict[str, str], port: int, workers: int) -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.api.app:create_app", "--host",
-                             "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning",
-                             "--no-access-log"], env=env, cwd=ROOT, start_new_session=True)
+def _start_api(env: dict[str, str], port: int, workers: int, app: tuple[str, ...] = (
+        "--factory", "service.api.app:create_app"), ready_path: str = "/readyz") -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", *app, "--host", "127.0.0.1", "--port", str(port),
+                             "--workers", str(workers), "--log-level", "warning", "--no-access-log"],
+                            env={**env, "PYTHONPATH": str(ROOT)}, cwd=ROOT, start_new_session=True)
     try:
-        wait_ready(f"http://127.0.0.1:{port}", proc, 60)
+        wait_ready(f"http://127.0.0.1:{port}", proc, 60, path=ready_path)
     except RuntimeError:
         stop_process_groups([proc], 5.0)
         raise
@@ -328,6 +331,15 @@ def main() -> int:
 
         migrate(settings)
         key, ids = seed(settings, args.trajectories, work)
+        port = _free_port()
+        floor_api = _start_api(env, port, 1, ("benchmarks.api_floor_app:app",), "/docs")
+        try:
+            floor = (_wrk(port, key, ids, args.seconds, args.connections, work) if shutil.which("wrk")
+                     else asyncio.run(_python_load(port, key, ids, args.seconds, args.connections)))
+            floor.pop("raw", None)
+            results["framework_floor"] = floor
+        finally:
+            _stop(floor_api)
         for workers in [int(w) for w in args.workers.split(",")]:
             port = _free_port()
             api = _start_api(env, port, workers)
@@ -363,8 +375,13 @@ def main() -> int:
     rows = [{"uvicorn workers": r["uvicorn_workers"], "generator": r["generator"],
              "req/s": f"{r['requests_per_s']:.0f}", "p50 ms": f"{r['p50_ms']:.1f}", "p99 ms": f"{r['p99_ms']:.1f}",
              "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}", "torch": r["torch_loaded"],
+             "of floor": f"{r['requests_per_s'] / results['framework_floor']['requests_per_s']:.1%}",
              "audit chain": "ok" if r["audit_chain_ok"] else "BAD"}
             for r in results["load"]]
+    f = results["framework_floor"]
+    rows.append({"uvicorn workers": "1 (floor: no work)", "generator": f["generator"],
+                 "req/s": f"{f['requests_per_s']:.0f}", "p50 ms": f"{f['p50_ms']:.1f}", "p99 ms": f"{f['p99_ms']:.1f}",
+                 "non-2xx": f["non_2xx"], "API RSS max MB": "", "torch": "", "of floor": "100%", "audit chain": ""})
     print(format_table(rows, title="POST /v1/deletion-requests (PostgreSQL + Redis)"))
     e = results["enqueue_to_start"]
     print(format_table([{"broker": k, "p50 ms": f"{v['p50_ms']:.0f}", "max ms": f"{v['max_ms']:.0f}",

@@ -51,8 +51,8 @@ def wait_for_database(settings: Settings, *, attempts: int = 60, delay_s: float 
     raise RuntimeError(f"the database at {settings.resolved_database_url} did not answer: {last}")
 
 
-def wait_ready(base_url: str, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
-    """Poll ``GET /readyz`` until it answers 200; RuntimeError if ``proc`` exits first or the time runs out."""
+def wait_ready(base_url: str, proc: subprocess.Popen[bytes], timeout_s: float, *, path: str = "/readyz") -> None:
+    """Poll ``GET {path}`` until it answers 200; RuntimeError if ``proc`` exits first or the time runs out."""
     import httpx
 
     deadline = time.monotonic() + timeout_s
@@ -60,7 +60,7 @@ def wait_ready(base_url: str, proc: subprocess.Popen[bytes], timeout_s: float) -
         if proc.poll() is not None:
             raise RuntimeError(f"the service process exited with {proc.returncode} before it was ready")
         try:
-            if httpx.get(f"{base_url}/readyz", timeout=2).status_code == 200:
+            if httpx.get(f"{base_url}{path}", timeout=2).status_code == 200:
                 return
         except httpx.TransportError:
             pass
