@@ -26,9 +26,10 @@ in one transaction, so an event is chained exactly once. Who chains: every API p
 chains the pending outbox first, so the chain keeps causal order (a worker's ``job.started`` never precedes
 the ``deletion_request.received`` committed before it); readers of the log (events, verification,
 certificates) chain what is pending before they read; the sweeper does too. An event's ``created_at`` is when
-it was queued, not when it was chained. The gap this leaves: until it is chained (milliseconds under load, at
-most the chainer's poll interval after a crash) an outbox row is protected by the database's permissions and
-the no-UPDATE trigger only, not by the hash chain.
+it was queued, not when it was chained. The gap this leaves: until it is chained (about
+``audit_chain_min_interval_s`` under load; if its API process dies first, until another process's chainer polls
+or the sweeper runs) an outbox row is protected by the database's permissions and the no-UPDATE trigger only,
+not by the hash chain.
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ version holds are listed in the answer (``trajectories_not_held``): no job unlea
 every request waiting and run :func:`accept_batch` on them: one multi-row idempotency claim, then one
 transaction for all of them — the lookups made once for the batch (the tenant's datasets, the keyed hashes of
 every named ID, the current model versions holding any of them), then per request the checks and its rows
-(request, trajectory rows, jobs; audit events to the outbox, keyed hashes only; the free-text reason logged as
+(request, trajectory rows, jobs — one multi-row INSERT per table for the batch; audit events to the outbox,
+keyed hashes only; the free-text reason logged as
 its SHA-256, since the log is append-only and the reason may carry personal data), the stored answers of keyed
 requests, one commit — then the jobs are enqueued by name. Under load, round trips and commits are paid once per
 batch instead of once per request; a lone request is a batch of one. A request's problem is its own: it is
@@ -35,7 +36,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
 from service import idempotency, lineage
@@ -192,46 +193,67 @@ def _check_references(session: Session, principal: Principal, body: DeletionRequ
             raise unknown_reference("dataset_id", "dataset", body.dataset_id)
 
 
-def _write(session: Session, principal: Principal, body: DeletionRequestCreate, versions: Sequence[ModelVersion],
-           found: Sequence[Trajectory], not_held: Sequence[Trajectory]) -> tuple[idempotency.StoredResponse, list[Job]]:
-    """Add the request, its trajectory rows, its jobs and its audit events to the session; the 202 answer."""
+_JOB_COLUMNS = ("id", "tenant_id", "kind", "deletion_request_id", "model_id", "base_version_id",
+                "dataset_version_id", "method", "config", "status", "phase", "enqueued_at")
+
+
+@dataclass
+class _Rows:
+    """The rows a batch writes, inserted with one multi-row Core INSERT per table (the ORM's unit of work cost
+    more than all the batch's lookups together)."""
+
+    requests: list[dict[str, Any]] = field(default_factory=list)
+    named: list[dict[str, Any]] = field(default_factory=list)
+    jobs: list[dict[str, Any]] = field(default_factory=list)
+
+    def insert(self, session: Session) -> None:
+        # In foreign-key order; column defaults (created_at, attempts, ...) are filled in by Core.
+        for model, rows in ((DeletionRequest, self.requests), (DeletionRequestTrajectory, self.named),
+                            (Job, self.jobs)):
+            if rows:
+                session.execute(insert(model.__table__), rows)
+
+
+def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRequestCreate,
+           versions: Sequence[ModelVersion], found: Sequence[Trajectory], not_held: Sequence[Trajectory]
+           ) -> tuple[idempotency.StoredResponse, list[Job]]:
+    """Queue the request's rows (request, named trajectories, jobs) on ``rows`` and its audit events on the
+    session; the 202 answer and the jobs (transient: for the answer and the enqueue)."""
     # Stamped in this transaction (saves a second commit per request): if the send after the commit fails, the
     # sweeper re-sends the job once enqueue_grace_s has passed, exactly as for a message lost later.
     now = utcnow()
-    # IDs are assigned here, not at flush, so the rows need no flush of their own: the ORM flushes once.
-    request = DeletionRequest(id=new_id(), tenant_id=principal.tenant_id, api_key_id=principal.key_id,
-                              reason=body.reason,
-                              selector=None if body.selector is None else body.selector.model_dump(mode="json"),
-                              model_id=body.model_id, method=body.method, method_config=dict(body.method_config or {}),
-                              num_trajectories=len(found))
-    session.add(request)
-    session.add_all([DeletionRequestTrajectory(request_id=request.id, trajectory_id=t.id) for t in found])
-    jobs = [Job(id=new_id(), tenant_id=principal.tenant_id, kind="unlearn", deletion_request_id=request.id,
+    request_id = new_id()
+    method_config = dict(body.method_config or {})
+    selector = None if body.selector is None else body.selector.model_dump(mode="json")
+    rows.requests.append({"id": request_id, "tenant_id": principal.tenant_id, "api_key_id": principal.key_id,
+                          "reason": body.reason, "selector": selector, "model_id": body.model_id,
+                          "method": body.method, "method_config": method_config, "num_trajectories": len(found)})
+    rows.named += [{"request_id": request_id, "trajectory_id": t.id} for t in found]
+    jobs = [Job(id=new_id(), tenant_id=principal.tenant_id, kind="unlearn", deletion_request_id=request_id,
                 model_id=v.model_id, base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
-                config=dict(body.method_config or {}), status=JobStatus.PENDING, phase="queued",
-                enqueued_at=now)
+                config=dict(method_config), status=JobStatus.PENDING, phase="queued", enqueued_at=now)
             for v in versions]
-    session.add_all(jobs)
+    rows.jobs += [{column: getattr(job, column) for column in _JOB_COLUMNS} for job in jobs]
     append_event(session, tenant_id=principal.tenant_id, event_type="deletion_request.received",
-                 actor=principal.actor, request_id=request.id, model_id=body.model_id,
+                 actor=principal.actor, request_id=request_id, model_id=body.model_id,
                  trajectory_keys=[t.id_key for t in found], defer=True,
-                 payload={"method": body.method, "method_config": request.method_config,
-                          "selector": request.selector, "dataset_id": body.dataset_id,
+                 payload={"method": body.method, "method_config": method_config,
+                          "selector": selector, "dataset_id": body.dataset_id,
                           "num_trajectories": len(found), "not_held_count": len(not_held),
                           "job_ids": [j.id for j in jobs], "model_version_ids": [v.id for v in versions],
                           "reason_sha256": hashlib.sha256(body.reason.encode()).hexdigest()})
     for job in jobs:
         append_event(session, tenant_id=principal.tenant_id, event_type="job.created", actor=principal.actor,
-                     request_id=request.id, job_id=job.id, model_id=job.model_id,
+                     request_id=request_id, job_id=job.id, model_id=job.model_id,
                      model_version_id=job.base_version_id, defer=True,
                      payload={"kind": "unlearn", "method": job.method, "dataset_version_id": job.dataset_version_id})
     not_held_ids = list(dict.fromkeys(t.external_id or t.id_key for t in not_held))
     accepted = DeletionRequestAccepted(
-        request_id=request.id, status="accepted", num_trajectories=len(found), jobs=[job_ref(j) for j in jobs],
+        request_id=request_id, status="accepted", num_trajectories=len(found), jobs=[job_ref(j) for j in jobs],
         trajectories_not_held=not_held_ids[:LIST_CAP], trajectories_not_held_count=len(not_held_ids),
-        links={"self": f"/v1/deletion-requests/{request.id}",
-               "certificate": f"/v1/deletion-requests/{request.id}/certificate",
-               "jobs": f"/v1/jobs?deletion_request_id={request.id}"})
+        links={"self": f"/v1/deletion-requests/{request_id}",
+               "certificate": f"/v1/deletion-requests/{request_id}/certificate",
+               "jobs": f"/v1/jobs?deletion_request_id={request_id}"})
     stored = idempotency.StoredResponse(202, accepted.model_dump(mode="json"), {"Location": f"/v1/jobs/{jobs[0].id}"})
     return stored, jobs
 
@@ -334,7 +356,8 @@ def _accept_in(session: Session, settings: Settings, items: Sequence[Intake], ru
                                                            model_id=model_id)
         holding.update(zip(group, lists, strict=True))
     records: list[tuple[str, str, idempotency.StoredResponse]] = []
-    with session.no_autoflush:  # every request's rows go out together, at the commit's one flush
+    rows = _Rows()
+    with session.no_autoflush:  # the lookups above loaded rows only; nothing to flush while checking
         for i in list(live):
             it = items[i]
             try:
@@ -342,7 +365,7 @@ def _accept_in(session: Session, settings: Settings, items: Sequence[Intake], ru
             except ProblemError as exc:
                 refuse(i, exc)
                 continue
-            response, jobs = _write(session, it.principal, it.body, versions, covered, not_held)
+            response, jobs = _write(session, rows, it.principal, it.body, versions, covered, not_held)
             outcomes[i] = Accepted(response, jobs=jobs, trajectories=len(covered))
             if it.key is not None:
                 records.append((it.principal.tenant_id, it.key, response))
@@ -352,6 +375,7 @@ def _accept_in(session: Session, settings: Settings, items: Sequence[Intake], ru
         if it.key is not None:  # domain problems are stored and replayed like answers
             records.append((it.principal.tenant_id, it.key, idempotency.StoredResponse(
                 exc.status, exc.body(it.instance), {**exc.headers, "Content-Type": PROBLEM_JSON})))
+    rows.insert(session)
     idempotency.record_many(session, records)
 
 

@@ -117,10 +117,10 @@ def test_the_lookups_and_writes_are_made_once_per_batch(env) -> None:  # type: i
 def test_a_request_that_breaks_the_transaction_fails_alone_and_releases_its_key(env, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     write = intake._write
 
-    def flaky(session, principal, body, *args):  # type: ignore[no-untyped-def]
+    def flaky(session, rows, principal, body, *args):  # type: ignore[no-untyped-def]
         if body.reason == "poison":
             raise RuntimeError("disk on fire")
-        return write(session, principal, body, *args)
+        return write(session, rows, principal, body, *args)
 
     monkeypatch.setattr(intake, "_write", flaky)
     before = _requests(env)
