@@ -153,12 +153,14 @@ def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) 
               for t, k, r, fp in claims]
     table = IdempotencyKey.__table__
     dialect_insert = sqlite_insert if is_sqlite(settings.resolved_database_url) else pg_insert
-    stmt = dialect_insert(table).values(values).on_conflict_do_nothing().returning(table.c.tenant_id, table.c.key)
+    # executemany form (the statement is compiled once and cached; SQLAlchemy sends the rows as one multi-row
+    # INSERT with RETURNING), not .values(list), which builds and compiles a new statement for every batch size.
+    stmt = dialect_insert(table).on_conflict_do_nothing().returning(table.c.tenant_id, table.c.key)
     if is_sqlite(settings.resolved_database_url):
         with session_scope(settings) as session:
-            return {(t, k) for t, k in session.execute(stmt)}
+            return {(t, k) for t, k in session.connection().execute(stmt, values)}
     with get_engine(settings).connect() as conn:
-        return {(t, k) for t, k in conn.execution_options(isolation_level="AUTOCOMMIT").execute(stmt)}
+        return {(t, k) for t, k in conn.execution_options(isolation_level="AUTOCOMMIT").execute(stmt, values)}
 
 
 def record_many(session: Session, records: Sequence[tuple[str, str, StoredResponse]]) -> None:

@@ -156,3 +156,19 @@ def test_concurrent_posts_share_batches_and_are_all_answered(env) -> None:  # ty
     with session_scope(env["settings"]) as s:
         jobs = s.execute(select(func.count()).select_from(Job).where(Job.tenant_id == env["tenant"].id)).scalar_one()
     assert jobs == 24 and sorted(env["recorder"].sent) == sorted(set(env["recorder"].sent))
+
+
+def test_claim_many_claims_each_key_once_on_sqlite_too(sqlite_settings) -> None:  # type: ignore[no-untyped-def]
+    from service.models import Tenant
+    from service.serve import migrate
+
+    migrate(sqlite_settings)
+    with session_scope(sqlite_settings) as s:
+        tenant = Tenant(name="solo")
+        s.add(tenant)
+        s.flush()
+        tid = tenant.id
+    first = idempotency.claim_many(sqlite_settings, [(tid, "a", ROUTE, "f"), (tid, "b", ROUTE, "f"),
+                                                     (tid, "a", ROUTE, "f")])
+    assert first == {(tid, "a"), (tid, "b")}  # the repeat in the same call is not claimed twice
+    assert idempotency.claim_many(sqlite_settings, [(tid, "a", ROUTE, "f"), (tid, "c", ROUTE, "f")]) == {(tid, "c")}
