@@ -36,7 +36,7 @@ from sqlalchemy.orm import Session
 
 from service.db import get_engine, is_sqlite, session_scope
 from service.models import IdempotencyKey, utcnow
-from service.problems import ProblemError
+from service.problems import PROBLEM_JSON, ProblemError
 from service.security import canonical_json
 from service.settings import Settings
 
@@ -54,6 +54,11 @@ class StoredResponse:
     status: int
     body: dict[str, Any]
     headers: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def of_problem(cls, exc: ProblemError, instance: str) -> StoredResponse:
+        """A domain problem as the stored answer of its key (replayed like any answer)."""
+        return cls(exc.status, exc.body(instance), {**exc.headers, "Content-Type": PROBLEM_JSON})
 
 
 def parse_key(raw: str | None) -> str | None:

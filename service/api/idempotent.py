@@ -17,7 +17,7 @@ from service.api.deps import AppState
 from service.auth import Principal
 from service.db import session_scope
 from service.models import Job
-from service.problems import PROBLEM_JSON, ProblemError
+from service.problems import ProblemError
 
 __all__ = ["REPLAY_HEADER", "idempotent_call", "respond"]
 
@@ -52,8 +52,7 @@ def idempotent_call(state: AppState, principal: Principal, key: str | None, *, r
                 idempotency.record(session, tenant_id=principal.tenant_id, key=key, response=response)
     except ProblemError as exc:
         if key is not None:
-            problem = idempotency.StoredResponse(exc.status, exc.body(instance),
-                                                 {**exc.headers, "Content-Type": PROBLEM_JSON})
+            problem = idempotency.StoredResponse.of_problem(exc, instance)
             with session_scope(settings) as session:
                 idempotency.record(session, tenant_id=principal.tenant_id, key=key, response=problem)
         raise

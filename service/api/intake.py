@@ -58,7 +58,7 @@ from service.models import (
     new_id,
     utcnow,
 )
-from service.problems import PROBLEM_JSON, ProblemError
+from service.problems import ProblemError
 from service.security import trajectory_key
 from service.settings import Settings
 
@@ -373,8 +373,7 @@ def _accept_in(session: Session, settings: Settings, items: Sequence[Intake], ru
         outcomes[i] = exc
         it = items[i]
         if it.key is not None:  # domain problems are stored and replayed like answers
-            records.append((it.principal.tenant_id, it.key, idempotency.StoredResponse(
-                exc.status, exc.body(it.instance), {**exc.headers, "Content-Type": PROBLEM_JSON})))
+            records.append((it.principal.tenant_id, it.key, idempotency.StoredResponse.of_problem(exc, it.instance)))
     rows.insert(session)
     idempotency.record_many(session, records)
 
@@ -401,7 +400,7 @@ def accept_batch(settings: Settings, items: Sequence[Intake],
                 except Exception as exc:
                     _release(settings, items[i])
                     outcomes[i] = exc
-    accepted = [o for i, o in enumerate(outcomes) if i in run and isinstance(o, Accepted)]
+    accepted = [o for o in outcomes if isinstance(o, Accepted) and not o.replayed]
     if accepted:
         on_committed(accepted)
     assert all(o is not None for o in outcomes)
