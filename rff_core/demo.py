@@ -29,11 +29,13 @@ __all__ = ["run_demo"]
 
 
 def run_demo(out: Path, *, train_steps: int = 3000, episodes: int = 5, suite: str = "halfcheetah") -> int:
-    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    threads = max(1, min(2, torch.get_num_threads()))
+    torch.set_num_threads(threads)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     print(f"[1/3] behaviour data: SAC on {suite}, 'small' profile (cached in {out / 'data'})")
-    dataset = collect_dataset(suite, "small", out_dir=out / "data", seed=0, kind="medium-expert")
+    dataset = collect_dataset(suite, "small", out_dir=out / "data", seed=0, kind="medium-expert",
+                              threads=threads)
     timings["collect_s"] = time.perf_counter() - t
     print(f"      {dataset.num_trajectories} trajectories, {dataset.num_transitions} transitions")
 

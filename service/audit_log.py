@@ -168,12 +168,15 @@ def _chain_outbox(session: Session, head: AuditChainHead, limit: int | None = No
     chained = 0
     while limit is None or chained < limit:
         batch = CHAIN_BATCH if limit is None else min(CHAIN_BATCH, limit - chained)
-        rows = session.execute(select(AuditOutbox.position, *_OUTBOX_FIELDS).order_by(AuditOutbox.position)
-                               .limit(batch)).mappings().all()
-        if not rows:
+        # Taken and deleted in one statement (the head lock keeps other chainers out until we commit); RETURNING
+        # gives no order, so the rows are put back in position order here.
+        oldest = select(AuditOutbox.position).order_by(AuditOutbox.position).limit(batch)
+        taken = session.execute(delete(AuditOutbox.__table__).where(AuditOutbox.position.in_(oldest))
+                                .returning(AuditOutbox.position, *_OUTBOX_FIELDS)).mappings().all()
+        if not taken:
             break
+        rows = sorted(taken, key=lambda r: r["position"])
         session.execute(insert(AuditEvent.__table__), [_chained_row(head, dict(r)) for r in rows])
-        session.execute(delete(AuditOutbox).where(AuditOutbox.position.in_([r["position"] for r in rows])))
         chained += len(rows)
         if len(rows) < batch:
             break

@@ -2,21 +2,28 @@
 
 ``BatchRunner(handle, ...)`` runs ``threads`` daemon threads (started by :meth:`BatchRunner.start` or the first
 submit). :meth:`BatchRunner.submit` queues an item and
-returns a :class:`concurrent.futures.Future`; a free thread takes every item waiting (at most ``max_batch``)
+returns a :class:`concurrent.futures.Future`; ``await`` :meth:`BatchRunner.run` does the same from a coroutine. A
+free thread takes every item waiting (at most ``max_batch``)
 and calls ``handle(items)``, which returns one outcome per item: a result, or an exception to raise to that
 caller. Nothing waits to fill a batch: under light load a batch is one item (no added latency); under load the
 items that arrived while the previous batch ran go together, so per-batch costs (round trips, commits) are paid
 once for all of them. An exception escaping ``handle`` fails every item of its batch.
+
+Coroutines waiting in :meth:`BatchRunner.run` are woken once per batch and event loop (one
+``call_soon_threadsafe`` settling all of that loop's items), not once per item: each thread-safe wake-up writes to
+the loop's self-pipe and costs the loop a select round.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import queue
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
-from typing import Generic, TypeVar
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
 __all__ = ["BatchRunner"]
 
@@ -28,6 +35,25 @@ log = logging.getLogger(__name__)
 _STOP = object()
 
 
+@dataclass(frozen=True)
+class _Awaiting:
+    """Where the outcome of an item submitted by :meth:`BatchRunner.run` goes."""
+
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future[Any]
+
+
+def _settle(pairs: list[tuple[asyncio.Future[Any], Any]]) -> None:
+    # In the loop's thread. A caller that gave up (cancelled) simply gets nothing.
+    for future, outcome in pairs:
+        if future.cancelled():
+            continue
+        if isinstance(outcome, BaseException):
+            future.set_exception(outcome)
+        else:
+            future.set_result(outcome)
+
+
 class BatchRunner(Generic[T, R]):
     def __init__(self, handle: Callable[[Sequence[T]], Sequence[R | BaseException]], *, max_batch: int,
                  threads: int = 1, name: str = "batch") -> None:
@@ -35,7 +61,7 @@ class BatchRunner(Generic[T, R]):
             raise ValueError("max_batch and threads must be at least 1")
         self._handle = handle
         self._max_batch = max_batch
-        self._queue: queue.SimpleQueue[tuple[T, Future[R]] | object] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[T, Future[R] | _Awaiting] | object] = queue.SimpleQueue()
         self._threads = [threading.Thread(target=self._run, name=f"{name}-{i}", daemon=True) for i in range(threads)]
         self._lock = threading.Lock()
         self._started = self._stopped = False
@@ -51,13 +77,23 @@ class BatchRunner(Generic[T, R]):
 
     def submit(self, item: T) -> Future[R]:
         """Queue ``item`` (starting the threads on first use); the future holds its outcome."""
+        future: Future[R] = Future()
+        self._put(item, future)
+        return future
+
+    async def run(self, item: T) -> R:
+        """Queue ``item`` and wait for its outcome without blocking the event loop."""
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[R] = loop.create_future()
+        self._put(item, _Awaiting(loop, future))
+        return await future
+
+    def _put(self, item: T, sink: Future[R] | _Awaiting) -> None:
         if self._stopped:
             raise RuntimeError("the batch runner is stopped")
         if not self._started:
             self.start()
-        future: Future[R] = Future()
-        self._queue.put((item, future))
-        return future
+        self._queue.put((item, sink))
 
     def stop(self, timeout: float = 30.0) -> None:
         """Handle what is queued, then end the threads."""
@@ -90,7 +126,7 @@ class BatchRunner(Generic[T, R]):
             if stop_after:
                 return
 
-    def _run_batch(self, batch: list[tuple[T, Future[R]]]) -> None:
+    def _run_batch(self, batch: list[tuple[T, Future[R] | _Awaiting]]) -> None:
         items = [item for item, _ in batch]
         try:
             outcomes = list(self._handle(items))
@@ -101,8 +137,16 @@ class BatchRunner(Generic[T, R]):
             outcomes = [exc] * len(items)
         self.batches += 1
         self.items += len(items)
-        for (_, future), outcome in zip(batch, outcomes, strict=True):
-            if isinstance(outcome, BaseException):
-                future.set_exception(outcome)
+        by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future[Any], Any]]] = {}
+        for (_, sink), outcome in zip(batch, outcomes, strict=True):
+            if isinstance(sink, _Awaiting):
+                by_loop.setdefault(sink.loop, []).append((sink.future, outcome))
+            elif isinstance(outcome, BaseException):
+                sink.set_exception(outcome)
             else:
-                future.set_result(outcome)
+                sink.set_result(outcome)
+        for loop, pairs in by_loop.items():
+            try:
+                loop.call_soon_threadsafe(_settle, pairs)
+            except RuntimeError:  # the loop is closed: nobody is waiting any more
+                log.warning("dropped %d outcome(s) for a closed event loop", len(pairs))

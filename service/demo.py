@@ -122,7 +122,9 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
 
             t = time.perf_counter()
             print("[3/6] behaviour data: SAC on HalfCheetah, 'small' profile (cached), uploaded as NPZ")
-            dataset = collect_dataset("halfcheetah", "small", out_dir=out / "data", seed=0, kind="medium-expert")
+            # Both cores: the service is idle while the client collects (≈ 1.35× the SAC steps/s of one thread).
+            dataset = collect_dataset("halfcheetah", "small", out_dir=out / "data", seed=0, kind="medium-expert",
+                                      threads=min(2, os.cpu_count() or 1))
             npz = to_npz(dataset, out / "upload.npz", overwrite=True)
             with open(npz, "rb") as fh:
                 ds = _check(client.post("/v1/datasets", data={"format": "npz", "name": "halfcheetah-demo"},

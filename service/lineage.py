@@ -392,11 +392,11 @@ def current_versions_holding_rows_many(session: Session, *, tenant_id: str,
     of their rows, and each request gets the versions holding any of its own rows, with only those rows."""
     union = list({t.id: t for ts in trajectory_lists for t in ts}.values())
     rows = current_versions_holding_rows(session, tenant_id=tenant_id, trajectories=union, model_id=model_id)
+    held_ids = [(v, {t.id for t in rows_held}) for v, rows_held in rows]  # once: a batch has many requests
     out = []
     for ts in trajectory_lists:
-        mine = {t.id for t in ts}
-        held = [(v, [t for t in rows_held if t.id in mine]) for v, rows_held in rows]
-        out.append([(v, h) for v, h in held if h])
+        mine = [(v, [t for t in ts if t.id in ids]) for v, ids in held_ids]
+        out.append([(v, h) for v, h in mine if h])
     return out
 
 

@@ -5,6 +5,8 @@
   label set; requests matching no route count under ``<unmatched>``.
 * ``rff_deletion_requests_received_total`` / ``rff_deletion_request_trajectories_total``: accepted deletion
   requests (replays of an idempotent request are not counted again) and the trajectories they named.
+* ``rff_intake_batch_size``: how many deletion requests each intake batch took (:mod:`service.api.intake`);
+  large batches under load are what keeps the per-request cost down.
 * ``rff_jobs_enqueued_total{kind}`` / ``rff_job_enqueue_failures_total{kind}``: messages sent to the broker.
 * ``rff_jobs{status, kind}``: jobs by status, computed from the database at scrape time (the database is the
   system of record, so the gauge is right even across API restarts and with several API processes);
@@ -90,6 +92,8 @@ class Metrics:
         self.deletion_trajectories = Counter("rff_deletion_request_trajectories_total",
                                              "Trajectories named by accepted deletion requests.",
                                              registry=self.registry)
+        self.intake_batch_size = Histogram("rff_intake_batch_size", "Deletion requests per intake batch.",
+                                           registry=self.registry, buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256))
         self.enqueued = Counter("rff_jobs_enqueued_total", "Job messages sent to the broker.", ["kind"],
                                 registry=self.registry)
         self.enqueue_failures = Counter("rff_job_enqueue_failures_total",

@@ -19,7 +19,7 @@ import logging
 import os
 import threading
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from celery import Celery
@@ -31,8 +31,11 @@ __all__ = [
     "SWEEP_TASK",
     "VISIBILITY_MARGIN_S",
     "Enqueue",
+    "EnqueueMany",
     "celery_config",
     "enqueue_job",
+    "enqueue_jobs",
+    "one_by_one",
     "producer",
     "warm_up",
 ]
@@ -47,7 +50,10 @@ VISIBILITY_MARGIN_S = 600
 """How much longer than the hard job time limit a Redis message stays invisible before redelivery."""
 
 Enqueue = Callable[[Settings, str], None]
-"""Signature of the function the API calls after commit: ``enqueue(settings, job_id)``."""
+"""Sends one job: ``enqueue(settings, job_id)``; raises when it could not."""
+
+EnqueueMany = Callable[[Settings, Sequence[str]], dict[str, Exception]]
+"""What the API calls after a commit: ``enqueue_many(settings, job_ids)`` → the jobs it could not send, with why."""
 
 log = logging.getLogger(__name__)
 
@@ -140,18 +146,64 @@ def enqueue_job(settings: Settings, job_id: str) -> None:
 
     Retries the broker connection briefly, then raises: the caller logs it and leaves ``enqueued_at`` unset,
     which the sweeper treats as a lost message.
-
-    The message is Celery's (protocol 2, built by ``app.amqp.as_task_v2``) and is published the way Celery's
-    ``send_task`` publishes to a direct queue (the anonymous exchange, routing key = queue name), without
-    ``send_task``'s per-call option merging and ``saferepr`` of the arguments: half the CPU of a send, which the
-    API pays once per job.
     """
+    failed = enqueue_jobs(settings, [job_id])
+    if failed:
+        raise failed[job_id]
+
+
+def enqueue_jobs(settings: Settings, job_ids: Sequence[str]) -> dict[str, Exception]:
+    """Send ``rff.run_job([job_id])`` for each of ``job_ids``, in order, to the long queue; returns the jobs not
+    sent, with the error. Call only after their rows are committed.
+
+    Each message is Celery's (protocol 2, built by ``app.amqp.as_task_v2``), published the way Celery's
+    ``send_task`` publishes to a direct queue (the anonymous exchange, routing key = queue name), without
+    ``send_task``'s per-call option merging and ``saferepr`` of the arguments. For a batch: one producer, the
+    queue declared with the first message only, and no retry wrapper while sends succeed (together about 0.18
+    against 0.31 ms of CPU per job on Redis). A failed send is retried under the retry policy; if that fails too,
+    the broker is taken to be down and the rest are not tried (the sweeper re-sends every job left unstamped).
+    """
+    failed: dict[str, Exception] = {}
+    if not job_ids:
+        return failed
     app = producer(settings)
     queue = app.amqp.queues[settings.long_queue]
-    message = app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id], argsrepr=f"['{job_id}']",
-                                  kwargsrepr="{}")
     with app.producer_or_acquire() as prod:
-        prod.publish(message.body, exchange="", routing_key=queue.name, serializer="json",
-                     headers=message.headers, declare=[queue], delivery_mode=2, retry=True,
-                     retry_policy=_RETRY_POLICY, **message.properties)
-    log.info("enqueued job %s on %s", job_id, settings.long_queue)
+        declare = [queue]
+        for i, job_id in enumerate(job_ids):
+            message = app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id],
+                                          argsrepr=f"['{job_id}']", kwargsrepr="{}")
+
+            def send(retry: bool, message: Any = message, declare: list[Any] = declare) -> None:
+                prod.publish(message.body, exchange="", routing_key=queue.name, serializer="json",
+                             headers=message.headers, declare=declare, delivery_mode=2, retry=retry,
+                             retry_policy=_RETRY_POLICY, **message.properties)
+
+            try:
+                send(False)
+            except Exception:  # a dropped connection: the patient way, reconnecting
+                try:
+                    send(True)
+                except Exception as exc:
+                    for rest in job_ids[i:]:
+                        failed[rest] = exc
+                    log.error("could not enqueue %d job(s) from %s on: %s", len(job_ids) - i, job_id, exc)
+                    break
+            log.info("enqueued job %s on %s", job_id, settings.long_queue)
+            declare = []
+    return failed
+
+
+def one_by_one(enqueue: Enqueue) -> EnqueueMany:
+    """An :data:`EnqueueMany` calling ``enqueue`` for each job (what a test's single-job recorder becomes)."""
+
+    def many(settings: Settings, job_ids: Sequence[str]) -> dict[str, Exception]:
+        failed: dict[str, Exception] = {}
+        for job_id in job_ids:
+            try:
+                enqueue(settings, job_id)
+            except Exception as exc:
+                failed[job_id] = exc
+        return failed
+
+    return many

@@ -104,6 +104,13 @@ class Settings(BaseSettings):
     requests per second on 2 cores (140 against 102 req/s with 4, benchmarks/api_load.py); more overlap one
     batch's round trips with another's Python work where the database is remote."""
 
+    api_gc_gen0_threshold: int = Field(default=50_000, ge=0)
+    """Each API process, once started, freezes what startup allocated out of the garbage collector's sight
+    (``gc.freeze``) and collects its youngest generation after this many allocations instead of Python's 700
+    (0: leave the interpreter's collector alone). Under load the collector's passes over the request objects were
+    a tenth of the API's CPU and most of its p99 (benchmarks/api_load.py: 451 → 482 req/s, p99 142 → 105 ms);
+    reference counting still frees everything not in a cycle at once."""
+
     intake_max_batch: int = Field(default=64, ge=1)
     """At most this many deletion requests share one transaction."""
 

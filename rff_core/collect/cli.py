@@ -35,6 +35,8 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--out", required=True, type=Path, help="work and output directory (resumable)")
     parser.add_argument("--seed", type=int, default=0, help="seed of SAC, envs and rollouts")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads of the SAC training (default 1: leaves a core to a second process)")
     return parser
 
 
@@ -103,7 +105,7 @@ def _print_table(summary: dict[str, Any]) -> None:
 def run_collect(args: argparse.Namespace) -> int:
     """Run the collection described by parsed ``args``; print and save the summary; exit code 0."""
     dataset = collect_dataset(args.suite, args.profile, out_dir=args.out, seed=args.seed, kind=args.kind,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, threads=args.threads)
     summary = summarize(dataset, Path(args.out) / "dataset")
     _print_table(summary)
     path = Path(args.out) / "summary.json"

@@ -104,10 +104,12 @@ def collect_dataset(
     seed: int = 0,
     kind: str | None = None,
     progress: bool = True,
+    threads: int = 1,
 ) -> TrajectoryDataset:
     """Run (or resume) the collection pipeline and return the dataset saved in ``out_dir/"dataset"``.
 
-    ``kind=None`` means :func:`default_kind`. See the module docstring for the stages.
+    ``kind=None`` means :func:`default_kind`. See the module docstring for the stages. ``threads``: torch
+    intra-op threads of the SAC training (see :func:`~rff_core.collect.sac.train_sac`).
     """
     spec = get_suite(suite)
     profile = get_profile(profile)
@@ -134,7 +136,8 @@ def collect_dataset(
     stages: dict[str, float] = json.loads(stages_path.read_text()) if stages_path.exists() else {}
 
     # (a) behaviour SAC
-    run: SACRun = train_sac(spec.name, profile, out_dir / "sac", seed=seed, progress=progress)
+    run: SACRun = train_sac(spec.name, profile, out_dir / "sac", seed=seed, progress=progress,
+                                threads=threads)
     stages["sac"] = run.wall_s
     _write_json(stages_path, stages)
 

@@ -226,15 +226,19 @@ def _check_resumable(saved: dict[str, Any], wanted: dict[str, Any], work_dir: Pa
 
 
 def train_sac(
-    suite: str, profile: CollectProfile, work_dir: str | Path, *, seed: int = 0, progress: bool = True
+    suite: str, profile: CollectProfile, work_dir: str | Path, *, seed: int = 0, progress: bool = True,
+    threads: int = 1,
 ) -> SACRun:
     """Train (or resume training) the behaviour SAC of ``suite`` up to ``profile.sac_steps``.
 
     Returns immediately when the work dir already holds a finished run with at least that many
-    steps. Sets torch to one intra-op thread: two single-threaded processes beat one two-threaded
-    process on the 2-core machines this runs on.
+    steps. Sets torch to ``threads`` intra-op threads. The default is one: two single-threaded
+    processes beat one two-threaded process on the 2-core machines this runs on. A process that
+    has the machine to itself (the demos) passes 2 (≈ 92 against 68 steps/s on HalfCheetah there).
     """
-    torch.set_num_threads(1)
+    if threads < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
+    torch.set_num_threads(threads)
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     config = _sac_config(suite, profile, seed)

@@ -3,7 +3,8 @@
 ``create_app(settings, enqueue=...)`` builds one app: the ``/v1`` routers, the unversioned operational
 endpoints (``/healthz``, ``/readyz``, ``/metrics``, ``/problems/{slug}``), problem+json handlers for every
 error, request-size limits and metrics middleware. ``enqueue`` (default: the Celery producer,
-:func:`service.queue.enqueue_job`) is what is called with each committed job ID; tests pass a recorder.
+:func:`service.queue.enqueue_jobs`, sending a commit's jobs as one batch) is what is called with each committed
+job ID; tests pass a recorder.
 
 Serve with ``uvicorn --factory service.api.app:create_app`` or ``uvicorn service.api.app:app`` (the module
 attribute ``app`` is built from the environment's settings on first access, not at import).
@@ -11,7 +12,8 @@ attribute ``app`` is built from the environment's settings on first access, not 
 The API process never imports torch (resident memory stays small): it parses datasets with ``rff_core.data``
 and checks checkpoints from their headers, and enqueues work by task name.
 
-While the app runs (its lifespan), an :class:`service.audit_chainer.AuditChainer` thread moves the audit events
+Once started, the app tunes the process's garbage collector (:mod:`service.api.gc_tuning`). While the app runs
+(its lifespan), an :class:`service.audit_chainer.AuditChainer` thread moves the audit events
 its requests committed to the outbox into the hash chain, and the deletion-request intake's batch threads
 (:mod:`service.api.intake`) take the requests.
 """
@@ -19,7 +21,7 @@ its requests committed to the outbox into the hash chain, and the deletion-reque
 from __future__ import annotations
 
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -29,6 +31,7 @@ from fastapi.openapi.utils import get_openapi
 from service.api.auth_cache import AuthCache
 from service.api.common import enqueue_committed
 from service.api.deps import AppState
+from service.api.gc_tuning import tune_gc
 from service.api.intake import Accepted, Intake, accept_batch
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import PageTokenCodec
@@ -38,7 +41,7 @@ from service.batching import BatchRunner
 from service.db import dispose_engines
 from service.metrics import Metrics, MetricsMiddleware
 from service.problems import PROBLEM_JSON, install_problem_handlers
-from service.queue import Enqueue, enqueue_job, warm_up
+from service.queue import Enqueue, enqueue_jobs, one_by_one, warm_up
 from service.settings import Settings, get_settings
 
 __all__ = ["UPLOAD_ROUTES", "create_app"]
@@ -96,9 +99,12 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
         state.metrics.deletion_trajectories.inc(sum(a.trajectories for a in accepted))
         enqueue_committed(state, [job for a in accepted for job in a.jobs])
 
-    intake: BatchRunner[Intake, Accepted] = BatchRunner(
-        lambda items: accept_batch(settings, items, committed), max_batch=settings.intake_max_batch,
-        threads=settings.intake_threads, name="rff-intake")
+    def take(items: Sequence[Intake]) -> list[Accepted | BaseException]:
+        metrics.intake_batch_size.observe(len(items))
+        return accept_batch(settings, items, committed)
+
+    intake: BatchRunner[Intake, Accepted] = BatchRunner(take, max_batch=settings.intake_max_batch,
+                                                        threads=settings.intake_threads, name="rff-intake")
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -106,15 +112,18 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
         intake.start()
         if enqueue is None:
             warm_up(settings)
+        restore_gc = tune_gc(settings.api_gc_gen0_threshold)  # last: what startup built is frozen
         try:
             yield
         finally:
+            restore_gc()
             intake.stop()
             chainer.stop()
             dispose_engines()
 
     app = FastAPI(title="RFF unlearning service", version="1.0.0", description=_DESCRIPTION, lifespan=lifespan)
-    state = app.state.rff = AppState(settings=settings, enqueue=enqueue or enqueue_job, metrics=metrics,
+    send = enqueue_jobs if enqueue is None else one_by_one(enqueue)
+    state = app.state.rff = AppState(settings=settings, enqueue=send, metrics=metrics,
                                      codec=PageTokenCodec(settings.secret_key), intake=intake,
                                      auth_cache=AuthCache(settings.auth_cache_s))
     install_problem_handlers(app)

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import Any, TypeVar
+from datetime import datetime
+from typing import Any, Protocol, TypeVar
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
@@ -36,6 +37,7 @@ from service.models import (
 from service.problems import ProblemError
 
 __all__ = [
+    "JobRow",
     "dataset_out",
     "dataset_version_out",
     "deletion_provenance",
@@ -125,7 +127,27 @@ def model_out(session: Session, model: Model) -> ModelOut:
                            "aliases": f"/v1/models/{model.id}/aliases", "train": f"/v1/models/{model.id}/train"})
 
 
-def job_ref(job: Job) -> JobRef:
+class JobRow(Protocol):
+    """What :func:`job_ref` and :func:`enqueue_committed` read of a job: an ORM ``Job``, or the plain values the
+    deletion-request intake writes (:class:`service.api.intake.NewJob`)."""
+
+    @property
+    def id(self) -> str: ...
+    @property
+    def kind(self) -> str: ...
+    @property
+    def status(self) -> str: ...
+    @property
+    def model_id(self) -> str | None: ...
+    @property
+    def base_version_id(self) -> str | None: ...
+    @property
+    def dataset_version_id(self) -> str | None: ...
+    @property
+    def enqueued_at(self) -> datetime | None: ...
+
+
+def job_ref(job: JobRow) -> JobRef:
     return JobRef(id=job.id, kind=job.kind, status=job.status, model_id=job.model_id,
                   base_version_id=job.base_version_id, dataset_version_id=job.dataset_version_id,
                   links={"self": f"/v1/jobs/{job.id}"})
@@ -165,22 +187,24 @@ def job_out(job: Job, *, has_certificate: bool = False) -> JobOut:
                   links=links)
 
 
-def enqueue_committed(state: AppState, jobs: Sequence[Job]) -> list[str]:
-    """Send each committed job to the broker, then stamp ``enqueued_at`` on those that were sent.
+def enqueue_committed(state: AppState, jobs: Sequence[JobRow]) -> list[str]:
+    """Send the committed jobs to the broker (one batch), then stamp ``enqueued_at`` on those that were sent.
 
     A failed send is logged and counted, not raised: the job row is committed and pending, and the sweeper
     re-sends jobs whose ``enqueued_at`` is missing or old. Returns the IDs sent.
     """
+    try:
+        failed = state.enqueue(state.settings, [job.id for job in jobs])
+    except Exception as exc:  # nothing sent: the DB rows stay the truth, the sweeper retries
+        failed = {job.id: exc for job in jobs}
     sent = []
     for job in jobs:
-        try:
-            state.enqueue(state.settings, job.id)
-        except Exception as exc:  # the broker is down: the DB row stays the truth, the sweeper retries
-            log.error("could not enqueue job %s: %s", job.id, exc)
+        if job.id in failed:
+            log.error("could not enqueue job %s: %s", job.id, failed[job.id])
             state.metrics.enqueue_failures.labels(job.kind).inc()
-            continue
-        state.metrics.enqueued.labels(job.kind).inc()
-        sent.append(job.id)
+        else:
+            state.metrics.enqueued.labels(job.kind).inc()
+            sent.append(job.id)
     if any(job.id in sent and job.enqueued_at is None for job in jobs):
         # Only this column: the worker may already be updating the row's other columns.
         with session_scope(state.settings) as session:

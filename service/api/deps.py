@@ -24,7 +24,7 @@ from service.batching import BatchRunner
 from service.db import get_engine, get_sessionmaker, is_sqlite
 from service.metrics import Metrics
 from service.problems import ProblemError
-from service.queue import Enqueue
+from service.queue import EnqueueMany
 from service.settings import Settings
 from service.storage import ArtifactStore
 
@@ -55,7 +55,8 @@ class AppState:
     """What every request of one app shares."""
 
     settings: Settings
-    enqueue: Enqueue
+    enqueue: EnqueueMany
+    """Sends committed jobs to the broker (:func:`service.queue.enqueue_jobs`)."""
     metrics: Metrics
     codec: PageTokenCodec
     intake: BatchRunner[Any, Any]

@@ -33,7 +33,8 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import insert, select
@@ -62,7 +63,7 @@ from service.problems import ProblemError
 from service.security import trajectory_key
 from service.settings import Settings
 
-__all__ = ["LIST_CAP", "ROUTE", "Accepted", "Intake", "accept_batch", "too_many"]
+__all__ = ["LIST_CAP", "ROUTE", "Accepted", "Intake", "NewJob", "accept_batch", "too_many"]
 
 ROUTE = "POST /v1/deletion-requests"
 """The route name idempotency keys are scoped to."""
@@ -193,8 +194,29 @@ def _check_references(session: Session, principal: Principal, body: DeletionRequ
             raise unknown_reference("dataset_id", "dataset", body.dataset_id)
 
 
-_JOB_COLUMNS = ("id", "tenant_id", "kind", "deletion_request_id", "model_id", "base_version_id",
-                "dataset_version_id", "method", "config", "status", "phase", "enqueued_at")
+@dataclass(frozen=True)
+class NewJob:
+    """A job row this batch inserts, as plain values: the answer, the audit events and the enqueue read it (an
+    ORM ``Job`` per request cost more to build than the rest of its row work)."""
+
+    id: str
+    tenant_id: str
+    deletion_request_id: str
+    model_id: str
+    base_version_id: str
+    dataset_version_id: str
+    method: str
+    config: dict[str, Any]
+    enqueued_at: datetime
+    kind: str = "unlearn"
+    status: str = JobStatus.PENDING
+    phase: str = "queued"
+
+    def row(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in _JOB_COLUMNS}
+
+
+_JOB_COLUMNS = tuple(f.name for f in fields(NewJob))
 
 
 @dataclass
@@ -216,7 +238,7 @@ class _Rows:
 
 def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRequestCreate,
            versions: Sequence[ModelVersion], found: Sequence[Trajectory], not_held: Sequence[Trajectory]
-           ) -> tuple[idempotency.StoredResponse, list[Job]]:
+           ) -> tuple[idempotency.StoredResponse, list[NewJob]]:
     """Queue the request's rows (request, named trajectories, jobs) on ``rows`` and its audit events on the
     session; the 202 answer and the jobs (transient: for the answer and the enqueue)."""
     # Stamped in this transaction (saves a second commit per request): if the send after the commit fails, the
@@ -229,11 +251,11 @@ def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRe
                           "reason": body.reason, "selector": selector, "model_id": body.model_id,
                           "method": body.method, "method_config": method_config, "num_trajectories": len(found)})
     rows.named += [{"request_id": request_id, "trajectory_id": t.id} for t in found]
-    jobs = [Job(id=new_id(), tenant_id=principal.tenant_id, kind="unlearn", deletion_request_id=request_id,
-                model_id=v.model_id, base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
-                config=dict(method_config), status=JobStatus.PENDING, phase="queued", enqueued_at=now)
+    jobs = [NewJob(id=new_id(), tenant_id=principal.tenant_id, deletion_request_id=request_id, model_id=v.model_id,
+                   base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
+                   config=dict(method_config), enqueued_at=now)
             for v in versions]
-    rows.jobs += [{column: getattr(job, column) for column in _JOB_COLUMNS} for job in jobs]
+    rows.jobs += [job.row() for job in jobs]
     append_event(session, tenant_id=principal.tenant_id, event_type="deletion_request.received",
                  actor=principal.actor, request_id=request_id, model_id=body.model_id,
                  trajectory_keys=[t.id_key for t in found], defer=True,
@@ -277,7 +299,7 @@ class Accepted:
 
     response: idempotency.StoredResponse
     replayed: bool = False
-    jobs: list[Job] = field(default_factory=list)
+    jobs: list[NewJob] = field(default_factory=list)
     trajectories: int = 0
 
 

@@ -210,6 +210,23 @@ def test_sac_resumes_to_a_bigger_budget_and_keeps_earlier_checkpoints(tmp_path: 
         train_sac("halfcheetah", TINY.replace(learning_rate=1e-3), work, seed=0, progress=False)
 
 
+def test_sac_training_uses_the_thread_count_asked_for(tmp_path: Path) -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        train_sac("halfcheetah", TINY.replace(sac_steps=100, eval_every=100), tmp_path / "two", seed=0,
+                  progress=False, threads=2)
+        assert torch.get_num_threads() == 2
+        train_sac("halfcheetah", TINY.replace(sac_steps=100, eval_every=100), tmp_path / "one", seed=0,
+                  progress=False)
+        assert torch.get_num_threads() == 1  # the default leaves a core to a second process
+        with pytest.raises(ValueError, match="threads must be at least 1"):
+            train_sac("halfcheetah", TINY, tmp_path / "none", seed=0, progress=False, threads=0)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_sac_training_is_deterministic_under_a_seed(tmp_path: Path) -> None:
     prof = TINY.replace(sac_steps=150, eval_every=150)
     a = train_sac("cheetah-dir", prof, tmp_path / "a", seed=1, progress=False)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import textwrap
 import uuid
 from pathlib import Path
 
+import kombu.exceptions
 import pytest
 import redis
 from test_api_support import ROOT, TestClient, add_model, make_client, make_tenant, npz_bytes, upload_npz
@@ -24,7 +26,7 @@ from service.api.limits import BodyLimitMiddleware
 from service.db import session_scope
 from service.models import Job
 from service.problems import PROBLEM_JSON, PROBLEM_TYPES
-from service.queue import RUN_JOB_TASK, VISIBILITY_MARGIN_S, celery_config, enqueue_job, producer
+from service.queue import RUN_JOB_TASK, VISIBILITY_MARGIN_S, celery_config, enqueue_job, enqueue_jobs, producer
 
 PROBLEM_MEMBERS = {"type", "title", "status", "detail", "instance"}
 
@@ -171,6 +173,44 @@ def test_enqueue_job_lands_in_the_redis_queue(pg_settings, redis_url) -> None:  
     assert messages[0]["headers"]["task"] == RUN_JOB_TASK
     args, kwargs, _ = json.loads(base64.b64decode(messages[0]["body"]))
     assert (args, kwargs) == (["job-123"], {})
+
+
+def test_enqueue_jobs_sends_a_batch_in_order_each_message_complete(pg_settings, redis_url) -> None:  # type: ignore[no-untyped-def]
+    settings = _own_queue(pg_settings)
+    ids = [f"job-{i}" for i in range(5)]
+    assert enqueue_jobs(settings, ids) == {}
+    messages = _redis_messages(redis_url, settings.long_queue)
+    # LPUSH, consumed from the right: the first job sent is the last element
+    assert [json.loads(base64.b64decode(m["body"]))[0] for m in reversed(messages)] == [[i] for i in ids]
+    assert all(m["headers"]["task"] == RUN_JOB_TASK for m in messages)
+    assert len({m["headers"]["id"] for m in messages}) == 5  # one task ID per message
+    assert len({m["properties"]["delivery_tag"] for m in messages}) == 5
+
+
+def test_enqueue_jobs_with_the_broker_down_reports_every_job_and_stops_trying(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    settings = pg_settings.model_copy(update={"broker_url": f"redis://127.0.0.1:{port}/0"})
+    tries = []
+    app = producer(settings)
+    original = app.amqp.as_task_v2
+
+    def counting(*args, **kwargs):  # type: ignore[no-untyped-def]
+        tries.append(args[0])
+        return original(*args, **kwargs)
+
+    app.amqp.as_task_v2 = counting
+    try:
+        failed = enqueue_jobs(settings, ["a", "b", "c"])
+    finally:
+        app.amqp.as_task_v2 = original
+    assert sorted(failed) == ["a", "b", "c"]
+    assert all(isinstance(e, kombu.exceptions.OperationalError) and f"127.0.0.1:{port}" in str(e)
+               for e in failed.values())
+    assert len(tries) == 1  # after the patient retry of the first failed, the rest were not attempted
+    with pytest.raises(kombu.exceptions.OperationalError, match="Connection refused"):
+        enqueue_job(settings, "d")  # the single-job form raises what the batch reports
 
 
 def test_default_app_enqueues_committed_jobs_to_redis(pg_settings, redis_url, tmp_path) -> None:  # type: ignore[no-untyped-def]

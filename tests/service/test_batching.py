@@ -3,6 +3,7 @@ items, and stopping handles what is queued."""
 
 from __future__ import annotations
 
+import asyncio
 import threading
 from collections.abc import Sequence
 
@@ -77,3 +78,62 @@ def test_stop_handles_what_is_queued_then_refuses_new_items() -> None:
 def test_bad_sizes_are_refused() -> None:
     with pytest.raises(ValueError):
         BatchRunner(lambda items: items, max_batch=0)
+
+
+def test_coroutines_get_their_own_outcomes_with_one_wake_up_per_batch() -> None:
+    release = threading.Event()
+
+    def handle(items: Sequence[int]) -> list[int | BaseException]:
+        if items[0] == 0:
+            release.wait(10)
+        return [ValueError(f"bad {i}") if i % 3 == 2 else i * 10 for i in items]
+
+    runner: BatchRunner[int, int] = BatchRunner(handle, max_batch=16, name="t")
+
+    async def main() -> tuple[list[object], int]:
+        loop = asyncio.get_running_loop()
+        wake_ups = 0
+        original = loop.call_soon_threadsafe
+
+        def counting(*args, **kwargs):  # type: ignore[no-untyped-def]
+            nonlocal wake_ups
+            wake_ups += 1
+            return original(*args, **kwargs)
+
+        loop.call_soon_threadsafe = counting  # type: ignore[method-assign]
+        first = asyncio.ensure_future(runner.run(0))
+        await asyncio.sleep(0.05)  # the first batch (item 0) is taken and held
+        rest = [asyncio.ensure_future(runner.run(i)) for i in range(1, 9)]
+        await asyncio.sleep(0.05)  # all eight are queued behind the held first batch
+        release.set()
+        outcomes = await asyncio.gather(first, *rest, return_exceptions=True)
+        return outcomes, wake_ups
+
+    outcomes, wake_ups = asyncio.run(main())
+    runner.stop()
+    assert [o if isinstance(o, int) else str(o) for o in outcomes] == [
+        0, 10, "bad 2", 30, 40, "bad 5", 60, 70, "bad 8"]
+    assert runner.batches == 2
+    assert wake_ups == 2  # one per batch, not one per item
+
+
+def test_a_cancelled_coroutine_does_not_disturb_the_others() -> None:
+    gate = threading.Event()
+
+    def handle(items: Sequence[int]) -> list[int]:
+        gate.wait(10)
+        return list(items)
+
+    runner: BatchRunner[int, int] = BatchRunner(handle, max_batch=8, name="t")
+
+    async def main() -> list[int]:
+        tasks = [asyncio.ensure_future(runner.run(i)) for i in range(3)]
+        await asyncio.sleep(0.05)
+        tasks[1].cancel()
+        gate.set()
+        kept = await asyncio.gather(tasks[0], tasks[2])
+        assert tasks[1].cancelled()
+        return list(kept)
+
+    assert asyncio.run(main()) == [0, 2]
+    runner.stop()

@@ -8,7 +8,6 @@ problem *before* anything is written; what it checks and writes, and how request
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import Sequence
 from typing import Annotated, Any
 
@@ -68,8 +67,8 @@ async def create_deletion_request(
     if body.trajectory_ids is not None and len(body.trajectory_ids) > settings.max_trajectory_ids:
         raise too_many(len(body.trajectory_ids), settings.max_trajectory_ids, "got")
     fp = "" if key is None else idempotency.fingerprint(ROUTE, body.model_dump(mode="json", exclude_unset=True))
-    outcome = await asyncio.wrap_future(state.intake.submit(
-        Intake(principal=principal, body=body, key=key, instance=request.url.path, fingerprint=fp)))
+    outcome = await state.intake.run(
+        Intake(principal=principal, body=body, key=key, instance=request.url.path, fingerprint=fp))
     return respond(outcome.response, replayed=outcome.replayed)
 
 
