@@ -86,10 +86,12 @@ def append_event(
     With ``defer`` the event goes to the outbox at commit and is chained later (see the module docstring);
     None is returned.
     """
+    encoded = canonical_json(payload or {})  # refuses what JSON cannot hold (NaN, non-string keys) here, not later
     fields = {"id": new_id(), "tenant_id": tenant_id, "created_at": utcnow().isoformat(timespec="microseconds"),
               "event_type": event_type, "actor": actor,
-              # Normalised through JSON so the hashed value is exactly what the database gives back.
-              "payload": json.loads(canonical_json(payload or {})),
+              # A deferred event is hashed from the outbox row the database gives back; one chained now is
+              # normalised through JSON so the hashed value is exactly what the database will give back.
+              "payload": (payload or {}) if defer else json.loads(encoded),
               "trajectory_keys": sorted(set(trajectory_keys)), "model_id": model_id,
               "model_version_id": model_version_id, "request_id": request_id, "job_id": job_id}
     if defer:

@@ -5,7 +5,8 @@ checkpoint) accept ``settings.max_upload_bytes`` plus :data:`MULTIPART_OVERHEAD`
 the small form fields. The file part itself is capped at exactly ``max_upload_bytes`` when it is copied into
 the store (see :mod:`service.api.uploads`).
 
-A ``Content-Length`` above the limit is answered 413 before any byte is read. A body without one (chunked) is
+A ``Content-Length`` above the limit is answered 413 before any byte is read; one within it is passed through
+uncounted (the server frames the body by it). A body without one (chunked) is
 counted as it arrives; the first chunk past the limit raises :class:`ContentTooLarge`, a Starlette
 ``HTTPException`` that FastAPI's body reader re-raises as is, so the problem handlers answer it. Either way the
 answer is an RFC 9457 problem naming the limit.
@@ -16,7 +17,6 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
-from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.problems import PROBLEM_TYPES, ContentTooLarge, problem_response, problem_type_uri
@@ -24,6 +24,13 @@ from service.problems import PROBLEM_TYPES, ContentTooLarge, problem_response, p
 __all__ = ["MULTIPART_OVERHEAD", "BodyLimitMiddleware", "ContentTooLarge"]
 
 MULTIPART_OVERHEAD = 64 * 1024
+
+
+def _content_length(scope: Scope) -> str | None:
+    for name, value in scope["headers"]:  # a scan of the raw list; Headers() would build a copy first
+        if name == b"content-length":
+            return str(value.decode("latin-1"))
+    return None
 
 
 class BodyLimitMiddleware:
@@ -49,8 +56,13 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         limit = self.limit_for(scope["method"], scope["path"])
-        declared = Headers(scope=scope).get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > limit:
+        declared = _content_length(scope)
+        if declared is not None and declared.isdigit() and int(declared) <= limit:
+            # The server delivers exactly Content-Length bytes (anything after is the next request), so a body
+            # declared within the limit stays within it: no need to count it (the hot path).
+            await self.app(scope, receive, send)
+            return
+        if declared is not None and declared.isdigit():
             response = problem_response(413, type_=problem_type_uri("content-too-large"),
                                         title=PROBLEM_TYPES["content-too-large"][0],
                                         detail=f"The request body of {int(declared)} bytes exceeds the limit of "

@@ -147,3 +147,17 @@ def test_verification_reports_pending_events_and_rows_forged_beyond_the_head(pg_
         s.add(AuditEvent(**forged, hash=event_hash(forged)))
     result = _verify(pg_settings)
     assert not result.ok and result.first_bad_seq == 4 and "beyond the chain head" in result.reason
+
+
+def test_a_deferred_payload_is_hashed_as_the_database_gives_it_back(pg_settings, tenant_id) -> None:  # type: ignore[no-untyped-def]
+    with session_scope(pg_settings) as s:
+        append_event(s, tenant_id=tenant_id, event_type="test.deferred", actor="key:x", defer=True,
+                     payload={"pair": (1, 2), "nested": {"b": 1.5, "a": None}})
+    with pytest.raises(ValueError), session_scope(pg_settings) as s:  # refused when appended, not by the chainer
+        append_event(s, tenant_id=tenant_id, event_type="test.deferred", actor="key:x", defer=True,
+                     payload={"x": float("nan")})
+    assert chain_all(pg_settings) == 1
+    with session_scope(pg_settings) as s:
+        event = s.execute(select(AuditEvent)).scalars().one()
+        assert event.payload == {"pair": [1, 2], "nested": {"a": None, "b": 1.5}}
+    assert _verify(pg_settings).ok
