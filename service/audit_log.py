@@ -34,13 +34,14 @@ not by the hash chain.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from sqlalchemy import delete, event, func, insert, select
+from sqlalchemy import Delete, delete, event, func, insert, select
 from sqlalchemy.orm import Session
 
 from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcnow
@@ -138,13 +139,26 @@ def _drop_deferred(session: Session) -> None:
     session.info.pop(_QUEUED, None)
 
 
+# Built once and reused: the chainer runs them several times a second, and building a statement (and its cache
+# key) cost SQLAlchemy more than running it.
+# populate_existing: a head loaded by an earlier transaction of this session must not be trusted.
+_HEAD_FOR_UPDATE = (select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update()
+                    .execution_options(populate_existing=True))
+_ANY_PENDING = select(AuditOutbox.position).limit(1)
+
+
+@functools.cache
+def _take_oldest(batch: int) -> Delete:
+    """Delete the ``batch`` oldest outbox rows, returning them (in no particular order)."""
+    oldest = select(AuditOutbox.position).order_by(AuditOutbox.position).limit(batch)
+    return (delete(AuditOutbox.__table__).where(AuditOutbox.position.in_(oldest))
+            .returning(AuditOutbox.position, *_OUTBOX_FIELDS))
+
+
 def _lock_head(session: Session) -> AuditChainHead:
     """The chain head, locked for the rest of this transaction."""
     # populate_existing: a head loaded by an earlier transaction of this session must not be trusted.
-    head = session.execute(
-        select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update()
-        .execution_options(populate_existing=True)
-    ).scalar_one_or_none()
+    head = session.execute(_HEAD_FOR_UPDATE).scalar_one_or_none()
     if head is None:  # a database created without the migration's seed row (tests on create_all)
         head = AuditChainHead(chain=CHAIN, last_seq=0, last_hash=GENESIS)
         session.add(head)
@@ -172,9 +186,7 @@ def _chain_outbox(session: Session, head: AuditChainHead, limit: int | None = No
         batch = CHAIN_BATCH if limit is None else min(CHAIN_BATCH, limit - chained)
         # Taken and deleted in one statement (the head lock keeps other chainers out until we commit); RETURNING
         # gives no order, so the rows are put back in position order here.
-        oldest = select(AuditOutbox.position).order_by(AuditOutbox.position).limit(batch)
-        taken = session.execute(delete(AuditOutbox.__table__).where(AuditOutbox.position.in_(oldest))
-                                .returning(AuditOutbox.position, *_OUTBOX_FIELDS)).mappings().all()
+        taken = session.execute(_take_oldest(batch)).mappings().all()
         if not taken:
             break
         rows = sorted(taken, key=lambda r: r["position"])
@@ -190,7 +202,7 @@ def _chain_outbox(session: Session, head: AuditChainHead, limit: int | None = No
 def chain_pending(session: Session, *, limit: int | None = CHAIN_BATCH) -> int:
     """Move up to ``limit`` outbox rows (None: all visible now) into the chain in the caller's transaction;
     returns how many. Takes the head lock (until the caller commits) only when something is pending."""
-    if session.execute(select(AuditOutbox.position).limit(1)).first() is None:
+    if session.execute(_ANY_PENDING).first() is None:
         return 0
     return _chain_outbox(session, _lock_head(session), limit)
 

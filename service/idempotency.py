@@ -22,13 +22,14 @@ indefinitely (the table is small: one row per keyed request).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import bindparam, delete, insert, select, update
+from sqlalchemy import Insert, Update, bindparam, delete, insert, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
@@ -146,6 +147,25 @@ def claim(settings: Settings, *, tenant_id: str, key: str, route: str, fp: str) 
                        headers={"Retry-After": "1"})
 
 
+@functools.cache
+def _claim_statement(sqlite: bool) -> Insert:
+    # executemany form (compiled once; SQLAlchemy sends the rows as one multi-row INSERT with RETURNING), not
+    # .values(list), which builds and compiles a new statement for every batch size; built once, reused.
+    table = IdempotencyKey.__table__
+    dialect_insert = sqlite_insert if sqlite else pg_insert
+    return dialect_insert(table).on_conflict_do_nothing().returning(table.c.tenant_id, table.c.key)
+
+
+def _record_statement() -> Update:
+    table = IdempotencyKey.__table__
+    return (update(table).where(table.c.tenant_id == bindparam("t"), table.c.key == bindparam("k"))
+            .values(completed=True, response_status=bindparam("status"), response_body=bindparam("body"),
+                    response_headers=bindparam("headers")))
+
+
+_RECORD = _record_statement()
+
+
 def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) -> set[tuple[str, str]]:
     """Claim several ``(tenant_id, key, route, fingerprint)`` at once, committed on their own (one multi-row
     ``INSERT … ON CONFLICT DO NOTHING``); returns the ``(tenant_id, key)`` pairs claimed. A pair not returned was
@@ -156,11 +176,7 @@ def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) 
     now = utcnow()
     values = [{"tenant_id": t, "key": k, "route": r, "fingerprint": fp, "completed": False, "created_at": now}
               for t, k, r, fp in claims]
-    table = IdempotencyKey.__table__
-    dialect_insert = sqlite_insert if is_sqlite(settings.resolved_database_url) else pg_insert
-    # executemany form (the statement is compiled once and cached; SQLAlchemy sends the rows as one multi-row
-    # INSERT with RETURNING), not .values(list), which builds and compiles a new statement for every batch size.
-    stmt = dialect_insert(table).on_conflict_do_nothing().returning(table.c.tenant_id, table.c.key)
+    stmt = _claim_statement(is_sqlite(settings.resolved_database_url))
     if is_sqlite(settings.resolved_database_url):
         with session_scope(settings) as session:
             return {(t, k) for t, k in session.connection().execute(stmt, values)}
@@ -173,11 +189,7 @@ def record_many(session: Session, records: Sequence[tuple[str, str, StoredRespon
     costs several times more per row)."""
     if not records:
         return
-    table = IdempotencyKey.__table__
-    stmt = (update(table).where(table.c.tenant_id == bindparam("t"), table.c.key == bindparam("k"))
-            .values(completed=True, response_status=bindparam("status"), response_body=bindparam("body"),
-                    response_headers=bindparam("headers")))
-    session.connection().execute(stmt, [{"t": t, "k": k, "status": r.status, "body": r.body, "headers": r.headers}
+    session.connection().execute(_RECORD, [{"t": t, "k": k, "status": r.status, "body": r.body, "headers": r.headers}
                                         for t, k, r in records])
 
 

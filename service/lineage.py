@@ -26,6 +26,7 @@ This module never imports torch: checkpoints are validated from their safetensor
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import os
@@ -40,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import Select, bindparam, func, select
 from sqlalchemy.orm import Session
 
 from rff_core.data import TrajectoryDataset
@@ -334,14 +335,44 @@ def resolve_trajectories(session: Session, settings: Settings, *, tenant_id: str
     return resolve_trajectories_many(session, settings, tenant_id=tenant_id, id_lists=[ids], dataset_id=dataset_id)[0]
 
 
+# The intake's lookups run once per batch, and building a statement (and its cache key) cost SQLAlchemy more than
+# running it: each is built once, with bound parameters, and reused (SQLAlchemy memoises a statement's cache key).
+@functools.cache
+def _tenant_datasets(by_dataset: bool) -> Select[Any]:
+    query = select(Dataset.id).where(Dataset.tenant_id == bindparam("tenant_id"))
+    return query.where(Dataset.id == bindparam("dataset_id")) if by_dataset else query
+
+
+_ROWS_BY_KEY = select(Trajectory).where(Trajectory.tenant_id == bindparam("tenant_id"),
+                                        Trajectory.id_key.in_(bindparam("keys", expanding=True)))
+
+
+@functools.cache
+def _holding_query(by_model: bool) -> Select[Any]:
+    """Every version of the datasets ``:dataset_ids``, each outer-joined with the newest version of the tenant's
+    models (``:tenant_id``; with ``by_model``, of ``:model_id`` only) trained on it."""
+    newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
+              .group_by(ModelVersion.model_id).subquery())
+    current = (select(ModelVersion.id).join(newest, (ModelVersion.model_id == newest.c.model_id)
+                                            & (ModelVersion.version == newest.c.v))
+               .join(Model, Model.id == ModelVersion.model_id).where(Model.tenant_id == bindparam("tenant_id")))
+    if by_model:
+        current = current.where(Model.id == bindparam("model_id"))
+    return (select(DatasetVersion.id, DatasetVersion.dataset_id, DatasetVersion.version, ModelVersion,
+                   Model.created_at)
+            .select_from(DatasetVersion)
+            .outerjoin(ModelVersion, (ModelVersion.dataset_version_id == DatasetVersion.id)
+                       & ModelVersion.id.in_(current.scalar_subquery()))
+            .outerjoin(Model, Model.id == ModelVersion.model_id)
+            .where(DatasetVersion.dataset_id.in_(bindparam("dataset_ids", expanding=True))))
+
+
 def resolve_trajectories_many(session: Session, settings: Settings, *, tenant_id: str,
                               id_lists: Sequence[Sequence[str]], dataset_id: str | None = None) -> list[Resolution]:
     """:func:`resolve_trajectories` for several requests of one tenant at once: the same two queries (the tenant's
     datasets, the rows of every keyed hash) whatever their number; one :class:`Resolution` per ID list."""
-    query = select(Dataset.id).where(Dataset.tenant_id == tenant_id)
-    if dataset_id is not None:
-        query = query.where(Dataset.id == dataset_id)
-    dataset_ids = list(session.execute(query).scalars())
+    dataset_ids = list(session.execute(_tenant_datasets(dataset_id is not None),
+                                       {"tenant_id": tenant_id, "dataset_id": dataset_id}).scalars())
     key_to_id: dict[str, str] = {}
     for traj_id in dict.fromkeys(i for ids in id_lists for i in ids):
         for ds in dataset_ids:
@@ -349,8 +380,7 @@ def resolve_trajectories_many(session: Session, settings: Settings, *, tenant_id
     rows: list[Trajectory] = []
     keys = list(key_to_id)
     for start in range(0, len(keys), 1000):
-        rows += session.execute(select(Trajectory).where(Trajectory.tenant_id == tenant_id,
-                                                         Trajectory.id_key.in_(keys[start:start + 1000]))).scalars()
+        rows += session.execute(_ROWS_BY_KEY, {"tenant_id": tenant_id, "keys": keys[start:start + 1000]}).scalars()
     live: dict[str, list[Trajectory]] = {}
     gone: dict[str, list[Trajectory]] = {}
     for row in rows:
@@ -413,20 +443,8 @@ def current_versions_holding_rows(session: Session, *, tenant_id: str, trajector
         by_dataset.setdefault(t.dataset_id, []).append(t)
     if not by_dataset:
         return []
-    newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
-              .group_by(ModelVersion.model_id).subquery())
-    current = (select(ModelVersion.id).join(newest, (ModelVersion.model_id == newest.c.model_id)
-                                            & (ModelVersion.version == newest.c.v))
-               .join(Model, Model.id == ModelVersion.model_id).where(Model.tenant_id == tenant_id))
-    if model_id is not None:
-        current = current.where(Model.id == model_id)
-    rows = session.execute(
-        select(DatasetVersion.id, DatasetVersion.dataset_id, DatasetVersion.version, ModelVersion, Model.created_at)
-        .select_from(DatasetVersion)
-        .outerjoin(ModelVersion, (ModelVersion.dataset_version_id == DatasetVersion.id)
-                   & ModelVersion.id.in_(current.scalar_subquery()))
-        .outerjoin(Model, Model.id == ModelVersion.model_id)
-        .where(DatasetVersion.dataset_id.in_(list(by_dataset)))).all()
+    rows = session.execute(_holding_query(model_id is not None), {"tenant_id": tenant_id, "model_id": model_id,
+                                                                  "dataset_ids": list(by_dataset)}).all()
     numbers: dict[str, dict[str, int]] = {}
     for dv_id, ds_id, number, _, _ in rows:
         numbers.setdefault(ds_id, {})[dv_id] = number
