@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 import uuid
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -30,6 +31,7 @@ __all__ = [
     "RUN_JOB_TASK",
     "SWEEP_TASK",
     "VISIBILITY_MARGIN_S",
+    "BrokerUnavailable",
     "Enqueue",
     "EnqueueMany",
     "celery_config",
@@ -152,46 +154,70 @@ def enqueue_job(settings: Settings, job_id: str) -> None:
         raise failed[job_id]
 
 
+class BrokerUnavailable(Exception):
+    """A send was not tried: the broker failed moments ago (see :func:`enqueue_jobs`)."""
+
+
+_down_until: dict[str, float] = {}
+"""Broker URL → ``time.monotonic()`` before which this process does not try it again."""
+
+
 def enqueue_jobs(settings: Settings, job_ids: Sequence[str]) -> dict[str, Exception]:
     """Send ``rff.run_job([job_id])`` for each of ``job_ids``, in order, to the long queue; returns the jobs not
     sent, with the error. Call only after their rows are committed.
 
     Each message is Celery's (protocol 2, built by ``app.amqp.as_task_v2``), published the way Celery's
     ``send_task`` publishes to a direct queue (the anonymous exchange, routing key = queue name), without
-    ``send_task``'s per-call option merging and ``saferepr`` of the arguments. For a batch: one producer, the
-    queue declared with the first message only, and no retry wrapper while sends succeed (together about 0.18
-    against 0.31 ms of CPU per job on Redis). A failed send is retried under the retry policy; if that fails too,
-    the broker is taken to be down and the rest are not tried (the sweeper re-sends every job left unstamped).
+    ``send_task``'s per-call option merging and ``saferepr`` of the arguments. Several jobs go as one kombu
+    publish batch (on Redis: one pipelined round trip), the queue declared with the first message only: about
+    0.1 ms of CPU per job against 0.3 ms sent one by one.
+
+    If the batch fails, the jobs are sent again one by one under the retry policy (a message may then arrive
+    twice; the worker runs a job once whatever its messages, as after a sweeper re-send). The first job that
+    still cannot be sent marks the broker down for ``settings.enqueue_backoff_s``: the rest, and every send of
+    this process until then, fail at once with :class:`BrokerUnavailable` instead of each waiting out the
+    client's reconnect back-off (seconds), which would stall the intake. Nothing is lost: the rows are committed
+    and the sweeper re-sends every job not started in time.
     """
-    failed: dict[str, Exception] = {}
     if not job_ids:
-        return failed
+        return {}
+    url = settings.resolved_broker_url
+    if time.monotonic() < _down_until.get(url, 0.0):
+        skipped = BrokerUnavailable(f"the broker failed less than {settings.enqueue_backoff_s:g} s ago; not tried "
+                                    "(the sweeper re-sends these jobs)")
+        return dict.fromkeys(job_ids, skipped)
     app = producer(settings)
     queue = app.amqp.queues[settings.long_queue]
     with app.producer_or_acquire() as prod:
-        declare = [queue]
-        for i, job_id in enumerate(job_ids):
-            message = app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id],
-                                          argsrepr=f"['{job_id}']", kwargsrepr="{}")
-
-            def send(retry: bool, message: Any = message, declare: list[Any] = declare) -> None:
-                prod.publish(message.body, exchange="", routing_key=queue.name, serializer="json",
-                             headers=message.headers, declare=declare, delivery_mode=2, retry=retry,
-                             retry_policy=_RETRY_POLICY, **message.properties)
-
+        if len(job_ids) > 1:
             try:
-                send(False)
-            except Exception:  # a dropped connection: the patient way, reconnecting
-                try:
-                    send(True)
-                except Exception as exc:
-                    for rest in job_ids[i:]:
-                        failed[rest] = exc
-                    log.error("could not enqueue %d job(s) from %s on: %s", len(job_ids) - i, job_id, exc)
-                    break
+                with prod.batch():
+                    for i, job_id in enumerate(job_ids):
+                        _publish(app, prod, queue, job_id, declare=i == 0, retry=False)
+                log.info("enqueued %d jobs on %s", len(job_ids), settings.long_queue)
+                return {}
+            except Exception as exc:
+                log.warning("batch enqueue of %d jobs failed (%s); sending them one by one", len(job_ids), exc)
+        failed: dict[str, Exception] = {}
+        for i, job_id in enumerate(job_ids):
+            try:
+                _publish(app, prod, queue, job_id, declare=True, retry=True)
+            except Exception as exc:
+                _down_until[url] = time.monotonic() + settings.enqueue_backoff_s
+                failed.update(dict.fromkeys(job_ids[i:], exc))
+                log.error("could not enqueue %d job(s) from %s on: %s; not trying the broker for %g s",
+                          len(job_ids) - i, job_id, exc, settings.enqueue_backoff_s)
+                break
             log.info("enqueued job %s on %s", job_id, settings.long_queue)
-            declare = []
     return failed
+
+
+def _publish(app: Celery, prod: Any, queue: Any, job_id: str, *, declare: bool, retry: bool) -> None:
+    message = app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id], argsrepr=f"['{job_id}']",
+                                  kwargsrepr="{}")
+    prod.publish(message.body, exchange="", routing_key=queue.name, serializer="json", headers=message.headers,
+                 declare=[queue] if declare else [], delivery_mode=2, retry=retry, retry_policy=_RETRY_POLICY,
+                 **message.properties)
 
 
 def one_by_one(enqueue: Enqueue) -> EnqueueMany:

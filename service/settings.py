@@ -95,6 +95,10 @@ class Settings(BaseSettings):
     worker_threads: int = Field(default=0, ge=0)
     """torch threads per worker process (0: torch's default), set in ``worker_process_init``."""
 
+    enqueue_backoff_s: float = Field(default=5.0, ge=0)
+    """After a job message could not be sent, a process does not try the broker again for this long: its sends
+    fail at once (the jobs stay pending, and the sweeper re-sends them) instead of each waiting out a reconnect."""
+
     auth_cache_s: float = Field(default=2.0, ge=0)
     """How long an API process remembers an authenticated key (0: never). A key revoked through another API
     process keeps working here for at most this long (see service.api.auth_cache)."""

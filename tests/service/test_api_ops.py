@@ -13,6 +13,7 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import time
 import uuid
 from pathlib import Path
 
@@ -21,12 +22,21 @@ import pytest
 import redis
 from test_api_support import ROOT, TestClient, add_model, make_client, make_tenant, npz_bytes, upload_npz
 
+import service.queue
 from service.api.app import UPLOAD_ROUTES, create_app
 from service.api.limits import BodyLimitMiddleware
 from service.db import session_scope
 from service.models import Job
 from service.problems import PROBLEM_JSON, PROBLEM_TYPES
-from service.queue import RUN_JOB_TASK, VISIBILITY_MARGIN_S, celery_config, enqueue_job, enqueue_jobs, producer
+from service.queue import (
+    RUN_JOB_TASK,
+    VISIBILITY_MARGIN_S,
+    BrokerUnavailable,
+    celery_config,
+    enqueue_job,
+    enqueue_jobs,
+    producer,
+)
 
 PROBLEM_MEMBERS = {"type", "title", "status", "detail", "instance"}
 
@@ -187,30 +197,37 @@ def test_enqueue_jobs_sends_a_batch_in_order_each_message_complete(pg_settings, 
     assert len({m["properties"]["delivery_tag"] for m in messages}) == 5
 
 
-def test_enqueue_jobs_with_the_broker_down_reports_every_job_and_stops_trying(pg_settings) -> None:  # type: ignore[no-untyped-def]
+def test_enqueue_jobs_with_the_broker_down_fails_fast_then_retries_after_the_back_off(pg_settings, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    settings = pg_settings.model_copy(update={"broker_url": f"redis://127.0.0.1:{port}/0"})
-    tries = []
-    app = producer(settings)
-    original = app.amqp.as_task_v2
+    settings = pg_settings.model_copy(update={"broker_url": f"redis://127.0.0.1:{port}/0", "enqueue_backoff_s": 1.0})
+    patient = []
+    original = service.queue._publish
 
-    def counting(*args, **kwargs):  # type: ignore[no-untyped-def]
-        tries.append(args[0])
-        return original(*args, **kwargs)
+    def recording(app, prod, queue, job_id, *, declare, retry):  # type: ignore[no-untyped-def]
+        if retry:
+            patient.append(job_id)
+        return original(app, prod, queue, job_id, declare=declare, retry=retry)
 
-    app.amqp.as_task_v2 = counting
-    try:
-        failed = enqueue_jobs(settings, ["a", "b", "c"])
-    finally:
-        app.amqp.as_task_v2 = original
+    monkeypatch.setattr(service.queue, "_publish", recording)
+    failed = enqueue_jobs(settings, ["a", "b", "c"])
     assert sorted(failed) == ["a", "b", "c"]
     assert all(isinstance(e, kombu.exceptions.OperationalError) and f"127.0.0.1:{port}" in str(e)
                for e in failed.values())
-    assert len(tries) == 1  # after the patient retry of the first failed, the rest were not attempted
+    assert patient == ["a"]  # the batch failed, then one patient try, and the rest were not attempted
+
+    # within the back-off: nothing is tried, every job is reported at once
+    again = enqueue_jobs(settings, ["d", "e"])
+    assert sorted(again) == ["d", "e"] and all(isinstance(e, BrokerUnavailable) for e in again.values())
+    with pytest.raises(BrokerUnavailable, match="not tried"):
+        enqueue_job(settings, "f")  # the single-job form raises what the batch reports
+    assert patient == ["a"]
+
+    time.sleep(1.1)  # after it, the broker is tried again
     with pytest.raises(kombu.exceptions.OperationalError, match="Connection refused"):
-        enqueue_job(settings, "d")  # the single-job form raises what the batch reports
+        enqueue_job(settings, "g")
+    assert patient == ["a", "g"]
 
 
 def test_default_app_enqueues_committed_jobs_to_redis(pg_settings, redis_url, tmp_path) -> None:  # type: ignore[no-untyped-def]
