@@ -105,8 +105,9 @@ class Settings(BaseSettings):
 
     intake_threads: int = Field(default=1, ge=1)
     """Threads per API process taking deletion requests in batches. One gives the largest batches and the most
-    requests per second on 2 cores (140 against 102 req/s with 4, benchmarks/api_load.py); more overlap one
-    batch's round trips with another's Python work where the database is remote."""
+    requests per second on 2 cores (516 against 459 req/s with 2 and 336 with 4, one uvicorn worker under
+    benchmarks/api_load.py's load); more overlap one batch's round trips with another's Python work where the
+    database is remote."""
 
     api_gc_gen0_threshold: int = Field(default=50_000, ge=0)
     """Each API process, once started, freezes what startup allocated out of the garbage collector's sight
