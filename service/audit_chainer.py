@@ -16,8 +16,8 @@ from __future__ import annotations
 import logging
 import threading
 
-from service.audit_log import chain_pending, on_queued
-from service.db import session_scope
+from service.audit_log import any_pending, chain_pending, on_queued
+from service.db import read_connection, session_scope
 from service.settings import Settings
 
 __all__ = ["AuditChainer", "chain_all"]
@@ -26,7 +26,14 @@ log = logging.getLogger(__name__)
 
 
 def chain_all(settings: Settings) -> int:
-    """Chain every event pending now, one transaction per ``audit_chain_batch`` rows; returns how many."""
+    """Chain every event pending now, one transaction per ``audit_chain_batch`` rows; returns how many.
+
+    Whether anything is pending is read first without a transaction: an idle poll then costs one SELECT, and on
+    SQLite it takes no write lock.
+    """
+    with read_connection(settings) as conn:
+        if not any_pending(conn):
+            return 0
     total = 0
     while True:
         with session_scope(settings) as session:

@@ -41,14 +41,14 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from sqlalchemy import Delete, delete, event, func, insert, select
+from sqlalchemy import Connection, Delete, delete, event, func, insert, select
 from sqlalchemy.orm import Session
 
 from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcnow
 from service.security import canonical_json
 
-__all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "ChainVerification", "append_event", "chain_pending", "event_hash",
-           "on_queued", "pending_count", "verify_chain"]
+__all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "ChainVerification", "any_pending", "append_event", "chain_pending",
+           "event_hash", "on_queued", "pending_count", "verify_chain"]
 
 CHAIN = "main"
 GENESIS = "0" * 64
@@ -199,10 +199,15 @@ def _chain_outbox(session: Session, head: AuditChainHead, limit: int | None = No
     return chained
 
 
+def any_pending(db: Session | Connection) -> bool:
+    """Whether the outbox holds an event not yet chained."""
+    return db.execute(_ANY_PENDING).first() is not None
+
+
 def chain_pending(session: Session, *, limit: int | None = CHAIN_BATCH) -> int:
     """Move up to ``limit`` outbox rows (None: all visible now) into the chain in the caller's transaction;
     returns how many. Takes the head lock (until the caller commits) only when something is pending."""
-    if session.execute(_ANY_PENDING).first() is None:
+    if not any_pending(session):
         return 0
     return _chain_outbox(session, _lock_head(session), limit)
 

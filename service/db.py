@@ -1,7 +1,8 @@
 """Engines and sessions, one engine per process (never shared across ``fork``: SQLAlchemy's pooling rules).
 
 SQLite (the embedded default) is opened in WAL mode with a busy timeout, so the API process and the worker
-processes can write the same file; PostgreSQL is used as is. :func:`session_scope` is the one transaction
+processes can write the same file; every transaction there takes the write lock up front, so reads that need no
+transaction use :func:`read_connection`. PostgreSQL is used as is. :func:`session_scope` is the one transaction
 helper: commit on success, roll back on any exception, so a crash mid-write leaves nothing half written.
 """
 
@@ -12,14 +13,16 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.settings import Settings
 
-__all__ = ["dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite", "make_engine", "session_scope"]
+__all__ = ["dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite", "make_engine", "read_connection",
+           "session_scope"]
 
 _SQLITE_BUSY_MS = 30_000
+_NO_BEGIN = "rff_no_begin"
 _engines: dict[tuple[int, str], Engine] = {}
 _makers: dict[tuple[int, str], sessionmaker[Session]] = {}
 
@@ -50,6 +53,8 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 
         @event.listens_for(engine, "begin")
         def _sqlite_begin(conn: Any) -> None:
+            if conn.get_execution_options().get(_NO_BEGIN):
+                return  # a read_connection(): pysqlite runs each statement on its own; a WAL reader takes no lock
             conn.exec_driver_sql("BEGIN IMMEDIATE")
 
         return engine
@@ -92,6 +97,19 @@ def session_scope(settings: Settings) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+@contextmanager
+def read_connection(settings: Settings) -> Iterator[Connection]:
+    """A connection in autocommit, for a few independent reads: no transaction, so no BEGIN/ROLLBACK round trips
+    on PostgreSQL, and on SQLite no write lock (every transaction there takes it, ``BEGIN IMMEDIATE``)."""
+    with get_engine(settings).connect() as conn:
+        if is_sqlite(settings.resolved_database_url):
+            # Not the AUTOCOMMIT isolation level: returning such a connection to the pool resets pysqlite's own
+            # transaction handling, which the BEGIN IMMEDIATE scheme above has turned off.
+            yield conn.execution_options(**{_NO_BEGIN: True})
+        else:
+            yield conn.execution_options(isolation_level="AUTOCOMMIT")
 
 
 def dispose_engines() -> None:

@@ -21,7 +21,7 @@ from service.api.auth_cache import AuthCache
 from service.api.pagination import PageTokenCodec, effective_page_size
 from service.auth import Principal, authenticate
 from service.batching import BatchRunner
-from service.db import get_engine, get_sessionmaker, is_sqlite
+from service.db import get_sessionmaker, read_connection
 from service.metrics import Metrics
 from service.problems import ProblemError
 from service.queue import EnqueueMany
@@ -138,12 +138,9 @@ async def get_principal(
 
 
 def _authenticate(settings: Settings, raw: str) -> Principal | None:
-    # Its own short connection, released before the route runs: on SQLite every transaction takes the write lock
-    # (BEGIN IMMEDIATE), and a route may open its own transactions (idempotency claim, enqueue stamp).
-    with get_engine(settings).connect() as conn:
-        if not is_sqlite(settings.resolved_database_url):
-            # A lone SELECT needs no transaction: autocommit saves the BEGIN and ROLLBACK round trips.
-            conn = conn.execution_options(isolation_level="AUTOCOMMIT")
+    # Its own short connection, released before the route runs; a lone SELECT needs no transaction (and on SQLite
+    # must not take the write lock a transaction takes there).
+    with read_connection(settings) as conn:
         return authenticate(conn, settings, raw)
 
 
