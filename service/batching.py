@@ -1,11 +1,10 @@
 """Micro-batching: many callers' items handled by one function call in a background thread.
 
 ``BatchRunner(handle, ...)`` runs ``threads`` daemon threads (started by :meth:`BatchRunner.start` or the first
-submit). :meth:`BatchRunner.submit` queues an item and
-returns a :class:`concurrent.futures.Future`; ``await`` :meth:`BatchRunner.run` does the same from a coroutine. A
-free thread takes every item waiting (at most ``max_batch``)
-and calls ``handle(items)``, which returns one outcome per item: a result, or an exception to raise to that
-caller. Nothing waits to fill a batch: under light load a batch is one item (no added latency); under load the
+submit). :meth:`BatchRunner.submit` queues an item and returns a :class:`concurrent.futures.Future`; ``await``
+:meth:`BatchRunner.run` does the same from a coroutine. A free thread takes every item waiting (at most
+``max_batch``) and calls ``handle(items)``, which returns one outcome per item: a result, or an exception to raise
+to that caller. Nothing waits to fill a batch: under light load a batch is one item (no added latency); under load the
 items that arrived while the previous batch ran go together, so per-batch costs (round trips, commits) are paid
 once for all of them. An exception escaping ``handle`` fails every item of its batch.
 
