@@ -4,9 +4,15 @@
 submit). :meth:`BatchRunner.submit` queues an item and returns a :class:`concurrent.futures.Future`; ``await``
 :meth:`BatchRunner.run` does the same from a coroutine. A free thread takes every item waiting (at most
 ``max_batch``) and calls ``handle(items)``, which returns one outcome per item: a result, or an exception to raise
-to that caller. Nothing waits to fill a batch: under light load a batch is one item (no added latency); under load the
-items that arrived while the previous batch ran go together, so per-batch costs (round trips, commits) are paid
-once for all of them. An exception escaping ``handle`` fails every item of its batch.
+to that caller. The items that arrived while the previous batch ran go together, so per-batch costs (round trips,
+commits) are paid once for all of them. An exception escaping ``handle`` fails every item of its batch.
+
+**Linger.** While it is busy (its previous batch held more than one item), a thread waits up to ``linger_s`` after
+the first item for more to arrive before it runs the batch. Without it, a thread finishing a batch finds only the
+few requests the event loop has parsed meanwhile (the loop and the thread share one GIL) and runs small batches:
+with two API processes on two cores, 1 ms of linger took the deletion-request load (wrk, 32 connections) from 522
+to 653–681 req/s and its API CPU per request from 2.2 to 1.7 ms. An idle thread (previous batch of one) does not
+wait: a lone request gets no added latency.
 
 Coroutines waiting in :meth:`BatchRunner.run` are woken once per batch and event loop (one
 ``call_soon_threadsafe`` settling all of that loop's items), not once per item: each thread-safe wake-up writes to
@@ -19,6 +25,7 @@ import asyncio
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -55,9 +62,12 @@ def _settle(pairs: list[tuple[asyncio.Future[Any], Any]]) -> None:
 
 class BatchRunner(Generic[T, R]):
     def __init__(self, handle: Callable[[Sequence[T]], Sequence[R | BaseException]], *, max_batch: int,
-                 threads: int = 1, name: str = "batch") -> None:
+                 threads: int = 1, linger_s: float = 0.0, name: str = "batch") -> None:
         if max_batch < 1 or threads < 1:
             raise ValueError("max_batch and threads must be at least 1")
+        if linger_s < 0:
+            raise ValueError("linger_s must not be negative")
+        self._linger_s = linger_s
         self._handle = handle
         self._max_batch = max_batch
         self._queue: queue.SimpleQueue[tuple[T, Future[R] | _Awaiting] | object] = queue.SimpleQueue()
@@ -106,21 +116,25 @@ class BatchRunner(Generic[T, R]):
             t.join(timeout)
 
     def _run(self) -> None:
+        busy = False  # the previous batch held more than one item
         while True:
             first = self._queue.get()
             if first is _STOP:
                 return
             batch = [first]
             stop_after = False
+            deadline = time.monotonic() + (self._linger_s if busy else 0.0)
             while len(batch) < self._max_batch:
+                left = deadline - time.monotonic()
                 try:
-                    nxt = self._queue.get_nowait()
+                    nxt = self._queue.get(timeout=left) if left > 0 else self._queue.get_nowait()
                 except queue.Empty:
                     break
                 if nxt is _STOP:
                     stop_after = True
                     break
                 batch.append(nxt)
+            busy = len(batch) > 1
             self._run_batch(batch)  # type: ignore[arg-type]
             if stop_after:
                 return

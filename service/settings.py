@@ -116,6 +116,11 @@ class Settings(BaseSettings):
     a tenth of the API's CPU and most of its p99 (benchmarks/api_load.py: 451 → 482 req/s, p99 142 → 105 ms);
     reference counting still frees everything not in a cycle at once."""
 
+    intake_linger_ms: float = Field(default=1.0, ge=0)
+    """Under load (its previous batch held several requests), an intake thread waits this long after a batch's
+    first request for more before running it: larger batches, less CPU per request (service.batching). A lone
+    request is never held."""
+
     intake_max_batch: int = Field(default=64, ge=1)
     """At most this many deletion requests share one transaction."""
 

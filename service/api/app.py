@@ -104,7 +104,8 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
         return accept_batch(settings, items, committed)
 
     intake: BatchRunner[Intake, Accepted] = BatchRunner(take, max_batch=settings.intake_max_batch,
-                                                        threads=settings.intake_threads, name="rff-intake")
+                                                        threads=settings.intake_threads,
+                                                        linger_s=settings.intake_linger_ms / 1000, name="rff-intake")
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

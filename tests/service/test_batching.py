@@ -137,3 +137,45 @@ def test_a_cancelled_coroutine_does_not_disturb_the_others() -> None:
 
     assert asyncio.run(main()) == [0, 2]
     runner.stop()
+
+
+def test_a_busy_runner_lingers_for_companions_an_idle_one_does_not() -> None:
+    seen: list[list[str]] = []
+    gate = threading.Event()
+
+    def handle(items: Sequence[str]) -> list[str]:
+        seen.append(list(items))
+        if items[0] == "hold":
+            gate.wait(10)
+        return list(items)
+
+    runner: BatchRunner[str, str] = BatchRunner(handle, max_batch=8, linger_s=1.0, name="t")
+    # idle (no batch of several yet): an item runs at once; one arriving 0.2 s later is a batch of its own
+    alone = runner.submit("a1")
+    threading.Event().wait(0.2)
+    late = runner.submit("a2")
+    assert (alone.result(10), late.result(10)) == ("a1", "a2")
+    assert seen == [["a1"], ["a2"]]
+
+    # make it busy: a held batch with two items queued behind it, which then go together
+    held = runner.submit("hold")
+    while len(seen) < 3:
+        pass
+    pair = [runner.submit("b1"), runner.submit("b2")]
+    gate.set()
+    held.result(10)
+    [f.result(10) for f in pair]
+    assert seen[-1] == ["b1", "b2"]
+
+    # busy: the next batch's first item waits for one arriving 0.2 s later (within the 1 s linger)
+    first = runner.submit("c1")
+    threading.Event().wait(0.2)
+    second = runner.submit("c2")
+    assert (first.result(10), second.result(10)) == ("c1", "c2")
+    assert seen[-1] == ["c1", "c2"]
+    runner.stop()
+
+
+def test_a_negative_linger_is_refused() -> None:
+    with pytest.raises(ValueError, match="linger_s"):
+        BatchRunner(lambda items: items, max_batch=1, linger_s=-1)
