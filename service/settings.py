@@ -113,8 +113,8 @@ class Settings(BaseSettings):
     """Each API process, once started, freezes what startup allocated out of the garbage collector's sight
     (``gc.freeze``) and collects its youngest generation after this many allocations instead of Python's 700
     (0: leave the interpreter's collector alone). Under load the collector's passes over the request objects were
-    a tenth of the API's CPU and most of its p99 (benchmarks/api_load.py: 451 → 482 req/s, p99 142 → 105 ms);
-    reference counting still frees everything not in a cycle at once."""
+    a tenth of the API's CPU and most of its p99 (api_load's POST load on one uvicorn worker: 451 → 482 req/s, p99
+    142 → 105 ms); reference counting still frees everything not in a cycle at once."""
 
     intake_linger_ms: float = Field(default=1.0, ge=0)
     """Under load (its previous batch held several requests), an intake thread waits this long after a batch's
