@@ -8,57 +8,30 @@ take its final policy as "expert" and the checkpoint at about a third of the fin
 Modules, one idea each:
 
 - :mod:`~rff_core.collect.profiles` — named compute budgets (``tiny``, ``small``, ``bench``);
+- :mod:`~rff_core.collect.kinds` — the dataset kinds (medium, expert, medium-expert) and each suite's default;
 - :mod:`~rff_core.collect.task_conditioning` — the wrapper that appends task parameters;
 - :mod:`~rff_core.collect.runner` — seeded, batched policy stepping (evaluation and rollouts);
 - :mod:`~rff_core.collect.sac` — resumable SAC training with periodic evaluation;
 - :mod:`~rff_core.collect.rollout` — rollouts labelled as medium / expert episodes;
 - :mod:`~rff_core.collect.pipeline` — the cached, resumable stages ending in a saved dataset;
 - :mod:`~rff_core.collect.cli` — ``rff data collect`` / ``python -m rff_core.collect``.
+
+The package re-exports the public names of these modules, each imported on first use.
 """
 
 from __future__ import annotations
 
-from rff_core.collect.cli import add_collect_arguments, add_collect_command, main, run_collect, summarize
-from rff_core.collect.pipeline import KINDS, collect_dataset, default_kind, select_medium
-from rff_core.collect.profiles import PROFILES, CollectProfile, get_profile
-from rff_core.collect.rollout import SOURCES, rollout_episodes, to_episode
-from rff_core.collect.runner import (
-    RawEpisode,
-    episode_seed_sequence,
-    load_policy,
-    make_policy_env,
-    run_episodes,
-    run_policy,
-)
-from rff_core.collect.sac import SACRun, evaluate_policy, load_eval_history, train_sac
-from rff_core.collect.task_conditioning import TaskConditionedEnv, task_parameter_table
+from rff_core.lazy_exports import lazy_exports
 
-__all__ = [
-    "KINDS",
-    "PROFILES",
-    "SOURCES",
-    "CollectProfile",
-    "RawEpisode",
-    "SACRun",
-    "TaskConditionedEnv",
-    "add_collect_arguments",
-    "add_collect_command",
-    "collect_dataset",
-    "default_kind",
-    "episode_seed_sequence",
-    "evaluate_policy",
-    "get_profile",
-    "load_eval_history",
-    "load_policy",
-    "main",
-    "make_policy_env",
-    "rollout_episodes",
-    "run_collect",
-    "run_episodes",
-    "run_policy",
-    "select_medium",
-    "summarize",
-    "task_parameter_table",
-    "to_episode",
-    "train_sac",
-]
+# Imported on first use (see rff_core.lazy_exports): the SAC modules load torch and stable-baselines3.
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    "rff_core.collect.cli": ("add_collect_arguments", "add_collect_command", "main", "run_collect", "summarize"),
+    "rff_core.collect.kinds": ("KINDS", "default_kind"),
+    "rff_core.collect.pipeline": ("collect_dataset", "select_medium"),
+    "rff_core.collect.profiles": ("PROFILES", "CollectProfile", "get_profile"),
+    "rff_core.collect.rollout": ("SOURCES", "rollout_episodes", "to_episode"),
+    "rff_core.collect.runner": ("RawEpisode", "episode_seed_sequence", "load_policy", "make_policy_env",
+                                "run_episodes", "run_policy"),
+    "rff_core.collect.sac": ("SACRun", "evaluate_policy", "load_eval_history", "train_sac"),
+    "rff_core.collect.task_conditioning": ("TaskConditionedEnv", "task_parameter_table"),
+})

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rff_core.collect.pipeline import KINDS, collect_dataset
+from rff_core.collect.kinds import KINDS
 from rff_core.collect.profiles import PROFILES
 from rff_core.data import TrajectoryDataset
 from rff_core.envs import suite_names
@@ -104,6 +104,8 @@ def _print_table(summary: dict[str, Any]) -> None:
 
 def run_collect(args: argparse.Namespace) -> int:
     """Run the collection described by parsed ``args``; print and save the summary; exit code 0."""
+    from rff_core.collect.pipeline import collect_dataset  # torch and stable-baselines3: only when collecting
+
     dataset = collect_dataset(args.suite, args.profile, out_dir=args.out, seed=args.seed, kind=args.kind,
                               progress=not args.no_progress, threads=args.threads)
     summary = summarize(dataset, Path(args.out) / "dataset")

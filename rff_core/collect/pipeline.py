@@ -33,26 +33,14 @@ from typing import Any
 
 import numpy as np
 
+from rff_core.collect.kinds import KINDS, default_kind
 from rff_core.collect.profiles import CollectProfile, get_profile
 from rff_core.collect.rollout import SOURCES, rollout_episodes
 from rff_core.collect.sac import SACRun, train_sac
 from rff_core.data import TrajectoryDataset
 from rff_core.envs import get_suite
 
-__all__ = ["KINDS", "collect_dataset", "default_kind", "select_medium"]
-
-KINDS: dict[str, tuple[str, ...]] = {
-    "medium": ("medium",),
-    "expert": ("expert",),
-    "medium-expert": ("medium", "expert"),
-}
-"""Dataset kind → the policy levels it is made of, in dataset order."""
-
-
-def default_kind(suite: str) -> str:
-    """``"expert"`` for multi-task suites (Prompt-DT), ``"medium-expert"`` otherwise."""
-    return "expert" if get_suite(suite).multi_task else "medium-expert"
-
+__all__ = ["collect_dataset", "select_medium"]
 
 def select_medium(evals: Sequence[dict[str, Any]], fraction: float) -> dict[str, Any]:
     """Choose the medium checkpoint from an evaluation history (records with ``step``, ``mean_return``).

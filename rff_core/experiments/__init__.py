@@ -18,47 +18,22 @@ Modules, one idea each:
 
 from __future__ import annotations
 
-from rff_core.experiments.behaviour import run_behaviour
-from rff_core.experiments.behaviour_level import BehaviourRuns, behaviour_runs
-from rff_core.experiments.cli import EXPERIMENTS, add_experiment_command, run_experiment
-from rff_core.experiments.context import ExperimentContext, Variant
-from rff_core.experiments.figures import run_figures
-from rff_core.experiments.profiles import PROFILES, ExperimentProfile, get_profile
-from rff_core.experiments.report import Report
-from rff_core.experiments.sampling import choose_forget_task, forget_count, sample_forget_ids
-from rff_core.experiments.stages import StageRecord, StageRunner
-from rff_core.experiments.table1 import ALL_METHODS, run_table1
-from rff_core.experiments.table2 import run_table2, table2_from_payload
-from rff_core.experiments.table3 import ABLATIONS, run_table3
-from rff_core.experiments.table4 import TABLE4_METHODS, run_table4
-from rff_core.experiments.trajectory import trajectory_runs
+from rff_core.lazy_exports import lazy_exports
 
-__all__ = [
-    "ABLATIONS",
-    "ALL_METHODS",
-    "EXPERIMENTS",
-    "PROFILES",
-    "TABLE4_METHODS",
-    "BehaviourRuns",
-    "ExperimentContext",
-    "ExperimentProfile",
-    "Report",
-    "StageRecord",
-    "StageRunner",
-    "Variant",
-    "add_experiment_command",
-    "behaviour_runs",
-    "choose_forget_task",
-    "forget_count",
-    "get_profile",
-    "run_behaviour",
-    "run_experiment",
-    "run_figures",
-    "run_table1",
-    "run_table2",
-    "run_table3",
-    "run_table4",
-    "sample_forget_ids",
-    "table2_from_payload",
-    "trajectory_runs",
-]
+# Imported on first use (see rff_core.lazy_exports): the experiments load torch and scipy.
+__getattr__, __dir__, __all__ = lazy_exports(__name__, {
+    "rff_core.experiments.behaviour": ("run_behaviour",),
+    "rff_core.experiments.behaviour_level": ("BehaviourRuns", "behaviour_runs"),
+    "rff_core.experiments.cli": ("EXPERIMENTS", "add_experiment_command", "run_experiment"),
+    "rff_core.experiments.context": ("ExperimentContext", "Variant"),
+    "rff_core.experiments.figures": ("run_figures",),
+    "rff_core.experiments.profiles": ("PROFILES", "ExperimentProfile", "get_profile"),
+    "rff_core.experiments.report": ("Report",),
+    "rff_core.experiments.sampling": ("choose_forget_task", "forget_count", "sample_forget_ids"),
+    "rff_core.experiments.stages": ("StageRecord", "StageRunner"),
+    "rff_core.experiments.table1": ("ALL_METHODS", "run_table1"),
+    "rff_core.experiments.table2": ("run_table2", "table2_from_payload"),
+    "rff_core.experiments.table3": ("ABLATIONS", "run_table3"),
+    "rff_core.experiments.table4": ("TABLE4_METHODS", "run_table4"),
+    "rff_core.experiments.trajectory": ("trajectory_runs",),
+})

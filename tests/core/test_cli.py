@@ -85,3 +85,28 @@ def test_every_command_renders_its_help(capsys: pytest.CaptureFixture) -> None:
         assert exit_info.value.code == 0
         out = capsys.readouterr().out
         assert out.startswith(f"usage: rff {' '.join(argv)}") and "%%" not in out
+
+
+def test_building_the_parser_loads_no_heavy_stack() -> None:
+    # In a fresh interpreter: this test module itself imports torch.
+    import subprocess
+    import sys
+
+    code = ("import sys; from rff_core.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('torch', 'scipy', 'stable_baselines3') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_the_lazy_packages_still_export_every_name() -> None:
+    import rff_core.collect as collect
+    import rff_core.experiments as experiments
+
+    for package in (collect, experiments):
+        assert package.__all__ and set(package.__all__) <= set(dir(package))
+        for name in package.__all__:
+            assert getattr(package, name) is not None
+    assert collect.collect_dataset.__module__ == "rff_core.collect.pipeline"
+    assert collect.KINDS["medium-expert"] == ("medium", "expert")
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        collect.nope  # noqa: B018
