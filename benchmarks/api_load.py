@@ -258,6 +258,13 @@ async def _python_load(port: int, key: str, ids: list[str], seconds: int, connec
             "p99_ms": float(np.percentile(arr, 99)), "non_2xx": errors}
 
 
+def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path) -> dict[str, Any]:
+    """The POST load: wrk when installed, else the asyncio client (the table says which)."""
+    if shutil.which("wrk"):
+        return _wrk(port, key, ids, seconds, connections, work)
+    return asyncio.run(_python_load(port, key, ids, seconds, connections))
+
+
 def _enqueue_to_start(env: dict[str, str], settings: Any, samples: int, work: Path) -> dict[str, Any]:
     """Latency from enqueue to the worker's claim, with real train jobs on a 2-step tiny agent."""
     from service.db import session_scope
@@ -334,8 +341,7 @@ def main() -> int:
         port = _free_port()
         floor_api = _start_api(env, port, 1, ("benchmarks.api_floor_app:app",), "/docs")
         try:
-            floor = (_wrk(port, key, ids, args.seconds, args.connections, work) if shutil.which("wrk")
-                     else asyncio.run(_python_load(port, key, ids, args.seconds, args.connections)))
+            floor = _load(port, key, ids, args.seconds, args.connections, work)
             floor.pop("raw", None)
             results["framework_floor"] = floor
         finally:
@@ -344,10 +350,7 @@ def main() -> int:
             port = _free_port()
             api = _start_api(env, port, workers)
             try:
-                if shutil.which("wrk"):
-                    row = _wrk(port, key, ids, args.seconds, args.connections, work)
-                else:
-                    row = asyncio.run(_python_load(port, key, ids, args.seconds, args.connections))
+                row = _load(port, key, ids, args.seconds, args.connections, work)
                 pids = [p for p in _process_tree(api.pid)]
                 mem = [_rss_mb(p) for p in pids]
                 row.update({"uvicorn_workers": workers, "rss_mb_per_process": [round(m, 1) for m, _ in mem],

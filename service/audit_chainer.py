@@ -17,7 +17,7 @@ import logging
 import threading
 
 from service.audit_log import any_pending, chain_pending, on_queued
-from service.db import read_connection, session_scope
+from service.db import autocommit_connection, session_scope
 from service.settings import Settings
 
 __all__ = ["AuditChainer", "chain_all"]
@@ -31,7 +31,7 @@ def chain_all(settings: Settings) -> int:
     Whether anything is pending is read first without a transaction: an idle poll then costs one SELECT, and on
     SQLite it takes no write lock.
     """
-    with read_connection(settings) as conn:
+    with autocommit_connection(settings) as conn:
         if not any_pending(conn):
             return 0
     total = 0

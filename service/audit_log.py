@@ -157,7 +157,6 @@ def _take_oldest(batch: int) -> Delete:
 
 def _lock_head(session: Session) -> AuditChainHead:
     """The chain head, locked for the rest of this transaction."""
-    # populate_existing: a head loaded by an earlier transaction of this session must not be trusted.
     head = session.execute(_HEAD_FOR_UPDATE).scalar_one_or_none()
     if head is None:  # a database created without the migration's seed row (tests on create_all)
         head = AuditChainHead(chain=CHAIN, last_seq=0, last_hash=GENESIS)

@@ -2,7 +2,7 @@
 
 SQLite (the embedded default) is opened in WAL mode with a busy timeout, so the API process and the worker
 processes can write the same file; every transaction there takes the write lock up front, so reads that need no
-transaction use :func:`read_connection`. PostgreSQL is used as is. :func:`session_scope` is the one transaction
+transaction use :func:`autocommit_connection`. PostgreSQL is used as is. :func:`session_scope` is the one transaction
 helper: commit on success, roll back on any exception, so a crash mid-write leaves nothing half written.
 """
 
@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.settings import Settings
 
-__all__ = ["dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite", "make_engine", "read_connection",
+__all__ = ["autocommit_connection", "dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite", "make_engine",
            "session_scope"]
 
 _SQLITE_BUSY_MS = 30_000
@@ -54,7 +54,7 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         @event.listens_for(engine, "begin")
         def _sqlite_begin(conn: Any) -> None:
             if conn.get_execution_options().get(_NO_BEGIN):
-                return  # a read_connection(): pysqlite runs each statement on its own; a WAL reader takes no lock
+                return  # a autocommit_connection(): pysqlite runs each statement on its own; a WAL reader takes no lock
             conn.exec_driver_sql("BEGIN IMMEDIATE")
 
         return engine
@@ -100,9 +100,10 @@ def session_scope(settings: Settings) -> Iterator[Session]:
 
 
 @contextmanager
-def read_connection(settings: Settings) -> Iterator[Connection]:
-    """A connection in autocommit, for a few independent reads: no transaction, so no BEGIN/ROLLBACK round trips
-    on PostgreSQL, and on SQLite no write lock (every transaction there takes it, ``BEGIN IMMEDIATE``)."""
+def autocommit_connection(settings: Settings) -> Iterator[Connection]:
+    """A connection without a transaction, each statement on its own: for independent reads, and for a lone
+    statement that must commit by itself (the idempotency claim on PostgreSQL). No BEGIN/ROLLBACK round trips on
+    PostgreSQL; on SQLite no write lock for a read (every transaction there takes it, ``BEGIN IMMEDIATE``)."""
     with get_engine(settings).connect() as conn:
         if is_sqlite(settings.resolved_database_url):
             # Not the AUTOCOMMIT isolation level: returning such a connection to the pool resets pysqlite's own

@@ -29,13 +29,13 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import Insert, Update, bindparam, delete, insert, select, update
+from sqlalchemy import Executable, Insert, Row, Update, bindparam, delete, insert, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.db import get_engine, is_sqlite, session_scope
+from service.db import autocommit_connection, is_sqlite, session_scope
 from service.models import IdempotencyKey, utcnow
 from service.problems import PROBLEM_JSON, ProblemError
 from service.security import canonical_json
@@ -103,15 +103,16 @@ def _replay_or_refuse(row: IdempotencyKey, route: str, fp: str) -> StoredRespons
     return None
 
 
-def _insert_claim(settings: Settings, values: dict[str, Any]) -> None:
-    """Insert a claim row, committed on its own. On PostgreSQL a single autocommitted statement (one round trip
-    instead of BEGIN, INSERT, COMMIT); SQLite keeps the session's BEGIN IMMEDIATE transaction."""
+def _execute_alone(settings: Settings, stmt: Executable, params: list[dict[str, Any]]) -> list[Row[Any]]:
+    """Run one statement committed on its own; the rows it returns. On PostgreSQL a single autocommitted statement
+    (one round trip instead of BEGIN, statement, COMMIT); SQLite keeps the session's BEGIN IMMEDIATE transaction."""
     if is_sqlite(settings.resolved_database_url):
         with session_scope(settings) as session:
-            session.execute(insert(IdempotencyKey), [values])
-        return
-    with get_engine(settings).connect() as conn:
-        conn.execution_options(isolation_level="AUTOCOMMIT").execute(insert(IdempotencyKey), [values])
+            result = session.connection().execute(stmt, params)
+            return list(result) if result.returns_rows else []
+    with autocommit_connection(settings) as conn:
+        result = conn.execute(stmt, params)
+        return list(result) if result.returns_rows else []
 
 
 def claim(settings: Settings, *, tenant_id: str, key: str, route: str, fp: str) -> StoredResponse | None:
@@ -120,8 +121,9 @@ def claim(settings: Settings, *, tenant_id: str, key: str, route: str, fp: str) 
     Raises 422 (key reused with another request) or 409 (same request still in flight).
     """
     try:
-        _insert_claim(settings, {"tenant_id": tenant_id, "key": key, "route": route, "fingerprint": fp,
-                                 "completed": False, "created_at": utcnow()})
+        _execute_alone(settings, insert(IdempotencyKey.__table__), [{
+            "tenant_id": tenant_id, "key": key, "route": route, "fingerprint": fp, "completed": False,
+            "created_at": utcnow()}])
         return None
     except IntegrityError:
         pass
@@ -177,11 +179,7 @@ def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) 
     values = [{"tenant_id": t, "key": k, "route": r, "fingerprint": fp, "completed": False, "created_at": now}
               for t, k, r, fp in claims]
     stmt = _claim_statement(is_sqlite(settings.resolved_database_url))
-    if is_sqlite(settings.resolved_database_url):
-        with session_scope(settings) as session:
-            return {(t, k) for t, k in session.connection().execute(stmt, values)}
-    with get_engine(settings).connect() as conn:
-        return {(t, k) for t, k in conn.execution_options(isolation_level="AUTOCOMMIT").execute(stmt, values)}
+    return {(t, k) for t, k in _execute_alone(settings, stmt, values)}
 
 
 def record_many(session: Session, records: Sequence[tuple[str, str, StoredResponse]]) -> None:

@@ -124,8 +124,7 @@ def collect_dataset(
     stages: dict[str, float] = json.loads(stages_path.read_text()) if stages_path.exists() else {}
 
     # (a) behaviour SAC
-    run: SACRun = train_sac(spec.name, profile, out_dir / "sac", seed=seed, progress=progress,
-                                threads=threads)
+    run: SACRun = train_sac(spec.name, profile, out_dir / "sac", seed=seed, progress=progress, threads=threads)
     stages["sac"] = run.wall_s
     _write_json(stages_path, stages)
 

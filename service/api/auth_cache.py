@@ -47,9 +47,10 @@ class AuthCache:
     def put(self, raw_key: str, principal: Principal) -> None:
         if self.ttl_s <= 0:
             return
+        digest = self._digest(raw_key)
         with self._lock:
-            self._entries[self._digest(raw_key)] = (principal, time.monotonic() + self.ttl_s)
-            self._entries.move_to_end(self._digest(raw_key))
+            self._entries[digest] = (principal, time.monotonic() + self.ttl_s)
+            self._entries.move_to_end(digest)
             while len(self._entries) > self.max_entries:
                 self._entries.popitem(last=False)
 

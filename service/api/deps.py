@@ -21,7 +21,7 @@ from service.api.auth_cache import AuthCache
 from service.api.pagination import PageTokenCodec, effective_page_size
 from service.auth import Principal, authenticate
 from service.batching import BatchRunner
-from service.db import get_sessionmaker, read_connection
+from service.db import autocommit_connection, get_sessionmaker
 from service.metrics import Metrics
 from service.problems import ProblemError
 from service.queue import EnqueueMany
@@ -140,7 +140,7 @@ async def get_principal(
 def _authenticate(settings: Settings, raw: str) -> Principal | None:
     # Its own short connection, released before the route runs; a lone SELECT needs no transaction (and on SQLite
     # must not take the write lock a transaction takes there).
-    with read_connection(settings) as conn:
+    with autocommit_connection(settings) as conn:
         return authenticate(conn, settings, raw)
 
 

@@ -29,7 +29,7 @@ MULTIPART_OVERHEAD = 64 * 1024
 def _content_length(scope: Scope) -> str | None:
     for name, value in scope["headers"]:  # a scan of the raw list; Headers() would build a copy first
         if name == b"content-length":
-            return str(value.decode("latin-1"))
+            return value.decode("latin-1")
     return None
 
 

@@ -1,5 +1,5 @@
 """The embedded default's SQLite locking: transactions take the write lock up front (BEGIN IMMEDIATE), reads made
-through read_connection take none, and using one leaves the pooled connection's transaction handling intact."""
+through autocommit_connection take none, and using one leaves the pooled connection's transaction handling intact."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from test_api_support import make_tenant
 
 from service.api.deps import _authenticate
 from service.audit_chainer import chain_all
-from service.db import read_connection, session_scope
+from service.db import autocommit_connection, session_scope
 from service.models import Tenant
 
 
@@ -37,12 +37,12 @@ def _finishes(fn: Callable[[], Any], within_s: float = 10.0) -> Any:
     return out["value"]
 
 
-def test_reads_through_read_connection_take_no_write_lock(sqlite_settings) -> None:  # type: ignore[no-untyped-def]
+def test_reads_through_autocommit_connection_take_no_write_lock(sqlite_settings) -> None:  # type: ignore[no-untyped-def]
     tenant = make_tenant(sqlite_settings)
     other = _lock_held_elsewhere(sqlite_settings)
     try:
         def read() -> list[str]:
-            with read_connection(sqlite_settings) as conn:
+            with autocommit_connection(sqlite_settings) as conn:
                 return list(conn.execute(select(Tenant.id)).scalars())
 
         assert tenant.id in _finishes(read)
@@ -54,9 +54,9 @@ def test_reads_through_read_connection_take_no_write_lock(sqlite_settings) -> No
         other.close()
 
 
-def test_a_transaction_still_takes_the_write_lock_up_front_after_a_read_connection(sqlite_settings) -> None:  # type: ignore[no-untyped-def]
+def test_a_transaction_still_takes_the_write_lock_up_front_after_a_autocommit_connection(sqlite_settings) -> None:  # type: ignore[no-untyped-def]
     for _ in range(3):  # the pool hands the same connection back
-        with read_connection(sqlite_settings) as conn:
+        with autocommit_connection(sqlite_settings) as conn:
             conn.execute(text("SELECT 1"))
     with session_scope(sqlite_settings) as session:
         session.execute(select(Tenant.id)).all()  # a read only: the lock was taken at BEGIN
