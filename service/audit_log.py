@@ -16,7 +16,7 @@ Trajectory IDs appear only as keyed hashes (:func:`service.security.trajectory_k
 
 The head lock serialises every appender until its transaction commits. A hot path must not take it: with
 ``append_event(..., defer=True)`` the event is written to ``audit_outbox`` in the caller's transaction (one
-multi-row INSERT just before the commit, no lock), so it is durable exactly when the caller's other rows are.
+INSERT just before the commit, no lock), so it is durable exactly when the caller's other rows are.
 :func:`chain_pending` then moves outbox rows into the chain in batches, under one head lock per batch::
 
     outbox rows r_1 … r_k (position order)  →  events seq_{n+1} … seq_{n+k}, chained as above; rows deleted
@@ -41,9 +41,10 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from sqlalchemy import Connection, Delete, delete, event, func, insert, select
+from sqlalchemy import Connection, Delete, delete, event, func, select
 from sqlalchemy.orm import Session
 
+from service.bulk import insert_rows
 from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcnow
 from service.security import canonical_json
 
@@ -122,7 +123,7 @@ def on_queued(listener: Callable[[], None]) -> Callable[[], None]:
 def _write_deferred(session: Session) -> None:
     pending = session.info.pop(_DEFERRED, None)
     if pending:
-        session.execute(insert(AuditOutbox.__table__), pending)  # Core: one multi-row INSERT
+        insert_rows(session, AuditOutbox.__table__, pending)  # one statement for the transaction's events
         session.info[_QUEUED] = True
 
 
@@ -189,7 +190,7 @@ def _chain_outbox(session: Session, head: AuditChainHead, limit: int | None = No
         if not taken:
             break
         rows = sorted(taken, key=lambda r: r["position"])
-        session.execute(insert(AuditEvent.__table__), [_chained_row(head, dict(r)) for r in rows])
+        insert_rows(session, AuditEvent.__table__, [_chained_row(head, dict(r)) for r in rows])
         chained += len(rows)
         if len(rows) < batch:
             break

@@ -19,12 +19,17 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.settings import Settings
 
 __all__ = ["autocommit_connection", "dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite", "make_engine",
-           "session_scope"]
+           "on_postgresql", "session_scope"]
 
 _SQLITE_BUSY_MS = 30_000
 _NO_BEGIN = "rff_no_begin"
 _engines: dict[tuple[int, str], Engine] = {}
 _makers: dict[tuple[int, str], sessionmaker[Session]] = {}
+
+
+def on_postgresql(session: Session) -> bool:
+    """Whether ``session`` talks to PostgreSQL (picks the statement variant for its dialect)."""
+    return session.get_bind().dialect.name == "postgresql"
 
 
 def is_sqlite(url: str) -> bool:

@@ -35,7 +35,8 @@ from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.db import autocommit_connection, is_sqlite, session_scope
+from service.bulk import recordset, recordset_json, recordset_rows
+from service.db import autocommit_connection, get_engine, is_sqlite, session_scope
 from service.models import IdempotencyKey, utcnow
 from service.problems import PROBLEM_JSON, ProblemError
 from service.security import canonical_json
@@ -103,7 +104,8 @@ def _replay_or_refuse(row: IdempotencyKey, route: str, fp: str) -> StoredRespons
     return None
 
 
-def _execute_alone(settings: Settings, stmt: Executable, params: list[dict[str, Any]]) -> list[Row[Any]]:
+def _execute_alone(settings: Settings, stmt: Executable, params: list[dict[str, Any]] | dict[str, Any]
+                   ) -> list[Row[Any]]:
     """Run one statement committed on its own; the rows it returns. On PostgreSQL a single autocommitted statement
     (one round trip instead of BEGIN, statement, COMMIT); SQLite keeps the session's BEGIN IMMEDIATE transaction."""
     if is_sqlite(settings.resolved_database_url):
@@ -149,27 +151,36 @@ def claim(settings: Settings, *, tenant_id: str, key: str, route: str, fp: str) 
                        headers={"Retry-After": "1"})
 
 
+_CLAIM_COLUMNS = ("tenant_id", "key", "route", "fingerprint", "completed", "created_at")
+
+
 @functools.cache
-def _claim_statement(sqlite: bool) -> Insert:
-    # executemany form (compiled once; SQLAlchemy sends the rows as one multi-row INSERT with RETURNING), not
-    # .values(list), which builds and compiles a new statement for every batch size; built once, reused.
+def _claim_statement(postgresql: bool) -> Insert:
+    # Built once. On PostgreSQL the claims are bound as one JSON recordset (service.bulk: one statement text for
+    # every batch size); on SQLite as an executemany, which SQLAlchemy sends as one multi-row INSERT … RETURNING.
     table = IdempotencyKey.__table__
-    dialect_insert = sqlite_insert if sqlite else pg_insert
-    return dialect_insert(table).on_conflict_do_nothing().returning(table.c.tenant_id, table.c.key)
+    if postgresql:
+        stmt = pg_insert(table).from_select(list(_CLAIM_COLUMNS), recordset_rows(table, _CLAIM_COLUMNS))
+    else:
+        stmt = sqlite_insert(table)
+    return stmt.on_conflict_do_nothing().returning(table.c.tenant_id, table.c.key)
 
 
-def _record_statement() -> Update:
+@functools.cache
+def _record_statement(postgresql: bool) -> Update:
     table = IdempotencyKey.__table__
+    if postgresql:  # one UPDATE … FROM the answers' recordset for the batch (service.bulk)
+        answers = recordset(table, "answers")
+        return (update(table).where(table.c.tenant_id == answers.c.tenant_id, table.c.key == answers.c.key)
+                .values(completed=True, response_status=answers.c.response_status,
+                        response_body=answers.c.response_body, response_headers=answers.c.response_headers))
     return (update(table).where(table.c.tenant_id == bindparam("t"), table.c.key == bindparam("k"))
-            .values(completed=True, response_status=bindparam("status"), response_body=bindparam("body"),
-                    response_headers=bindparam("headers")))
-
-
-_RECORD = _record_statement()
+            .values(completed=True, response_status=bindparam("response_status"),
+                    response_body=bindparam("response_body"), response_headers=bindparam("response_headers")))
 
 
 def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) -> set[tuple[str, str]]:
-    """Claim several ``(tenant_id, key, route, fingerprint)`` at once, committed on their own (one multi-row
+    """Claim several ``(tenant_id, key, route, fingerprint)`` at once, committed on their own (one
     ``INSERT … ON CONFLICT DO NOTHING``); returns the ``(tenant_id, key)`` pairs claimed. A pair not returned was
     taken already (or twice in ``claims``): :func:`claim` it alone to learn whether to replay, refuse or take over.
     """
@@ -178,17 +189,26 @@ def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) 
     now = utcnow()
     values = [{"tenant_id": t, "key": k, "route": r, "fingerprint": fp, "completed": False, "created_at": now}
               for t, k, r, fp in claims]
-    stmt = _claim_statement(is_sqlite(settings.resolved_database_url))
-    return {(t, k) for t, k in _execute_alone(settings, stmt, values)}
+    postgresql = not is_sqlite(settings.resolved_database_url)
+    params: list[dict[str, Any]] | dict[str, Any] = values
+    if postgresql:
+        params = {"rows": recordset_json(IdempotencyKey.__table__, values, get_engine(settings).dialect)}
+    return {(t, k) for t, k in _execute_alone(settings, _claim_statement(postgresql), params)}
 
 
 def record_many(session: Session, records: Sequence[tuple[str, str, StoredResponse]]) -> None:
-    """:func:`record` for several ``(tenant_id, key, response)`` in one executemany (Core: the ORM's bulk UPDATE
+    """:func:`record` for several ``(tenant_id, key, response)`` in one statement (Core: the ORM's bulk UPDATE
     costs several times more per row)."""
     if not records:
         return
-    session.connection().execute(_RECORD, [{"t": t, "k": k, "status": r.status, "body": r.body, "headers": r.headers}
-                                        for t, k, r in records])
+    conn = session.connection()
+    if conn.dialect.name == "postgresql":
+        rows = [{"tenant_id": t, "key": k, "response_status": r.status, "response_body": r.body,
+                 "response_headers": r.headers} for t, k, r in records]
+        conn.execute(_record_statement(True), {"rows": recordset_json(IdempotencyKey.__table__, rows, conn.dialect)})
+    else:
+        conn.execute(_record_statement(False), [{"t": t, "k": k, "response_status": r.status, "response_body": r.body,
+                                                 "response_headers": r.headers} for t, k, r in records])
 
 
 def record(session: Session, *, tenant_id: str, key: str, response: StoredResponse) -> None:

@@ -41,12 +41,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Select, bindparam, func, select
+from sqlalchemy import Select, bindparam, func, select, text
 from sqlalchemy.orm import Session
 
 from rff_core.data import TrajectoryDataset
 from rff_core.data.errors import DatasetError
 from service.audit_log import append_event
+from service.bulk import in_list
+from service.db import on_postgresql
 from service.models import (
     AliasMove,
     Dataset,
@@ -260,6 +262,11 @@ def register_dataset_version(
                                    id_key=trajectory_key(settings.secret_key, dataset.id, info.id),
                                    external_id=info.id, position=position, content_sha256=hashes[info.id],
                                    task=info.task, length=int(info.length), added_in_version_id=version.id))
+        session.flush()
+        if on_postgresql(session):
+            # Fresh statistics for the planner: until autovacuum gets to it (a minute or more), the table looks as
+            # small as it was, and the intake's keyed-hash lookup ran as a scan of the tenant's every row.
+            session.execute(text("ANALYZE trajectories"))
     else:
         live = {t.external_id: t for t in dataset_version_members(session, parent) if t.external_id is not None}
         extra = [i for i in loaded.ids if i not in live]
@@ -343,8 +350,10 @@ def _tenant_datasets(by_dataset: bool) -> Select[Any]:
     return query.where(Dataset.id == bindparam("dataset_id")) if by_dataset else query
 
 
-_ROWS_BY_KEY = select(Trajectory).where(Trajectory.tenant_id == bindparam("tenant_id"),
-                                        Trajectory.id_key.in_(bindparam("keys", expanding=True)))
+@functools.cache
+def _rows_by_key(postgresql: bool) -> Select[Any]:
+    return select(Trajectory).where(Trajectory.tenant_id == bindparam("tenant_id"),
+                                    in_list(Trajectory.id_key, "keys", postgresql=postgresql))
 
 
 @functools.cache
@@ -379,8 +388,9 @@ def resolve_trajectories_many(session: Session, settings: Settings, *, tenant_id
             key_to_id[trajectory_key(settings.secret_key, ds, traj_id)] = traj_id
     rows: list[Trajectory] = []
     keys = list(key_to_id)
+    by_key = _rows_by_key(on_postgresql(session))
     for start in range(0, len(keys), 1000):
-        rows += session.execute(_ROWS_BY_KEY, {"tenant_id": tenant_id, "keys": keys[start:start + 1000]}).scalars()
+        rows += session.execute(by_key, {"tenant_id": tenant_id, "keys": keys[start:start + 1000]}).scalars()
     live: dict[str, list[Trajectory]] = {}
     gone: dict[str, list[Trajectory]] = {}
     for row in rows:

@@ -13,14 +13,14 @@ version) whose dataset version holds any of them ("forget me everywhere"). Named
 version holds are listed in the answer (``trajectories_not_held``): no job unlearns or purges them.
 
 **Batches.** Each API process hands requests to a :class:`service.batching.BatchRunner`, whose threads take
-every request waiting and run :func:`accept_batch` on them: one multi-row idempotency claim, then one
+every request waiting and run :func:`accept_batch` on them: one idempotency claim for all, then one
 transaction for all of them — the lookups made once for the batch (the tenant's datasets, the keyed hashes of
 every named ID, the current model versions holding any of them), then per request the checks and its rows
-(request, trajectory rows, jobs — one multi-row INSERT per table for the batch; audit events to the outbox,
-keyed hashes only; the free-text reason logged as
-its SHA-256, since the log is append-only and the reason may carry personal data), the stored answers of keyed
-requests, one commit — then the jobs are enqueued by name. Under load, round trips and commits are paid once per
-batch instead of once per request; a lone request is a batch of one. A request's problem is its own: it is
+(request, trajectory rows, jobs — one INSERT per table for the batch, :mod:`service.bulk`; audit events to the
+outbox, keyed hashes only; the free-text reason logged as its SHA-256, since the log is append-only and the reason
+may carry personal data), the stored answers of keyed requests, one commit — then the jobs are enqueued by name.
+Under load, round trips and commits are paid once per batch instead of once per request; a lone request is a
+batch of one. A request's problem is its own: it is
 stored (for a keyed request) and answered, and the others of its batch go on. If the batch transaction fails
 unexpectedly, each request is retried alone, so one bad request cannot fail the others; one that fails alone
 too releases its claim (a retry with the same key runs again).
@@ -37,7 +37,7 @@ from dataclasses import dataclass, field, fields
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import insert, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service import idempotency, lineage
@@ -45,6 +45,7 @@ from service.api.common import deletion_provenance, job_ref, unknown_reference
 from service.api.schemas import DeletionRequestAccepted, DeletionRequestCreate
 from service.audit_log import append_event
 from service.auth import Principal
+from service.bulk import insert_rows
 from service.db import session_scope
 from service.models import (
     Dataset,
@@ -221,19 +222,18 @@ _JOB_COLUMNS = tuple(f.name for f in fields(NewJob))
 
 @dataclass
 class _Rows:
-    """The rows a batch writes, inserted with one multi-row Core INSERT per table (the ORM's unit of work cost
-    more than all the batch's lookups together)."""
+    """The rows a batch writes, inserted with one statement per table (:func:`service.bulk.insert_rows`; the ORM's
+    unit of work cost more than all the batch's lookups together)."""
 
     requests: list[dict[str, Any]] = field(default_factory=list)
     named: list[dict[str, Any]] = field(default_factory=list)
     jobs: list[dict[str, Any]] = field(default_factory=list)
 
     def insert(self, session: Session) -> None:
-        # In foreign-key order; column defaults (created_at, attempts, ...) are filled in by Core.
+        # In foreign-key order; column defaults (created_at, attempts, ...) are filled in per row.
         for model, rows in ((DeletionRequest, self.requests), (DeletionRequestTrajectory, self.named),
                             (Job, self.jobs)):
-            if rows:
-                session.execute(insert(model.__table__), rows)
+            insert_rows(session, model.__table__, rows)
 
 
 def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRequestCreate,

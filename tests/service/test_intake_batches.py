@@ -111,7 +111,7 @@ def _statements(settings, items) -> int:  # type: ignore[no-untyped-def]
 def test_the_lookups_and_writes_are_made_once_per_batch(env) -> None:  # type: ignore[no-untyped-def]
     one = _statements(env["settings"], [_item(env, [IDS[6]], key=uuid.uuid4().hex)])
     ten = _statements(env["settings"], [_item(env, [i], key=uuid.uuid4().hex) for i in IDS[7:12] + IDS[7:12]])
-    assert ten == one  # the same statements (multi-row or executemany) whatever the batch size
+    assert ten == one  # the same statements, one per table and lookup, whatever the batch size
 
 
 def test_a_request_that_breaks_the_transaction_fails_alone_and_releases_its_key(env, monkeypatch) -> None:  # type: ignore[no-untyped-def]

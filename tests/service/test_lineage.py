@@ -169,3 +169,13 @@ def test_garbage_collection_removes_only_old_unreferenced_blobs(pg_settings, wor
         assert lineage.collect_garbage(s, store, min_age_s=3600) == [orphan_old]
     assert not store.exists(orphan_old) and store.exists(orphan_new)
     assert all(store.exists(d) for d in used)
+
+
+def test_registering_trajectories_refreshes_the_planners_statistics(pg_settings, world) -> None:  # type: ignore[no-untyped-def]
+    from sqlalchemy import text
+
+    with session_scope(pg_settings) as s:  # a fresh database: only an explicit ANALYZE sets last_analyze
+        analyzed, rows = s.execute(text(
+            "SELECT s.last_analyze, c.reltuples FROM pg_stat_user_tables s JOIN pg_class c ON c.oid = s.relid "
+            "WHERE s.relname = 'trajectories'")).one()
+    assert analyzed is not None and rows == 6

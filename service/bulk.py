@@ -1,0 +1,136 @@
+"""Statements over many rows or values: one statement, one text, whatever their number.
+
+The intake and the audit chainer write a batch's rows per table at once. Sent as an executemany, psycopg
+pipelines one statement per row, and PostgreSQL's cost per statement (bind, executor start and end) is paid per
+row; as a multi-row ``VALUES`` list, the statement's text grows with the batch, so psycopg re-parses its
+placeholders on every call (2 ms for a batch of jobs) and PostgreSQL prepares a plan per length; bound as one
+array per column, psycopg quotes every element of a text array in Python (a batch's JSON bodies cost more than
+the executemany). On PostgreSQL these helpers bind the rows as one JSON document instead::
+
+    INSERT INTO t (c_1, …, c_k) SELECT r.c_1, …, r.c_k
+      FROM json_populate_recordset(NULL::t, CAST(:rows AS JSON)) WITH ORDINALITY AS r ORDER BY r.ordinality
+
+one statement whose text, prepared plan and SQLAlchemy compilation are the same for every batch size, one string
+parameter (serialised by the C JSON encoder), and PostgreSQL converts each field to its column's type. The same
+recordset serves an ``UPDATE … FROM`` (:func:`recordset`). Values are serialised as the columns bind them: a
+type decorator's own conversion first (a UTC timestamp), then ISO 8601 for timestamps; Python-side column
+defaults are filled per row, as Core's executemany does. One difference from a Core INSERT: a JSON column given
+``None`` holds SQL NULL, not JSON ``null`` (both read back as ``None``). On SQLite (the embedded default, in
+process) the plain executemany is kept.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Mapping, Sequence
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import (
+    ARRAY,
+    JSON,
+    ColumnElement,
+    Connection,
+    Dialect,
+    Insert,
+    Select,
+    Table,
+    TableValuedAlias,
+    Text,
+    TypeDecorator,
+    any_,
+    bindparam,
+    cast,
+    func,
+    insert,
+    literal_column,
+    select,
+)
+from sqlalchemy.orm import Session
+
+__all__ = ["in_list", "insert_rows", "recordset", "recordset_json", "recordset_rows", "with_defaults"]
+
+
+def in_list(column: ColumnElement[Any], name: str, *, postgresql: bool) -> ColumnElement[bool]:
+    """``column IN :name``, the list bound at execution.
+
+    On PostgreSQL ``column = ANY(:name)``: one array parameter, so the statement's text, and the plan PostgreSQL
+    prepares for it, is one for every list length. An expanding IN sends one parameter per element instead: a new
+    statement per length, and a list the server cannot hash, so a scan compares each row it reads with every
+    element (a batch's keyed-hash lookup in a small table cost 5 ms that way, 0.2 ms as an array).
+    """
+    if postgresql:
+        return column == any_(bindparam(name, type_=ARRAY(column.type)))
+    return column.in_(bindparam(name, expanding=True))
+
+
+def recordset(table: Table, name: str, param: str = "rows") -> TableValuedAlias:
+    """``json_populate_recordset(NULL::table, :param) WITH ORDINALITY AS name``: one row of ``table``'s type per
+    element of the JSON array ``:param`` (bind it with :func:`recordset_json`), numbered by ``ordinality``."""
+    rows = func.json_populate_recordset(literal_column(f"NULL::{table.name}"), cast(bindparam(param, type_=Text), JSON))
+    return rows.table_valued(*(c.name for c in table.columns), with_ordinality="ordinality", name=name)
+
+
+@functools.cache
+def recordset_rows(table: Table, names: tuple[str, ...]) -> Select[Any]:
+    """The columns ``names`` of the rows bound as ``:rows``, in the order given; built once per table and column
+    list. ``insert(table).from_select(names, recordset_rows(table, names))`` inserts them."""
+    rows = recordset(table, "bound")
+    # ORDER BY ordinality: a serial key (the outbox's position) numbers the rows in the order given.
+    return select(*(rows.c[n] for n in names)).order_by(rows.c.ordinality)
+
+
+@functools.cache
+def _recordset_insert(table: Table, names: tuple[str, ...]) -> Insert:
+    return insert(table).from_select(list(names), recordset_rows(table, names))
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, datetime):
+        return value.isoformat()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+@functools.cache
+def _decorated(table: Table, names: tuple[str, ...]) -> tuple[tuple[str, TypeDecorator[Any]], ...]:
+    return tuple((n, table.c[n].type) for n in names if isinstance(table.c[n].type, TypeDecorator))
+
+
+def recordset_json(table: Table, rows: Sequence[Mapping[str, Any]], dialect: Dialect) -> str:
+    """The JSON array of ``rows`` (each a mapping of column name to value) for :func:`recordset`."""
+    names = tuple(rows[0])
+    decorated = _decorated(table, names)
+    if decorated:
+        rows = [{**r, **{n: t.process_bind_param(r[n], dialect) for n, t in decorated}} for r in rows]
+    return json.dumps(rows, default=_json_default, ensure_ascii=False)
+
+
+def with_defaults(table: Table, rows: Sequence[Mapping[str, Any]]) -> tuple[tuple[str, ...], list[dict[str, Any]]]:
+    """The columns ``rows`` give values for, and the rows with the Python-side defaults of the other columns filled
+    in (scalars as they are, callables once per row, as Core's executemany does). Every row must name the same
+    columns."""
+    given = set(rows[0])
+    if any(set(r) != given for r in rows):
+        raise ValueError(f"rows for {table.name} name different columns")
+    defaults = [c for c in table.columns if c.name not in given and c.default is not None]
+    names = tuple(c.name for c in table.columns if c.name in given or c in defaults)
+    out = []
+    for row in rows:
+        full = {n: row[n] for n in names if n in given}
+        for c in defaults:
+            full[c.name] = c.default.arg(None) if c.default.is_callable else c.default.arg  # type: ignore[union-attr]
+        out.append(full)
+    return names, out
+
+
+def insert_rows(db: Session | Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:
+    """Insert ``rows`` into ``table``: one recordset INSERT on PostgreSQL, an executemany elsewhere."""
+    if not rows:
+        return
+    dialect = db.get_bind().dialect if isinstance(db, Session) else db.dialect
+    if dialect.name != "postgresql":
+        db.execute(insert(table), list(rows))
+        return
+    names, full = with_defaults(table, rows)
+    db.execute(_recordset_insert(table, names), {"rows": recordset_json(table, full, dialect)})

@@ -1,0 +1,89 @@
+"""service.bulk on real PostgreSQL and on SQLite: lists bound as one parameter, many rows inserted by one
+statement whose text does not depend on their number, values bound as their columns bind them."""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta, timezone
+
+import pytest
+from sqlalchemy import event, select
+
+from service.bulk import in_list, insert_rows
+from service.db import get_engine, on_postgresql, session_scope
+from service.models import AuditOutbox, Tenant
+
+
+@pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
+def test_in_list_matches_lists_of_any_length(backend: str, pg_settings, sqlite_settings) -> None:  # type: ignore[no-untyped-def]
+    settings = pg_settings if backend == "postgresql" else sqlite_settings
+    names = [f"in-list-{k}" for k in range(5)]
+    with session_scope(settings) as s:
+        s.add_all([Tenant(name=n) for n in names])
+        s.flush()
+        postgresql = on_postgresql(s)
+        assert postgresql == (backend == "postgresql")
+        stmt = select(Tenant.name).where(in_list(Tenant.name, "names", postgresql=postgresql)).order_by(Tenant.name)
+        for wanted in ([], names[:1], names[1:4], [*names, "absent"]):
+            got = list(s.execute(stmt, {"names": wanted}).scalars())
+            assert got == sorted(set(wanted) & set(names))
+        compiled = str(stmt.compile(dialect=s.get_bind().dialect))
+        assert ("ANY" in compiled) == postgresql  # one array parameter on PostgreSQL, whatever the list's length
+
+
+
+def _statements(settings, table: str):  # type: ignore[no-untyped-def]
+    """A recorder of the statements sent for ``INSERT INTO table`` and a function that stops recording."""
+    sent: list[str] = []
+
+    def record(_conn, _cursor, statement, *_args) -> None:  # type: ignore[no-untyped-def]
+        if statement.startswith(f"INSERT INTO {table}"):
+            sent.append(statement)
+
+    engine = get_engine(settings)
+    event.listen(engine, "before_cursor_execute", record)
+    return sent, lambda: event.remove(engine, "before_cursor_execute", record)
+
+
+def test_insert_rows_is_one_statement_of_one_text_for_any_number_of_rows(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    sent, stop = _statements(pg_settings, "tenants")
+    try:
+        for n in (3, 5):
+            with session_scope(pg_settings) as s:
+                insert_rows(s, Tenant.__table__, [{"name": f"bulk-{n}-{k}"} for k in range(n)])
+    finally:
+        stop()
+    assert len(sent) == 2 and sent[0] == sent[1]  # one statement per call, not per row; no text per row count
+    with session_scope(pg_settings) as s:
+        rows = s.execute(select(Tenant).where(Tenant.name.like("bulk-%"))).scalars().all()
+    assert sorted(t.name for t in rows) == sorted([f"bulk-3-{k}" for k in range(3)] + [f"bulk-5-{k}" for k in range(5)])
+    assert len({t.id for t in rows}) == 8  # the callable default (new_id) ran once per row
+    assert all(t.created_at.tzinfo is not None for t in rows)
+
+
+@pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
+def test_insert_rows_round_trips_every_kind_of_value_in_order(backend: str, pg_settings, sqlite_settings) -> None:  # type: ignore[no-untyped-def]
+    settings = pg_settings if backend == "postgresql" else sqlite_settings
+    when = datetime(2026, 1, 2, 3, 4, 5, 678901, tzinfo=timezone(timedelta(hours=2)))
+    rows = [{"id": f"evt-{k}", "tenant_id": "t", "created_at": f"2026-01-0{k + 1}T00:00:00+00:00",
+             "event_type": "e", "actor": "a\"quoted\" \\ ünïcode", "model_id": None, "model_version_id": None,
+             "request_id": "r", "job_id": None, "trajectory_keys": keys, "payload": payload}
+            for k, (keys, payload) in enumerate([(["x", "y"], {"nested": {"list": [1, 2.5, None, True]}, "s": "é"}),
+                                                 ([], {}), (["z"], {"when": "literal", "n": -3})])]
+    with session_scope(settings) as s:
+        insert_rows(s, AuditOutbox.__table__, rows)
+        insert_rows(s, Tenant.__table__, [{"id": "bulk-tz", "name": "bulk-tz", "created_at": when}])
+    with session_scope(settings) as s:
+        got = s.execute(select(AuditOutbox.__table__).order_by(AuditOutbox.position)).mappings().all()
+        tenant = s.get(Tenant, "bulk-tz")
+    assert [{k: v for k, v in g.items() if k != "position"} for g in got] == rows  # in the order given
+    assert tenant is not None and tenant.created_at == when and tenant.created_at.utcoffset() == timedelta(0)
+
+
+def test_insert_rows_binds_values_through_the_columns_types(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match="naive datetime"), session_scope(pg_settings) as s:
+        insert_rows(s, Tenant.__table__, [{"name": "bulk-naive", "created_at": datetime(2026, 1, 1)}])
+
+
+def test_insert_rows_refuses_rows_naming_different_columns(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match="different columns"), session_scope(pg_settings) as s:
+        insert_rows(s, Tenant.__table__, [{"name": "bulk-a"}, {"name": "bulk-b", "id": "bulk-b"}])
