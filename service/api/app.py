@@ -26,11 +26,13 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.dependencies.models import Dependant
 from fastapi.openapi.utils import get_openapi
+from fastapi.routing import APIRoute
 
 from service.api.auth_cache import AuthCache
 from service.api.common import enqueue_committed
-from service.api.deps import AppState
+from service.api.deps import SECURITY_SCHEMES, AppState
 from service.api.gc_tuning import tune_gc
 from service.api.intake import Accepted, Intake, accept_batch
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
@@ -62,12 +64,20 @@ make every model trained on them forget, and audit the result.
 """
 
 
+# The routers carry the full /v1/... prefix themselves (not a nested /v1 router), so each route's own path is its
+# full template: what the metrics label requests by. The busiest route's router first: a request is matched against
+# the routes in order.
+_ROUTERS = (deletion_requests.router, jobs.router, api_keys.router, datasets.router, audit.router, models.router,
+            models.versions_router, health.router)
+
+
 def _openapi(app: FastAPI) -> dict[str, Any]:
     """The generated document, with error responses declared as ``application/problem+json`` and FastAPI's
     default validation-error schema replaced by the problem schema."""
     if app.openapi_schema:
         return app.openapi_schema
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    _declare_security(doc)
     problem_ref = {"$ref": "#/components/schemas/ProblemDetails"}
     for operations in doc.get("paths", {}).values():
         for operation in operations.values():
@@ -84,6 +94,23 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         schemas.pop(unused, None)
     app.openapi_schema = doc
     return doc
+
+
+def _authenticates(dependant: Dependant) -> bool:
+    return any(getattr(d.call, "authenticates", False) or _authenticates(d) for d in dependant.dependencies)
+
+
+def _declare_security(doc: dict[str, Any]) -> None:
+    """The security schemes, and on each operation whose route authenticates (:func:`service.api.deps.require`)
+    the requirement of either of them."""
+    doc.setdefault("components", {})["securitySchemes"] = SECURITY_SCHEMES
+    either = [{name: []} for name in SECURITY_SCHEMES]
+    for route in (r for router in _ROUTERS for r in router.routes):
+        if isinstance(route, APIRoute) and _authenticates(route.dependant):
+            for method in route.methods:
+                operation = doc["paths"].get(route.path_format, {}).get(method.lower())
+                if operation is not None:
+                    operation["security"] = either
 
 
 def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = None) -> FastAPI:
@@ -129,11 +156,7 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
                                      auth_cache=AuthCache(settings.auth_cache_s))
     install_problem_handlers(app)
 
-    # The routers carry the full /v1/... prefix themselves (not a nested /v1 router), so each route's own path
-    # is its full template: what the metrics label requests by.
-    # The busiest route's router first: a request is matched against the routes in order.
-    for router in (deletion_requests.router, jobs.router, api_keys.router, datasets.router, audit.router,
-                   models.router, models.versions_router, health.router):
+    for router in _ROUTERS:
         app.include_router(router)
 
     # Added inner to outer: metrics sees every answer, the 413s of the body limit included.

@@ -8,13 +8,12 @@ key answers 401 with ``WWW-Authenticate``.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from service.api.auth_cache import AuthCache
@@ -30,6 +29,7 @@ from service.storage import ArtifactStore
 
 __all__ = [
     "READ_SCOPES",
+    "SECURITY_SCHEMES",
     "Admin",
     "AppState",
     "Auditor",
@@ -106,20 +106,32 @@ async def get_session(settings: SettingsDep) -> AsyncIterator[Session]:
 
 SessionDep = Annotated[Session, Depends(get_session)]
 
-_bearer = HTTPBearer(auto_error=False, scheme_name="BearerKey",
-                     description="An API key rff_<prefix>_<secret> as a bearer token.")
-_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKeyHeader",
-                       description="The same API key in the X-API-Key header.")
+SECURITY_SCHEMES: dict[str, dict[str, Any]] = {
+    "BearerKey": {"type": "http", "scheme": "bearer",
+                  "description": "An API key rff_<prefix>_<secret> as a bearer token."},
+    "ApiKeyHeader": {"type": "apiKey", "in": "header", "name": "X-API-Key",
+                     "description": "The same API key in the X-API-Key header."},
+}
+"""The OpenAPI security schemes of every route that authenticates (:func:`service.api.app.create_app` declares them;
+they are not FastAPI security dependencies: see :func:`require`)."""
 _CHALLENGE = {"WWW-Authenticate": 'Bearer realm="rff"'}
 
 
-async def get_principal(
-    request: Request, state: StateDep,
-    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    header_key: Annotated[str | None, Depends(_header)],
-) -> Principal:
-    raw = bearer.credentials if bearer is not None else header_key
-    if not raw:
+def _presented_key(request: Request) -> str | None:
+    """The key of ``Authorization: Bearer <key>`` (scheme case-insensitive), else of ``X-API-Key``."""
+    authorization = request.headers.get("authorization")
+    if authorization:
+        scheme, _, credentials = authorization.partition(" ")
+        if scheme.lower() == "bearer" and credentials.strip():
+            return credentials
+    return request.headers.get("x-api-key")
+
+
+async def get_principal(request: Request) -> Principal:
+    """The caller, from its key (cached for ``auth_cache_s``); 401 with a challenge when the key is missing or bad."""
+    state: AppState = request.app.state.rff
+    raw = _presented_key(request)
+    if not raw or not raw.strip():
         authorization = request.headers.get("authorization")
         detail = ("The Authorization header must use the Bearer scheme ('Authorization: Bearer <key>')."
                   if authorization else "No API key: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'.")
@@ -144,10 +156,16 @@ def _authenticate(settings: Settings, raw: str) -> Principal | None:
         return authenticate(conn, settings, raw)
 
 
-def require(*scopes: str) -> Callable[[Principal], Principal]:
-    """A dependency passing principals holding any of ``scopes`` (``admin`` holds all)."""
+def require(*scopes: str) -> Callable[[Request], Awaitable[Principal]]:
+    """A dependency passing principals holding any of ``scopes`` (``admin`` holds all).
 
-    async def check(principal: Annotated[Principal, Depends(get_principal)]) -> Principal:
+    One flat dependency taking the request (marked ``authenticates`` for the OpenAPI document), not a tree of
+    FastAPI security dependencies: FastAPI solves each node of a route's dependency tree on every request, and the
+    tree of the scope check, the principal, the app state and the two security schemes was most of what FastAPI
+    spent on the busiest route."""
+
+    async def check(request: Request) -> Principal:
+        principal = await get_principal(request)
         if not principal.has_any(scopes):
             needed = " or ".join(repr(s) for s in scopes)
             held = ", ".join(sorted(principal.scopes)) or "none"
@@ -155,6 +173,7 @@ def require(*scopes: str) -> Callable[[Principal], Principal]:
                                f"key has: {held}.", required_scopes=sorted({*scopes, "admin"}))
         return principal
 
+    check.authenticates = True  # type: ignore[attr-defined]
     return check
 
 

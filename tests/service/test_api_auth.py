@@ -69,6 +69,19 @@ def test_x_api_key_header_is_accepted(env) -> None:  # type: ignore[no-untyped-d
     assert r.status_code == 200 and r.json() == {"items": [], "next_page_token": ""}
 
 
+@pytest.mark.parametrize("scheme", ["Bearer", "bearer", "BEARER"])
+def test_the_bearer_scheme_is_case_insensitive_and_wins_over_x_api_key(env, scheme: str) -> None:  # type: ignore[no-untyped-def]
+    client, tenant = env
+    r = client.get("/v1/jobs", headers={"Authorization": f"{scheme} {tenant.keys['auditor']}", "X-API-Key": "bad"})
+    assert r.status_code == 200
+
+
+def test_a_non_bearer_authorization_falls_back_to_x_api_key(env) -> None:  # type: ignore[no-untyped-def]
+    client, tenant = env
+    r = client.get("/v1/jobs", headers={"Authorization": "Basic dXNlcjpwYXNz", "X-API-Key": tenant.keys["auditor"]})
+    assert r.status_code == 200
+
+
 @pytest.mark.parametrize(("scope", "method", "path", "allowed"), [
     ("requester", "GET", "/v1/audit-events", False),
     ("operator", "GET", "/v1/audit/verify", False),

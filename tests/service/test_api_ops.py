@@ -122,6 +122,9 @@ def test_openapi_declares_problem_json_and_stable_operation_ids(pg_settings) -> 
     assert set(create["responses"]) >= {"202", "401", "403", "409", "413", "422"}
     assert "Location" in create["responses"]["202"]["headers"]
     assert {"BearerKey", "ApiKeyHeader"} <= set(doc["components"]["securitySchemes"])
+    either = [{"BearerKey": []}, {"ApiKeyHeader": []}]
+    for path, method, op in ops:  # every /v1 route authenticates; the operational endpoints do not
+        assert (op.get("security") == either) == path.startswith("/v1/"), (path, method)
 
 
 def test_metrics_count_requests_by_route_template_and_jobs_by_status(pg_settings, tmp_path) -> None:  # type: ignore[no-untyped-def]

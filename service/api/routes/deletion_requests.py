@@ -21,7 +21,7 @@ from service.api.common import (
     job_ref,
     problems,
 )
-from service.api.deps import Auditor, PageDep, Reader, Requester, SessionDep, StateDep
+from service.api.deps import AppState, Auditor, PageDep, Reader, Requester, SessionDep, StateDep
 from service.api.idempotent import respond
 from service.api.intake import LIST_CAP, ROUTE, Intake, too_many
 from service.api.pagination import paginate
@@ -56,12 +56,14 @@ router = APIRouter(prefix="/v1/deletion-requests", tags=["deletion requests"])
                                           "Idempotent-Replayed": {"description": "'true' on a replay",
                                                                   "schema": {"type": "string"}}}}})
 async def create_deletion_request(
-    body: DeletionRequestCreate, principal: Requester, state: StateDep, request: Request,
+    body: DeletionRequestCreate, principal: Requester, request: Request,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key",
                                                   description="Makes retries safe (≤ 255 characters); the same "
                                                               "key with another body answers 422.")] = None,
 ) -> Any:
-    # async: nothing here blocks; the work runs in the process's intake batches (service.api.intake).
+    # async: nothing here blocks; the work runs in the process's intake batches (service.api.intake). The app state
+    # is read from the request, not a dependency: each dependency costs FastAPI a node to solve per request.
+    state: AppState = request.app.state.rff
     key = idempotency.parse_key(idempotency_key)
     settings = state.settings
     if body.trajectory_ids is not None and len(body.trajectory_ids) > settings.max_trajectory_ids:
