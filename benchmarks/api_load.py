@@ -12,6 +12,10 @@ on Redis and on the embedded broker, and the API process's resident memory.
    process's intake threads (``service.api.intake``). Nothing consumes the queue during the load.
    The same load against ``benchmarks/api_floor_app.py`` (the same route and body schema under the same server,
    doing no work) gives the framework floor on this machine: the table reports each run as a fraction of it.
+   The floor and every worker count run in ``--rounds`` interleaved rounds (floor, 1, 2, floor, 1, 2, …): this
+   machine's speed drifts by a third over minutes, and interleaving puts every configuration under each phase
+   of it. The table gives each configuration's median round (with its latencies and its own round's floor) and
+   the range over the rounds; the JSON keeps every round.
 3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
 4. Enqueue-to-start: a real worker (``celery -A worker.app worker``) on Redis and on the embedded
    ``sqla+sqlite`` broker; ``--samples`` jobs are enqueued one at a time and the latency is the job row's
@@ -21,7 +25,7 @@ The load generator shares the machine's cores with the server, so figures on 2 c
 Goals (issue 4): ≥ 1000 req/s, p99 < 50 ms, API RSS ≤ 200 MB. Prints a table; writes
 ``benchmarks/results/api_load.json``.
 
-    python benchmarks/api_load.py [--seconds 10] [--connections 32] [--samples 10]
+    python benchmarks/api_load.py [--seconds 10] [--connections 32] [--samples 10] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -265,6 +269,18 @@ def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, w
     return asyncio.run(_python_load(port, key, ids, seconds, connections))
 
 
+def _cancel_pending_jobs(settings: Any) -> None:
+    """Cancel the load's jobs (nothing consumed them): left pending, the worker's sweeper would re-send tens of
+    thousands of them ahead of the enqueue-to-start samples."""
+    from sqlalchemy import update
+
+    from service.db import session_scope
+    from service.models import Job, JobStatus
+
+    with session_scope(settings) as s:
+        s.execute(update(Job).where(Job.status == JobStatus.PENDING).values(status=JobStatus.CANCELLED))
+
+
 def _enqueue_to_start(env: dict[str, str], settings: Any, samples: int, work: Path) -> dict[str, Any]:
     """Latency from enqueue to the worker's claim, with real train jobs on a 2-step tiny agent."""
     from service.db import session_scope
@@ -309,6 +325,17 @@ def _enqueue_to_start(env: dict[str, str], settings: Any, samples: int, work: Pa
         _stop(worker)
 
 
+def _median_round(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run with the median throughput (its own latencies), with every run's figures under ``rounds``."""
+    ordered = sorted(runs, key=lambda r: r["requests_per_s"])
+    return {**ordered[(len(ordered) - 1) // 2], "rounds": runs}
+
+
+def _spread(run: dict[str, Any]) -> str:
+    values = sorted(r["requests_per_s"] for r in run["rounds"])
+    return f"{values[0]:.0f}–{values[-1]:.0f}"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=int, default=10)
@@ -316,6 +343,7 @@ def main() -> int:
     parser.add_argument("--trajectories", type=int, default=5000)
     parser.add_argument("--samples", type=int, default=10)
     parser.add_argument("--workers", default="1,2")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of every configuration")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "api_load.json"))
     args = parser.parse_args()
 
@@ -338,27 +366,35 @@ def main() -> int:
 
         migrate(settings)
         key, ids = seed(settings, args.trajectories, work)
-        port = _free_port()
-        floor_api = _start_api(env, port, 1, ("benchmarks.api_floor_app:app",), "/docs")
-        try:
-            floor = _load(port, key, ids, args.seconds, args.connections, work)
-            floor.pop("raw", None)
-            results["framework_floor"] = floor
-        finally:
-            _stop(floor_api)
-        for workers in [int(w) for w in args.workers.split(",")]:
+        rounds: list[dict[str, Any]] = []
+        for _ in range(args.rounds):  # interleaved, so a drift of the machine's speed hits every configuration
             port = _free_port()
-            api = _start_api(env, port, workers)
+            floor_api = _start_api(env, port, 1, ("benchmarks.api_floor_app:app",), "/docs")
             try:
-                row = _load(port, key, ids, args.seconds, args.connections, work)
-                pids = [p for p in _process_tree(api.pid)]
-                mem = [_rss_mb(p) for p in pids]
-                row.update({"uvicorn_workers": workers, "rss_mb_per_process": [round(m, 1) for m, _ in mem],
-                            "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem)})
-                results["load"].append(row)
+                floor = _load(port, key, ids, args.seconds, args.connections, work)
+                floor.pop("raw", None)
             finally:
-                _stop(api)
-            row.update(_audit_check(settings))
+                _stop(floor_api)
+            round_rows = []
+            for workers in [int(w) for w in args.workers.split(",")]:
+                port = _free_port()
+                api = _start_api(env, port, workers)
+                try:
+                    row = _load(port, key, ids, args.seconds, args.connections, work)
+                    row.pop("raw", None)
+                    pids = [p for p in _process_tree(api.pid)]
+                    mem = [_rss_mb(p) for p in pids]
+                    row.update({"uvicorn_workers": workers, "rss_mb_per_process": [round(m, 1) for m, _ in mem],
+                                "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem),
+                                "of_floor": row["requests_per_s"] / floor["requests_per_s"]})
+                finally:
+                    _stop(api)
+                row.update(_audit_check(settings))
+                round_rows.append(row)
+            rounds.append({"framework_floor": floor, "load": round_rows})
+        results["framework_floor"] = _median_round([r["framework_floor"] for r in rounds])
+        results["load"] = [_median_round([r["load"][i] for r in rounds]) for i in range(len(rounds[0]["load"]))]
+        _cancel_pending_jobs(settings)
         redis.Redis.from_url(REDIS_URL).flushdb()
         results["enqueue_to_start"]["redis"] = _enqueue_to_start(env, settings, args.samples, work)
         emb_dir = work / "embedded"
@@ -376,21 +412,21 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
 
     rows = [{"uvicorn workers": r["uvicorn_workers"], "generator": r["generator"],
-             "req/s": f"{r['requests_per_s']:.0f}", "p50 ms": f"{r['p50_ms']:.1f}", "p99 ms": f"{r['p99_ms']:.1f}",
-             "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}", "torch": r["torch_loaded"],
-             "of floor": f"{r['requests_per_s'] / results['framework_floor']['requests_per_s']:.1%}",
-             "audit chain": "ok" if r["audit_chain_ok"] else "BAD"}
+             "req/s": f"{r['requests_per_s']:.0f}", "rounds' req/s": _spread(r), "p50 ms": f"{r['p50_ms']:.1f}",
+             "p99 ms": f"{r['p99_ms']:.1f}", "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}",
+             "torch": r["torch_loaded"], "of floor": f"{r['of_floor']:.1%}",
+             "audit chain": "ok" if all(x["audit_chain_ok"] for x in r["rounds"]) else "BAD"}
             for r in results["load"]]
     f = results["framework_floor"]
     rows.append({"uvicorn workers": "1 (floor: no work)", "generator": f["generator"],
-                 "req/s": f"{f['requests_per_s']:.0f}", "p50 ms": f"{f['p50_ms']:.1f}", "p99 ms": f"{f['p99_ms']:.1f}",
-                 "non-2xx": f["non_2xx"], "API RSS max MB": "", "torch": "", "of floor": "100%", "audit chain": ""})
-    print(format_table(rows, title="POST /v1/deletion-requests (PostgreSQL + Redis)"))
+                 "req/s": f"{f['requests_per_s']:.0f}", "rounds' req/s": _spread(f), "p50 ms": f"{f['p50_ms']:.1f}",
+                 "p99 ms": f"{f['p99_ms']:.1f}", "non-2xx": f["non_2xx"], "API RSS max MB": "", "torch": "",
+                 "of floor": "100%", "audit chain": ""})
+    print(format_table(rows, title=f"POST /v1/deletion-requests (PostgreSQL + Redis), median of {args.rounds} "
+                                   "interleaved rounds"))
     e = results["enqueue_to_start"]
     print(format_table([{"broker": k, "p50 ms": f"{v['p50_ms']:.0f}", "max ms": f"{v['max_ms']:.0f}",
                          "samples": v["samples"]} for k, v in e.items()], title="enqueue → start"))
-    for r in results["load"]:
-        r.pop("raw", None)
     write_json(Path(args.out), results)
     print(f"wrote {args.out}")
     return 0

@@ -23,8 +23,7 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Mapping, Sequence
-from datetime import datetime
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from sqlalchemy import (
@@ -32,6 +31,7 @@ from sqlalchemy import (
     JSON,
     ColumnElement,
     Connection,
+    DateTime,
     Dialect,
     Insert,
     Select,
@@ -86,24 +86,33 @@ def _recordset_insert(table: Table, names: tuple[str, ...]) -> Insert:
     return insert(table).from_select(list(names), recordset_rows(table, names))
 
 
-def _json_default(value: Any) -> Any:
-    if isinstance(value, datetime):
-        return value.isoformat()
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
-
-
 @functools.cache
-def _decorated(table: Table, names: tuple[str, ...]) -> tuple[tuple[str, TypeDecorator[Any]], ...]:
-    return tuple((n, table.c[n].type) for n in names if isinstance(table.c[n].type, TypeDecorator))
+def _converters(table: Table, names: tuple[str, ...], dialect: Dialect) -> tuple[tuple[str, Callable[[Any], Any]], ...]:
+    """Per column that needs it, how its value becomes a JSON value: a type decorator's own conversion, then ISO
+    8601 for a timestamp. Only column values are converted: a timestamp inside a JSON value is refused by the
+    encoder, as the JSON column would refuse it."""
+    out = []
+    for name in names:
+        column_type = table.c[name].type
+        decorate = column_type.process_bind_param if isinstance(column_type, TypeDecorator) else None
+        timestamp = isinstance(getattr(column_type, "impl", column_type), DateTime)
+        if decorate is not None or timestamp:
+            out.append((name, functools.partial(_convert, decorate, dialect, timestamp)))
+    return tuple(out)
+
+
+def _convert(decorate: Callable[[Any, Dialect], Any] | None, dialect: Dialect, timestamp: bool, value: Any) -> Any:
+    if decorate is not None:
+        value = decorate(value, dialect)
+    return value.isoformat() if timestamp and value is not None else value
 
 
 def recordset_json(table: Table, rows: Sequence[Mapping[str, Any]], dialect: Dialect) -> str:
     """The JSON array of ``rows`` (each a mapping of column name to value) for :func:`recordset`."""
-    names = tuple(rows[0])
-    decorated = _decorated(table, names)
-    if decorated:
-        rows = [{**r, **{n: t.process_bind_param(r[n], dialect) for n, t in decorated}} for r in rows]
-    return json.dumps(rows, default=_json_default, ensure_ascii=False)
+    converters = _converters(table, tuple(rows[0]), dialect)
+    if converters:
+        rows = [{**r, **{n: convert(r[n]) for n, convert in converters}} for r in rows]
+    return json.dumps(rows, ensure_ascii=False)
 
 
 def with_defaults(table: Table, rows: Sequence[Mapping[str, Any]]) -> tuple[tuple[str, ...], list[dict[str, Any]]]:

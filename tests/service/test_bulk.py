@@ -3,7 +3,7 @@ statement whose text does not depend on their number, values bound as their colu
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta, timezone
 
 import pytest
 from sqlalchemy import event, select
@@ -82,6 +82,14 @@ def test_insert_rows_round_trips_every_kind_of_value_in_order(backend: str, pg_s
 def test_insert_rows_binds_values_through_the_columns_types(pg_settings) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match="naive datetime"), session_scope(pg_settings) as s:
         insert_rows(s, Tenant.__table__, [{"name": "bulk-naive", "created_at": datetime(2026, 1, 1)}])
+
+
+def test_a_timestamp_inside_a_json_value_is_refused_as_the_json_column_refuses_it(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    row = {"id": "evt-dt", "tenant_id": "t", "created_at": "2026-01-01T00:00:00+00:00", "event_type": "e",
+           "actor": "a", "model_id": None, "model_version_id": None, "request_id": None, "job_id": None,
+           "trajectory_keys": [], "payload": {"when": datetime(2026, 1, 1, tzinfo=UTC)}}
+    with pytest.raises(TypeError, match="datetime"), session_scope(pg_settings) as s:
+        insert_rows(s, AuditOutbox.__table__, [row])
 
 
 def test_insert_rows_refuses_rows_naming_different_columns(pg_settings) -> None:  # type: ignore[no-untyped-def]
