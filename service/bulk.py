@@ -118,10 +118,13 @@ def recordset_json(table: Table, rows: Sequence[Mapping[str, Any]], dialect: Dia
 def with_defaults(table: Table, rows: Sequence[Mapping[str, Any]]) -> tuple[tuple[str, ...], list[dict[str, Any]]]:
     """The columns ``rows`` give values for, and the rows with the Python-side defaults of the other columns filled
     in (scalars as they are, callables once per row, as Core's executemany does). Every row must name the same
-    columns."""
+    columns, all of them the table's."""
     given = set(rows[0])
     if any(set(r) != given for r in rows):
         raise ValueError(f"rows for {table.name} name different columns")
+    unknown = given - set(table.c.keys())
+    if unknown:
+        raise ValueError(f"{table.name} has no columns {sorted(unknown)}")
     defaults = [c for c in table.columns if c.name not in given and c.default is not None]
     names = tuple(c.name for c in table.columns if c.name in given or c in defaults)
     out = []

@@ -92,6 +92,10 @@ def test_a_timestamp_inside_a_json_value_is_refused_as_the_json_column_refuses_i
         insert_rows(s, AuditOutbox.__table__, [row])
 
 
-def test_insert_rows_refuses_rows_naming_different_columns(pg_settings) -> None:  # type: ignore[no-untyped-def]
+def test_insert_rows_refuses_rows_naming_different_or_unknown_columns(pg_settings) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match="different columns"), session_scope(pg_settings) as s:
         insert_rows(s, Tenant.__table__, [{"name": "bulk-a"}, {"name": "bulk-b", "id": "bulk-b"}])
+    with pytest.raises(ValueError, match=r"no columns \['colour'\]"), session_scope(pg_settings) as s:
+        insert_rows(s, Tenant.__table__, [{"name": "bulk-c", "colour": "red"}])
+    with session_scope(pg_settings) as s:
+        assert not s.execute(select(Tenant).where(Tenant.name.like("bulk-%"))).first()  # nothing half written
