@@ -29,6 +29,7 @@ from typing import Any
 from sqlalchemy import (
     ARRAY,
     JSON,
+    Column,
     ColumnElement,
     Connection,
     DateTime,
@@ -115,21 +116,29 @@ def recordset_json(table: Table, rows: Sequence[Mapping[str, Any]], dialect: Dia
     return json.dumps(rows, ensure_ascii=False)
 
 
+@functools.cache
+def _columns_for(table: Table, given: frozenset[str]) -> tuple[tuple[str, ...], tuple[Column[Any], ...]]:
+    """The columns an insert of rows naming ``given`` writes (in table order), and those of them filled from their
+    Python-side default. Cached: comparing Column objects builds SQL expressions."""
+    unknown = given - set(table.c.keys())
+    if unknown:
+        raise ValueError(f"{table.name} has no columns {sorted(unknown)}")
+    defaults = tuple(c for c in table.columns if c.name not in given and c.default is not None)
+    filled = {c.name for c in defaults}
+    return tuple(c.name for c in table.columns if c.name in given or c.name in filled), defaults
+
+
 def with_defaults(table: Table, rows: Sequence[Mapping[str, Any]]) -> tuple[tuple[str, ...], list[dict[str, Any]]]:
     """The columns ``rows`` give values for, and the rows with the Python-side defaults of the other columns filled
     in (scalars as they are, callables once per row, as Core's executemany does). Every row must name the same
     columns, all of them the table's."""
-    given = set(rows[0])
-    if any(set(r) != given for r in rows):
+    given = frozenset(rows[0])
+    if any(r.keys() != given for r in rows):
         raise ValueError(f"rows for {table.name} name different columns")
-    unknown = given - set(table.c.keys())
-    if unknown:
-        raise ValueError(f"{table.name} has no columns {sorted(unknown)}")
-    defaults = [c for c in table.columns if c.name not in given and c.default is not None]
-    names = tuple(c.name for c in table.columns if c.name in given or c in defaults)
+    names, defaults = _columns_for(table, given)
     out = []
     for row in rows:
-        full = {n: row[n] for n in names if n in given}
+        full = dict(row)
         for c in defaults:
             full[c.name] = c.default.arg(None) if c.default.is_callable else c.default.arg  # type: ignore[union-attr]
         out.append(full)

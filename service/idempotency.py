@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import Executable, Insert, Row, Update, bindparam, delete, insert, select, update
+from sqlalchemy import Dialect, Executable, Insert, Row, Update, bindparam, delete, insert, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
@@ -104,8 +104,7 @@ def _replay_or_refuse(row: IdempotencyKey, route: str, fp: str) -> StoredRespons
     return None
 
 
-def _execute_alone(settings: Settings, stmt: Executable, params: list[dict[str, Any]] | dict[str, Any]
-                   ) -> list[Row[Any]]:
+def _execute_alone(settings: Settings, stmt: Executable, params: list[dict[str, Any]]) -> list[Row[Any]]:
     """Run one statement committed on its own; the rows it returns. On PostgreSQL a single autocommitted statement
     (one round trip instead of BEGIN, statement, COMMIT); SQLite keeps the session's BEGIN IMMEDIATE transaction."""
     if is_sqlite(settings.resolved_database_url):
@@ -167,6 +166,13 @@ def _claim_statement(postgresql: bool) -> Insert:
 
 
 @functools.cache
+def _claim_sql(dialect: Dialect) -> str:
+    # SQLAlchemy cannot cache a statement with ON CONFLICT (no cache key): it compiled the claim for every batch
+    # (about 1 ms). Its PostgreSQL text does not depend on the batch, so it is compiled once, here.
+    return str(_claim_statement(True).compile(dialect=dialect))
+
+
+@functools.cache
 def _record_statement(postgresql: bool) -> Update:
     table = IdempotencyKey.__table__
     if postgresql:  # one UPDATE … FROM the answers' recordset for the batch (service.bulk)
@@ -189,11 +195,13 @@ def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) 
     now = utcnow()
     values = [{"tenant_id": t, "key": k, "route": r, "fingerprint": fp, "completed": False, "created_at": now}
               for t, k, r, fp in claims]
-    postgresql = not is_sqlite(settings.resolved_database_url)
-    params: list[dict[str, Any]] | dict[str, Any] = values
-    if postgresql:
-        params = {"rows": recordset_json(IdempotencyKey.__table__, values, get_engine(settings).dialect)}
-    return {(t, k) for t, k in _execute_alone(settings, _claim_statement(postgresql), params)}
+    if is_sqlite(settings.resolved_database_url):
+        return {(t, k) for t, k in _execute_alone(settings, _claim_statement(False), values)}
+    dialect = get_engine(settings).dialect
+    with autocommit_connection(settings) as conn:
+        rows = conn.exec_driver_sql(_claim_sql(dialect), {"rows": recordset_json(IdempotencyKey.__table__, values,
+                                                                                dialect)})
+        return {(t, k) for t, k in rows}
 
 
 def record_many(session: Session, records: Sequence[tuple[str, str, StoredResponse]]) -> None:
