@@ -13,10 +13,11 @@ the executemany). On PostgreSQL these helpers bind the rows as one JSON document
 one statement whose text, prepared plan and SQLAlchemy compilation are the same for every batch size, one string
 parameter (serialised by the C JSON encoder), and PostgreSQL converts each field to its column's type. The same
 recordset serves an ``UPDATE … FROM`` (:func:`recordset`). Values are serialised as the columns bind them: a
-type decorator's own conversion first (a UTC timestamp), then ISO 8601 for timestamps; Python-side column
-defaults are filled per row, as Core's executemany does. One difference from a Core INSERT: a JSON column given
-``None`` holds SQL NULL, not JSON ``null`` (both read back as ``None``). On SQLite (the embedded default, in
-process) the plain executemany is kept.
+type decorator's own conversion first (a UTC timestamp), then ISO 8601 for a timestamp column (a timestamp inside
+a JSON value is refused, as the JSON column refuses it); Python-side column defaults are filled per row, as
+Core's executemany does; rows naming different or unknown columns are refused. One difference from a Core
+INSERT: a JSON column given ``None`` holds SQL NULL, not JSON ``null`` (both read back as ``None``). On SQLite
+(the embedded default, in process) the plain executemany is kept.
 """
 
 from __future__ import annotations

@@ -265,7 +265,8 @@ def register_dataset_version(
         session.flush()
         if on_postgresql(session):
             # Fresh statistics for the planner: until autovacuum gets to it (a minute or more), the table looks as
-            # small as it was, and the intake's keyed-hash lookup ran as a scan of the tenant's every row.
+            # small as it was, and the intake's keyed-hash lookup ran as a scan of the tenant's every row. Its lock,
+            # held to the commit, only holds up another ANALYZE or VACUUM of the table (a concurrent upload's).
             session.execute(text("ANALYZE trajectories"))
     else:
         live = {t.external_id: t for t in dataset_version_members(session, parent) if t.external_id is not None}
