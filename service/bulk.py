@@ -3,7 +3,7 @@
 The intake and the audit chainer write a batch's rows per table at once. Sent as an executemany, psycopg
 pipelines one statement per row, and PostgreSQL's cost per statement (bind, executor start and end) is paid per
 row; as a multi-row ``VALUES`` list, the statement's text grows with the batch, so psycopg re-parses its
-placeholders on every call (2 ms for a batch of jobs) and PostgreSQL prepares a plan per length; bound as one
+parameter markers on every call (2 ms for a batch of jobs) and PostgreSQL prepares a plan per length; bound as one
 array per column, psycopg quotes every element of a text array in Python (a batch's JSON bodies cost more than
 the executemany). On PostgreSQL these helpers bind the rows as one JSON document instead::
 
@@ -50,6 +50,8 @@ from sqlalchemy import (
     select,
 )
 from sqlalchemy.orm import Session
+
+from service.db import dialect_of
 
 __all__ = ["in_list", "insert_rows", "recordset", "recordset_json", "recordset_rows", "with_defaults"]
 
@@ -125,8 +127,7 @@ def _columns_for(table: Table, given: frozenset[str]) -> tuple[tuple[str, ...], 
     if unknown:
         raise ValueError(f"{table.name} has no columns {sorted(unknown)}")
     defaults = tuple(c for c in table.columns if c.name not in given and c.default is not None)
-    filled = {c.name for c in defaults}
-    return tuple(c.name for c in table.columns if c.name in given or c.name in filled), defaults
+    return tuple(c.name for c in table.columns if c.name in given or c.default is not None), defaults
 
 
 def with_defaults(table: Table, rows: Sequence[Mapping[str, Any]]) -> tuple[tuple[str, ...], list[dict[str, Any]]]:
@@ -150,7 +151,7 @@ def insert_rows(db: Session | Connection, table: Table, rows: Sequence[Mapping[s
     """Insert ``rows`` into ``table``: one recordset INSERT on PostgreSQL, an executemany elsewhere."""
     if not rows:
         return
-    dialect = db.get_bind().dialect if isinstance(db, Session) else db.dialect
+    dialect = dialect_of(db)
     if dialect.name != "postgresql":
         db.execute(insert(table), list(rows))
         return

@@ -13,13 +13,13 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from sqlalchemy import Connection, Engine, create_engine, event
+from sqlalchemy import Connection, Dialect, Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.settings import Settings
 
-__all__ = ["autocommit_connection", "dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite", "make_engine",
-           "on_postgresql", "session_scope"]
+__all__ = ["autocommit_connection", "dialect_of", "dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite",
+           "make_engine", "on_postgresql", "session_scope"]
 
 _SQLITE_BUSY_MS = 30_000
 _NO_BEGIN = "rff_no_begin"
@@ -27,9 +27,14 @@ _engines: dict[tuple[int, str], Engine] = {}
 _makers: dict[tuple[int, str], sessionmaker[Session]] = {}
 
 
-def on_postgresql(session: Session) -> bool:
-    """Whether ``session`` talks to PostgreSQL (picks the statement variant for its dialect)."""
-    return session.get_bind().dialect.name == "postgresql"
+def dialect_of(db: Session | Connection) -> Dialect:
+    """The dialect ``db`` (a session or a connection) talks."""
+    return db.get_bind().dialect if isinstance(db, Session) else db.dialect
+
+
+def on_postgresql(db: Session | Connection) -> bool:
+    """Whether ``db`` talks to PostgreSQL (picks the statement variant for its dialect)."""
+    return dialect_of(db).name == "postgresql"
 
 
 def is_sqlite(url: str) -> bool:

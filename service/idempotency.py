@@ -36,7 +36,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.bulk import recordset, recordset_json, recordset_rows
-from service.db import autocommit_connection, get_engine, is_sqlite, session_scope
+from service.db import autocommit_connection, is_sqlite, on_postgresql, session_scope
 from service.models import IdempotencyKey, utcnow
 from service.problems import PROBLEM_JSON, ProblemError
 from service.security import canonical_json
@@ -197,11 +197,9 @@ def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) 
               for t, k, r, fp in claims]
     if is_sqlite(settings.resolved_database_url):
         return {(t, k) for t, k in _execute_alone(settings, _claim_statement(False), values)}
-    dialect = get_engine(settings).dialect
     with autocommit_connection(settings) as conn:
-        rows = conn.exec_driver_sql(_claim_sql(dialect), {"rows": recordset_json(IdempotencyKey.__table__, values,
-                                                                                dialect)})
-        return {(t, k) for t, k in rows}
+        rows = recordset_json(IdempotencyKey.__table__, values, conn.dialect)
+        return {(t, k) for t, k in conn.exec_driver_sql(_claim_sql(conn.dialect), {"rows": rows})}
 
 
 def record_many(session: Session, records: Sequence[tuple[str, str, StoredResponse]]) -> None:
@@ -210,7 +208,7 @@ def record_many(session: Session, records: Sequence[tuple[str, str, StoredRespon
     if not records:
         return
     conn = session.connection()
-    if conn.dialect.name == "postgresql":
+    if on_postgresql(conn):
         rows = [{"tenant_id": t, "key": k, "response_status": r.status, "response_body": r.body,
                  "response_headers": r.headers} for t, k, r in records]
         conn.execute(_record_statement(True), {"rows": recordset_json(IdempotencyKey.__table__, rows, conn.dialect)})

@@ -358,7 +358,7 @@ def _rows_by_key(postgresql: bool) -> Select[Any]:
 
 
 @functools.cache
-def _holding_query(by_model: bool) -> Select[Any]:
+def _holding_query(by_model: bool, postgresql: bool) -> Select[Any]:
     """Every version of the datasets ``:dataset_ids``, each outer-joined with the newest version of the tenant's
     models (``:tenant_id``; with ``by_model``, of ``:model_id`` only) trained on it."""
     newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
@@ -374,7 +374,7 @@ def _holding_query(by_model: bool) -> Select[Any]:
             .outerjoin(ModelVersion, (ModelVersion.dataset_version_id == DatasetVersion.id)
                        & ModelVersion.id.in_(current.scalar_subquery()))
             .outerjoin(Model, Model.id == ModelVersion.model_id)
-            .where(DatasetVersion.dataset_id.in_(bindparam("dataset_ids", expanding=True))))
+            .where(in_list(DatasetVersion.dataset_id, "dataset_ids", postgresql=postgresql)))
 
 
 def resolve_trajectories_many(session: Session, settings: Settings, *, tenant_id: str,
@@ -454,8 +454,8 @@ def current_versions_holding_rows(session: Session, *, tenant_id: str, trajector
         by_dataset.setdefault(t.dataset_id, []).append(t)
     if not by_dataset:
         return []
-    rows = session.execute(_holding_query(model_id is not None), {"tenant_id": tenant_id, "model_id": model_id,
-                                                                  "dataset_ids": list(by_dataset)}).all()
+    rows = session.execute(_holding_query(model_id is not None, on_postgresql(session)),
+                           {"tenant_id": tenant_id, "model_id": model_id, "dataset_ids": list(by_dataset)}).all()
     numbers: dict[str, dict[str, int]] = {}
     for dv_id, ds_id, number, _, _ in rows:
         numbers.setdefault(ds_id, {})[dv_id] = number

@@ -42,6 +42,7 @@ from rff_core.envs import get_suite
 
 __all__ = ["collect_dataset", "select_medium"]
 
+
 def select_medium(evals: Sequence[dict[str, Any]], fraction: float) -> dict[str, Any]:
     """Choose the medium checkpoint from an evaluation history (records with ``step``, ``mean_return``).
 
