@@ -145,7 +145,10 @@ def _drop_deferred(session: Session) -> None:
 # populate_existing: a head loaded by an earlier transaction of this session must not be trusted.
 _HEAD_FOR_UPDATE = (select(AuditChainHead).where(AuditChainHead.chain == CHAIN).with_for_update()
                     .execution_options(populate_existing=True))
-_ANY_PENDING = select(AuditOutbox.position).limit(1)
+# In position order on purpose: the first row of the primary-key index. A bare LIMIT 1 lets PostgreSQL scan the
+# heap from its start, through every deleted (chained) row that vacuum has not yet removed: with autovacuum
+# lagging under load (or off), that probe cost 2–4 ms per poll and grew with every request.
+_ANY_PENDING = select(AuditOutbox.position).order_by(AuditOutbox.position).limit(1)
 
 
 @functools.cache

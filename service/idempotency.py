@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -63,6 +64,9 @@ class StoredResponse:
         return cls(exc.status, exc.body(instance), {**exc.headers, "Content-Type": PROBLEM_JSON})
 
 
+_VISIBLE_ASCII = re.compile(r"[\x21-\x7e]+")
+
+
 def parse_key(raw: str | None) -> str | None:
     """The key of an ``Idempotency-Key`` header (a bare token or an RFC 8941 sf-string), or None if absent.
 
@@ -78,7 +82,7 @@ def parse_key(raw: str | None) -> str | None:
         problem = "it is empty"
     elif len(value) > MAX_KEY_LENGTH:
         problem = f"it is {len(value)} characters long; the maximum is {MAX_KEY_LENGTH}"
-    elif any(not (0x20 < ord(c) < 0x7F) for c in value):
+    elif not _VISIBLE_ASCII.fullmatch(value):
         problem = "it may only hold visible ASCII characters (no spaces or control characters)"
     if problem:
         raise ProblemError(400, "invalid-idempotency-key", f"The Idempotency-Key header is invalid: {problem}.",

@@ -1,6 +1,7 @@
 """The audit outbox on real PostgreSQL: deferred events commit with their transaction (or not at all), are chained
 exactly once and in causal order, by concurrent chainers too; the chainer thread wakes on commit; the outbox
-refuses UPDATE; verification reports pending events and rows forged beyond the head."""
+refuses UPDATE; verification reports pending events and rows forged beyond the head; the pending probe reads the
+primary-key index, not the heap full of chained (deleted) rows."""
 
 from __future__ import annotations
 
@@ -8,12 +9,12 @@ import threading
 import time
 
 import pytest
-from sqlalchemy import func, select, text
+from sqlalchemy import event, func, select, text
 from sqlalchemy.exc import DBAPIError
 
 from service.audit_chainer import AuditChainer, chain_all
-from service.audit_log import append_event, chain_pending, event_hash, pending_count, verify_chain
-from service.db import session_scope
+from service.audit_log import any_pending, append_event, chain_pending, event_hash, pending_count, verify_chain
+from service.db import autocommit_connection, get_engine, session_scope
 from service.models import AuditEvent, AuditOutbox, Tenant
 
 
@@ -161,3 +162,29 @@ def test_a_deferred_payload_is_hashed_as_the_database_gives_it_back(pg_settings,
         event = s.execute(select(AuditEvent)).scalars().one()
         assert event.payload == {"pair": [1, 2], "nested": {"a": None, "b": 1.5}}
     assert _verify(pg_settings).ok
+
+
+def test_the_pending_probe_reads_the_index_not_the_chained_rows_vacuum_has_not_removed(pg_settings, tenant_id) -> None:  # type: ignore[no-untyped-def]
+    # Chained rows are deleted; until vacuum runs they stay in the heap, in front of any new row. A probe that
+    # scans the heap reads through all of them on every poll.
+    _defer(pg_settings, tenant_id, 2000)
+    assert chain_all(pg_settings) == 2000
+    with autocommit_connection(pg_settings) as conn:
+        assert not any_pending(conn)
+    _defer(pg_settings, tenant_id, 1, tag="new")
+    executed: list[tuple[str, object]] = []
+
+    def capture(_conn, _cursor, statement, parameters, _context, _many) -> None:  # type: ignore[no-untyped-def]
+        executed.append((statement, parameters))
+
+    engine = get_engine(pg_settings)
+    event.listen(engine, "before_cursor_execute", capture)
+    try:
+        with autocommit_connection(pg_settings) as conn:
+            assert any_pending(conn)
+    finally:
+        event.remove(engine, "before_cursor_execute", capture)
+    (statement, parameters), = executed
+    with autocommit_connection(pg_settings) as conn:
+        plan = "\n".join(conn.exec_driver_sql("EXPLAIN (ANALYZE, BUFFERS) " + statement, parameters).scalars())
+    assert "audit_outbox_pkey" in plan and "Seq Scan" not in plan, plan
