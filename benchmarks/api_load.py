@@ -9,7 +9,10 @@ on Redis and on the embedded broker, and the API process's resident memory.
    auth (cached for ``RFF_AUTH_CACHE_S``), idempotency claim, keyed-hash lookup, lineage query, request + job
    rows and audit events (to the outbox; each API process's chainer moves them into the hash chain, and the
    run checks that none is left behind), commit, enqueue to Redis. Requests are taken in batches by each API
-   process's intake threads (``service.api.intake``). Nothing consumes the queue during the load.
+   process's intake threads (``service.api.intake``). Nothing consumes the queue during the load. Before each
+   run of the API the database is vacuumed and analyzed, as autovacuum keeps a production server: where it is off
+   (this machine's PostgreSQL), every round would otherwise run on the dead rows the rounds before it left (the
+   outbox's chained rows, the idempotency keys' superseded versions).
    The same load against ``benchmarks/api_floor_app.py`` (the same route and body schema under the same server,
    doing no work) gives the framework floor on this machine: the table reports each run as a fraction of it.
    The floor and every worker count run in ``--rounds`` interleaved rounds (floor, 1, 2, floor, 1, 2, …): this
@@ -67,11 +70,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _admin(sql: str) -> None:
-    engine = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+def _admin(sql: str, url: str = PG_ADMIN) -> None:
+    engine = create_engine(url, isolation_level="AUTOCOMMIT")
     with engine.connect() as conn:
         conn.execute(text(sql))
     engine.dispose()
+
+
+def _vacuum(db_url: str) -> None:
+    """What autovacuum does for a production server between loads: dead rows removed, statistics fresh."""
+    _admin("VACUUM (ANALYZE)", db_url)
 
 
 def _dataset(n: int) -> TrajectoryDataset:
@@ -377,6 +385,7 @@ def main() -> int:
                 _stop(floor_api)
             round_rows = []
             for workers in [int(w) for w in args.workers.split(",")]:
+                _vacuum(db_url)
                 port = _free_port()
                 api = _start_api(env, port, workers)
                 try:
