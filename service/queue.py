@@ -15,6 +15,8 @@ class instead (kombu's default of 1 s would add a second to every job).
 
 from __future__ import annotations
 
+import base64
+import json
 import logging
 import os
 import threading
@@ -39,6 +41,7 @@ __all__ = [
     "enqueue_jobs",
     "one_by_one",
     "producer",
+    "redis_message",
     "warm_up",
 ]
 
@@ -168,14 +171,16 @@ def enqueue_jobs(settings: Settings, job_ids: Sequence[str]) -> dict[str, Except
 
     Each message is Celery's (protocol 2, built by ``app.amqp.as_task_v2``), published the way Celery's
     ``send_task`` publishes to a direct queue (the anonymous exchange, routing key = queue name), without
-    ``send_task``'s per-call option merging and ``saferepr`` of the arguments. Several jobs go as one kombu
-    publish batch (on Redis: one pipelined round trip), the queue declared with the first message only: about
-    0.1 ms of CPU per job against 0.3 ms sent one by one.
+    ``send_task``'s per-call option merging and ``saferepr`` of the arguments. On a ``redis://`` or
+    ``rediss://`` broker all the jobs go in one ``LPUSH`` of the messages as kombu's Redis transport stores them
+    (:func:`redis_message`), one round trip: through kombu's publish a batch of 16 cost 1.8 ms of CPU and a single
+    job 0.52 ms, this way 0.9 and 0.25 ms (``as_task_v2`` and the JSON are most of what is left). Other brokers
+    get one kombu publish batch, the queue declared with the first message.
 
-    If the batch fails, the jobs are sent again one by one under the retry policy (a message may then arrive
-    twice; the worker runs a job once whatever its messages, as after a sweeper re-send). The first job that
-    still cannot be sent marks the broker down for ``settings.enqueue_backoff_s``: the rest, and every send of
-    this process until then, fail at once with :class:`BrokerUnavailable` instead of each waiting out the
+    If that fails, the jobs are sent again one by one through kombu under the retry policy (a message may then
+    arrive twice; the worker runs a job once whatever its messages, as after a sweeper re-send). The first job
+    that still cannot be sent marks the broker down for ``settings.enqueue_backoff_s``: the rest, and every send
+    of this process until then, fail at once with :class:`BrokerUnavailable` instead of each waiting out the
     client's reconnect back-off (seconds), which would stall the intake. Nothing is lost: the rows are committed
     and the sweeper re-sends every job not started in time.
     """
@@ -188,8 +193,16 @@ def enqueue_jobs(settings: Settings, job_ids: Sequence[str]) -> dict[str, Except
         return dict.fromkeys(job_ids, skipped)
     app = producer(settings)
     queue = app.amqp.queues[settings.long_queue]
+    lean = url.startswith(("redis://", "rediss://"))  # what redis-py's from_url takes
+    if lean:
+        try:
+            _redis_client(url).lpush(queue.name, *(redis_message(app, queue.name, job_id) for job_id in job_ids))
+            log.info("enqueued %d job(s) on %s", len(job_ids), queue.name)
+            return {}
+        except Exception as exc:
+            log.warning("enqueue of %d job(s) failed (%s); sending them one by one", len(job_ids), exc)
     with app.producer_or_acquire() as prod:
-        if len(job_ids) > 1:
+        if len(job_ids) > 1 and not lean:  # after a failed LPUSH, straight to the patient sends
             try:
                 with prod.batch():
                     for i, job_id in enumerate(job_ids):
@@ -212,9 +225,47 @@ def enqueue_jobs(settings: Settings, job_ids: Sequence[str]) -> dict[str, Except
     return failed
 
 
+def _task_message(app: Celery, job_id: str) -> Any:
+    return app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id], argsrepr=f"['{job_id}']",
+                               kwargsrepr="{}")
+
+
+def redis_message(app: Celery, queue_name: str, job_id: str) -> str:
+    """The list element kombu's Redis transport stores when ``rff.run_job([job_id])`` is published to
+    ``queue_name`` through the anonymous exchange (``Producer.publish`` → ``Channel.prepare_message`` →
+    ``basic_publish`` → ``_put``): the JSON body base64-encoded, the task's headers, its properties with the
+    delivery info, priority 0 (the queue's own key) and a fresh delivery tag."""
+    message = _task_message(app, job_id)
+    properties = {**message.properties, "delivery_mode": 2,
+                  "delivery_info": {"exchange": "", "routing_key": queue_name}, "priority": 0,
+                  "body_encoding": "base64", "delivery_tag": str(uuid.uuid4())}
+    body = base64.b64encode(json.dumps(message.body).encode()).decode()
+    return json.dumps({"body": body, "content-encoding": "utf-8", "content-type": "application/json",
+                       "headers": message.headers, "properties": properties})
+
+
+_SEND_TIMEOUT_S = 5.0
+"""Connect and socket timeout of the Redis client that sends job messages (a hung broker must not hold the
+intake longer)."""
+
+_redis_clients: dict[tuple[int, str], Any] = {}
+
+
+def _redis_client(url: str) -> Any:
+    """This process's client for ``url`` (redis-py keeps a connection pool per client; rebuilt after fork)."""
+    key = (os.getpid(), url)
+    client = _redis_clients.get(key)
+    if client is None:
+        import redis
+
+        with _lock:
+            client = _redis_clients.setdefault(key, redis.Redis.from_url(
+                url, socket_connect_timeout=_SEND_TIMEOUT_S, socket_timeout=_SEND_TIMEOUT_S))
+    return client
+
+
 def _publish(app: Celery, prod: Any, queue: Any, job_id: str, *, declare: bool, retry: bool) -> None:
-    message = app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id], argsrepr=f"['{job_id}']",
-                                  kwargsrepr="{}")
+    message = _task_message(app, job_id)
     prod.publish(message.body, exchange="", routing_key=queue.name, serializer="json", headers=message.headers,
                  declare=[queue] if declare else [], delivery_mode=2, retry=retry, retry_policy=_RETRY_POLICY,
                  **message.properties)

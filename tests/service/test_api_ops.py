@@ -36,6 +36,7 @@ from service.queue import (
     enqueue_job,
     enqueue_jobs,
     producer,
+    redis_message,
 )
 
 PROBLEM_MEMBERS = {"type", "title", "status", "detail", "instance"}
@@ -198,6 +199,25 @@ def test_enqueue_jobs_sends_a_batch_in_order_each_message_complete(pg_settings, 
     assert all(m["headers"]["task"] == RUN_JOB_TASK for m in messages)
     assert len({m["headers"]["id"] for m in messages}) == 5  # one task ID per message
     assert len({m["properties"]["delivery_tag"] for m in messages}) == 5
+
+
+def test_the_redis_message_is_the_one_kombu_stores_for_the_same_publish(pg_settings, redis_url) -> None:  # type: ignore[no-untyped-def]
+    settings = _own_queue(pg_settings)
+    app = producer(settings)
+    queue = app.amqp.queues[settings.long_queue]
+    with app.producer_or_acquire() as prod:  # what enqueue_jobs falls back to: kombu's own publish
+        service.queue._publish(app, prod, queue, "job-9", declare=True, retry=False)
+    (by_kombu,) = _redis_messages(redis_url, settings.long_queue)
+    ours = json.loads(redis_message(app, queue.name, "job-9"))
+
+    def generated_ids_named(message: dict) -> dict:  # the task ID and the delivery tag are fresh per message
+        text = json.dumps({k: v for k, v in message.items() if k != "body"})
+        text = text.replace(message["headers"]["id"], "<task id>")
+        return json.loads(text.replace(message["properties"]["delivery_tag"], "<delivery tag>"))
+
+    assert generated_ids_named(ours) == generated_ids_named(by_kombu)
+    assert json.loads(base64.b64decode(ours["body"])) == json.loads(base64.b64decode(by_kombu["body"]))
+    assert ours["headers"]["id"] != by_kombu["headers"]["id"]
 
 
 def test_enqueue_jobs_with_the_broker_down_fails_fast_then_retries_after_the_back_off(pg_settings, monkeypatch) -> None:  # type: ignore[no-untyped-def]
