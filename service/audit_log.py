@@ -49,7 +49,7 @@ from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcn
 from service.security import canonical_json
 
 __all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "ChainVerification", "any_pending", "append_event", "chain_pending",
-           "event_hash", "on_queued", "pending_count", "verify_chain"]
+           "event_hash", "on_queued", "pending_count", "take_deferred", "verify_chain"]
 
 CHAIN = "main"
 GENESIS = "0" * 64
@@ -119,12 +119,22 @@ def on_queued(listener: Callable[[], None]) -> Callable[[], None]:
     return lambda: _listeners.remove(listener) if listener in _listeners else None
 
 
+def take_deferred(session: Session) -> list[dict[str, Any]]:
+    """The outbox rows of the events deferred on ``session`` so far, for a caller that writes them itself, in a
+    statement of its own transaction (the intake inserts them with its batch's rows,
+    :func:`service.bulk.insert_tables`); the chainer is still woken after the commit. What is deferred later is
+    written at commit as usual."""
+    pending = session.info.pop(_DEFERRED, None) or []
+    if pending:
+        session.info[_QUEUED] = True
+    return pending
+
+
 @event.listens_for(Session, "before_commit")
 def _write_deferred(session: Session) -> None:
-    pending = session.info.pop(_DEFERRED, None)
+    pending = take_deferred(session)
     if pending:
         insert_rows(session, AuditOutbox.__table__, pending)  # one statement for the transaction's events
-        session.info[_QUEUED] = True
 
 
 @event.listens_for(Session, "after_commit")

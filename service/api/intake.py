@@ -16,11 +16,11 @@ version holds are listed in the answer (``trajectories_not_held``): no job unlea
 every request waiting and run :func:`accept_batch` on them: one idempotency claim for all, then one
 transaction for all of them — the lookups made once for the batch (the tenant's datasets, the keyed hashes of
 every named ID, the current model versions holding any of them), then per request the checks and its rows
-(request, trajectory rows, jobs — one INSERT per table for the batch, :mod:`service.bulk`; audit events to the
-outbox, keyed hashes only; the free-text reason logged as its SHA-256, since the log is append-only and the reason
-may carry personal data), the stored answers of keyed requests, one commit — then the jobs are enqueued by name.
-Under load, round trips and commits are paid once per batch instead of once per request; a lone request is a
-batch of one. A request's problem is its own: it is
+(request, trajectory rows, jobs, and the audit events to the outbox, keyed hashes only — one INSERT statement
+for the four tables and the whole batch, :func:`service.bulk.insert_tables`; the free-text reason logged as
+its SHA-256, since the log is append-only and the reason may carry personal data), the stored answers of keyed
+requests, one commit — then the jobs are enqueued by name. Under load, round trips and commits are paid once per
+batch instead of once per request; a lone request is a batch of one. A request's problem is its own: it is
 stored (for a keyed request) and answered, and the others of its batch go on. If the batch transaction fails
 unexpectedly, each request is retried alone, so one bad request cannot fail the others; one that fails alone
 too releases its claim (a retry with the same key runs again).
@@ -43,11 +43,12 @@ from sqlalchemy.orm import Session
 from service import idempotency, lineage
 from service.api.common import deletion_provenance, job_ref, unknown_reference
 from service.api.schemas import DeletionRequestAccepted, DeletionRequestCreate
-from service.audit_log import append_event
+from service.audit_log import append_event, take_deferred
 from service.auth import Principal
-from service.bulk import insert_rows
+from service.bulk import insert_tables
 from service.db import session_scope
 from service.models import (
+    AuditOutbox,
     Dataset,
     DeletionRequest,
     DeletionRequestTrajectory,
@@ -222,18 +223,19 @@ _JOB_COLUMNS = tuple(f.name for f in fields(NewJob))
 
 @dataclass
 class _Rows:
-    """The rows a batch writes, inserted with one statement per table (:func:`service.bulk.insert_rows`; the ORM's
-    unit of work cost more than all the batch's lookups together)."""
+    """The rows a batch writes, inserted with one statement for all the tables (:func:`service.bulk.insert_tables`;
+    the ORM's unit of work cost more than all the batch's lookups together)."""
 
     requests: list[dict[str, Any]] = field(default_factory=list)
     named: list[dict[str, Any]] = field(default_factory=list)
     jobs: list[dict[str, Any]] = field(default_factory=list)
 
     def insert(self, session: Session) -> None:
+        """These rows and the audit events deferred on ``session``, in one statement."""
         # In foreign-key order; column defaults (created_at, attempts, ...) are filled in per row.
-        for model, rows in ((DeletionRequest, self.requests), (DeletionRequestTrajectory, self.named),
-                            (Job, self.jobs)):
-            insert_rows(session, model.__table__, rows)
+        insert_tables(session, [(DeletionRequest.__table__, self.requests),
+                                (DeletionRequestTrajectory.__table__, self.named), (Job.__table__, self.jobs),
+                                (AuditOutbox.__table__, take_deferred(session))])
 
 
 def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRequestCreate,

@@ -1,5 +1,6 @@
 """service.bulk on real PostgreSQL and on SQLite: lists bound as one parameter, many rows inserted by one
-statement whose text does not depend on their number, values bound as their columns bind them."""
+statement whose text does not depend on their number, values bound as their columns bind them, several tables'
+rows (parents and their children) inserted by one statement."""
 
 from __future__ import annotations
 
@@ -7,10 +8,11 @@ from datetime import UTC, datetime, timedelta, timezone
 
 import pytest
 from sqlalchemy import event, select
+from sqlalchemy.exc import IntegrityError
 
-from service.bulk import in_list, insert_rows
+from service.bulk import in_list, insert_rows, insert_tables
 from service.db import get_engine, on_postgresql, session_scope
-from service.models import AuditOutbox, Tenant
+from service.models import AuditOutbox, Dataset, Tenant
 
 
 @pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
@@ -32,11 +34,11 @@ def test_in_list_matches_lists_of_any_length(backend: str, pg_settings, sqlite_s
 
 
 def _statements(settings, table: str):  # type: ignore[no-untyped-def]
-    """A recorder of the statements sent for ``INSERT INTO table`` and a function that stops recording."""
+    """A recorder of the statements sent that insert into ``table`` and a function that stops recording."""
     sent: list[str] = []
 
     def record(_conn, _cursor, statement, *_args) -> None:  # type: ignore[no-untyped-def]
-        if statement.startswith(f"INSERT INTO {table}"):
+        if f"INSERT INTO {table} " in statement:
             sent.append(statement)
 
     engine = get_engine(settings)
@@ -99,3 +101,31 @@ def test_insert_rows_refuses_rows_naming_different_or_unknown_columns(pg_setting
         insert_rows(s, Tenant.__table__, [{"name": "bulk-c", "colour": "red"}])
     with session_scope(pg_settings) as s:
         assert not s.execute(select(Tenant).where(Tenant.name.like("bulk-%"))).first()  # nothing half written
+
+
+@pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
+def test_insert_tables_writes_parents_and_children_in_one_statement(backend: str, pg_settings, sqlite_settings) -> None:  # type: ignore[no-untyped-def]
+    settings = pg_settings if backend == "postgresql" else sqlite_settings
+    tenants = [{"id": f"bulk-t{k}", "name": f"bulk-t{k}"} for k in range(2)]
+    datasets = [{"tenant_id": f"bulk-t{k % 2}", "name": f"bulk-d{k}"} for k in range(3)]
+    sent, stop = _statements(settings, "datasets")
+    try:
+        with session_scope(settings) as s:
+            insert_tables(s, [(Tenant.__table__, tenants), (AuditOutbox.__table__, []), (Dataset.__table__, datasets)])
+    finally:
+        stop()
+    if backend == "postgresql":  # the tenants' insert rides in the datasets' statement, as a CTE
+        assert len(sent) == 1 and "INSERT INTO tenants " in sent[0]
+    with session_scope(settings) as s:
+        got = s.execute(select(Dataset.name, Dataset.tenant_id).where(Dataset.name.like("bulk-%"))
+                        .order_by(Dataset.name)).all()
+        assert [tuple(r) for r in got] == [(d["name"], d["tenant_id"]) for d in datasets]
+        assert len({d.id for d in s.execute(select(Dataset).where(Dataset.name.like("bulk-%"))).scalars()}) == 3
+
+
+def test_insert_tables_checks_foreign_keys_and_writes_nothing_when_one_fails(pg_settings) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(IntegrityError, match="datasets_tenant_id_fkey"), session_scope(pg_settings) as s:
+        insert_tables(s, [(Tenant.__table__, [{"id": "bulk-ok", "name": "bulk-ok"}]),
+                          (Dataset.__table__, [{"tenant_id": "bulk-missing", "name": "bulk-orphan"}])])
+    with session_scope(pg_settings) as s:
+        assert s.get(Tenant, "bulk-ok") is None

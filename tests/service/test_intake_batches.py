@@ -16,6 +16,7 @@ from service import idempotency
 from service.api import intake
 from service.api.intake import ROUTE, Accepted, Intake, accept_batch
 from service.api.schemas import DeletionRequestCreate
+from service.audit_log import on_queued
 from service.auth import authenticate
 from service.db import get_engine, session_scope
 from service.models import DeletionRequest, IdempotencyKey, Job
@@ -91,12 +92,11 @@ def test_one_batch_gives_each_request_its_own_answer(env) -> None:  # type: igno
     assert isinstance(again, Accepted) and again.replayed and again.response.status == 422
 
 
-def _statements(settings, items) -> int:  # type: ignore[no-untyped-def]
-    count = 0
+def _statements(settings, items) -> list[str]:  # type: ignore[no-untyped-def]
+    sent: list[str] = []
 
-    def on_execute(*_args, **_kwargs) -> None:  # type: ignore[no-untyped-def]
-        nonlocal count
-        count += 1
+    def on_execute(_conn, _cursor, statement, *_args) -> None:  # type: ignore[no-untyped-def]
+        sent.append(statement)
 
     engine = get_engine(settings)
     event.listen(engine, "before_cursor_execute", on_execute)
@@ -105,13 +105,29 @@ def _statements(settings, items) -> int:  # type: ignore[no-untyped-def]
     finally:
         event.remove(engine, "before_cursor_execute", on_execute)
     assert all(isinstance(o, Accepted) for o in outcomes)
-    return count
+    return sent
 
 
 def test_the_lookups_and_writes_are_made_once_per_batch(env) -> None:  # type: ignore[no-untyped-def]
     one = _statements(env["settings"], [_item(env, [IDS[6]], key=uuid.uuid4().hex)])
     ten = _statements(env["settings"], [_item(env, [i], key=uuid.uuid4().hex) for i in IDS[7:12] + IDS[7:12]])
-    assert ten == one  # the same statements, one per table and lookup, whatever the batch size
+    assert ten == one  # the same statements whatever the batch size
+    # The batch's rows and its audit events (to the outbox) go in one statement.
+    (writes,) = [sql for sql in ten if "INSERT INTO deletion_requests " in sql]
+    assert all(f"INSERT INTO {table} " in writes for table in ("deletion_request_trajectories", "jobs", "audit_outbox"))
+    assert not [sql for sql in ten if sql is not writes and "INSERT INTO audit_outbox " in sql]
+
+
+def test_the_chainer_is_woken_once_the_batch_and_its_events_are_committed(env) -> None:  # type: ignore[no-untyped-def]
+    woken: list[int] = []
+    stop = on_queued(lambda: woken.append(_requests(env)))  # what a woken chainer would see committed
+    try:
+        before = _requests(env)
+        outcomes = accept_batch(env["settings"], [_item(env, [IDS[6]]), _item(env, [IDS[7]])], lambda a: None)
+    finally:
+        stop()
+    assert all(isinstance(o, Accepted) for o in outcomes)
+    assert woken == [before + 2]
 
 
 def test_a_request_that_breaks_the_transaction_fails_alone_and_releases_its_key(env, monkeypatch) -> None:  # type: ignore[no-untyped-def]
