@@ -79,29 +79,24 @@ def recordset(table: Table, name: str, param: str = "rows") -> TableValuedAlias:
 
 
 @functools.cache
-def recordset_rows(table: Table, names: tuple[str, ...]) -> Select[Any]:
-    """The columns ``names`` of the rows bound as ``:rows``, in the order given; built once per table and column
-    list. ``insert(table).from_select(names, recordset_rows(table, names))`` inserts them."""
-    rows = recordset(table, "bound")
+def recordset_rows(table: Table, names: tuple[str, ...], param: str = "rows", name: str = "bound") -> Select[Any]:
+    """The columns ``names`` of the rows bound as ``:param``, in the order given; built once per table, column
+    list and parameter. ``insert(table).from_select(names, recordset_rows(table, names))`` inserts them."""
+    rows = recordset(table, name, param)
     # ORDER BY ordinality: a serial key (the outbox's position) numbers the rows in the order given.
     return select(*(rows.c[n] for n in names)).order_by(rows.c.ordinality)
 
 
 @functools.cache
-def _recordset_insert(table: Table, names: tuple[str, ...]) -> Insert:
-    return insert(table).from_select(list(names), recordset_rows(table, names))
+def _recordset_insert(table: Table, names: tuple[str, ...], param: str = "rows", name: str = "bound") -> Insert:
+    return insert(table).from_select(list(names), recordset_rows(table, names, param, name))
 
 
 @functools.cache
 def _recordset_inserts(spec: tuple[tuple[Table, tuple[str, ...]], ...]) -> Insert:
     """One statement inserting into each table of ``spec`` the columns named, from ``:rows_0``, ``:rows_1``, …:
     every insert but the last as a data-modifying CTE."""
-    inserts = []
-    for i, (table, names) in enumerate(spec):
-        rows = recordset(table, f"bound_{i}", f"rows_{i}")
-        inserts.append(insert(table).from_select(list(names), select(*(rows.c[n] for n in names))
-                                                 .order_by(rows.c.ordinality)))
-    *ctes, last = inserts
+    *ctes, last = (_recordset_insert(table, names, f"rows_{i}", f"bound_{i}") for i, (table, names) in enumerate(spec))
     return last.add_cte(*(ins.cte(f"written_{i}") for i, ins in enumerate(ctes)))
 
 
