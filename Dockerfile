@@ -15,4 +15,4 @@ RUN useradd --create-home rff && mkdir -p /data && chown rff /data
 USER rff
 ENV RFF_DATA_DIR=/data
 EXPOSE 8000
-CMD ["uvicorn", "--factory", "service.api.app:create_app", "--host", "0.0.0.0", "--port", "8000"]
+CMD ["rff-service", "api", "--host", "0.0.0.0", "--port", "8000"]

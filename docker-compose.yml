@@ -54,8 +54,9 @@ services:
 
   api:
     <<: *rff
-    command: ["uvicorn", "--factory", "service.api.app:create_app", "--host", "0.0.0.0", "--port", "8000",
-              "--workers", "2"]
+    # Two server processes, each on its own SO_REUSEPORT listener (service/api_server.py); scale out with more
+    # containers behind a load balancer.
+    command: ["rff-service", "api", "--host", "0.0.0.0", "--port", "8000", "--workers", "2"]
     ports:
       - "8000:8000"
     healthcheck:

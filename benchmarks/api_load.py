@@ -3,9 +3,14 @@ on Redis and on the embedded broker, and the API process's resident memory.
 
 1. A fresh PostgreSQL database is migrated and seeded through ``service.lineage`` (a tenant, a requester key, a
    dataset of ``--trajectories`` short trajectories, one model version trained on it).
-2. For 1 and 2 uvicorn workers: ``wrk`` (C, from Debian's package; a Python asyncio client is the fallback, and
-   the table says which) POSTs ``/v1/deletion-requests`` naming one random trajectory each, with a unique
-   ``Idempotency-Key``, for ``--seconds`` over ``--connections`` connections. Every POST does the full work:
+2. For 1 and 2 API server processes, run as deployed (``rff-service api``, :mod:`service.api_server`: each process
+   on its own ``SO_REUSEPORT`` listener, their connections rebalanced to an even split), and for 2 also under
+   uvicorn's own ``--workers`` model (``--listener shared``: one socket for all, the baseline; the "vs shared"
+   column is the median over the rounds of each round's ratio): ``wrk`` (C, from Debian's package; a Python
+   asyncio client is the fallback, and the table says which) POSTs ``/v1/deletion-requests`` naming one random
+   trajectory each, with a unique ``Idempotency-Key``, for ``--seconds`` over ``--connections`` connections (each
+   count of a list in turn); halfway through, the connections each server process holds are counted
+   ("conns/process"). Every POST does the full work:
    auth (cached for ``RFF_AUTH_CACHE_S``), idempotency claim, keyed-hash lookup, lineage query, request + job
    rows and audit events (to the outbox; each API process's chainer moves them into the hash chain, and the
    run checks that none is left behind), commit, enqueue to Redis. Requests are taken in batches by each API
@@ -15,8 +20,8 @@ on Redis and on the embedded broker, and the API process's resident memory.
    outbox's chained rows, the idempotency keys' superseded versions).
    The same load against ``benchmarks/api_floor_app.py`` (the same route and body schema under the same server,
    doing no work) gives the framework floor on this machine: the table reports each run as a fraction of it.
-   The floor and every worker count run in ``--rounds`` interleaved rounds (floor, 1, 2, floor, 1, 2, …): this
-   machine's speed drifts by a third over minutes, and interleaving puts every configuration under each phase
+   The floor and every configuration run in ``--rounds`` interleaved rounds (floor, 1, 2, 2 shared, floor, …):
+   this machine's speed drifts by a third over minutes, and interleaving puts every configuration under each phase
    of it. The table gives each configuration's median round (with its latencies and its own round's floor) and
    the range over the rounds; the JSON keeps every round.
 3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
@@ -28,7 +33,8 @@ The load generator shares the machine's cores with the server, so figures on 2 c
 Goals (issue 4): ≥ 1000 req/s, p99 < 50 ms, API RSS ≤ 200 MB. Prints a table; writes
 ``benchmarks/results/api_load.json``.
 
-    python benchmarks/api_load.py [--seconds 10] [--connections 32] [--samples 10] [--rounds 3]
+    python benchmarks/api_load.py [--seconds 10] [--connections 32[,16,...]] [--samples 10] [--rounds 3]
+                                  [--workers 1,2] [--listeners reuseport,shared]
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -166,13 +173,33 @@ def _audit_check(settings: Any) -> dict[str, Any]:
             "outbox_left": left}
 
 
-def _start_api(env: dict[str, str], port: int, workers: int, app: tuple[str, ...] = (
-        "--factory", "service.api.app:create_app"), ready_path: str = "/readyz") -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", *app, "--host", "127.0.0.1", "--port", str(port),
-                             "--workers", str(workers), "--log-level", "warning", "--no-access-log"],
+def _start_api(env: dict[str, str], port: int, workers: int, listener: str = "reuseport") -> subprocess.Popen[bytes]:
+    """The API as deployed (``rff-service api``), once every one of its processes listens and it answers."""
+    from service.api_server import listening_sockets
+
+    proc = subprocess.Popen([sys.executable, "-m", "service.api_server", "--host", "127.0.0.1", "--port", str(port),
+                             "--workers", str(workers), "--listener", listener, "--log-level", "warning",
+                             "--no-access-log"], env={**env, "PYTHONPATH": str(ROOT)}, cwd=ROOT, start_new_session=True)
+    listeners = workers if listener == "reuseport" and workers > 1 else 1
+    try:
+        wait_ready(f"http://127.0.0.1:{port}", proc, 60)
+        deadline = time.monotonic() + 60
+        while listening_sockets(port) < listeners:  # /readyz answered by one process; wrk must meet them all
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError(f"{listeners} listeners did not come up on port {port}")
+            time.sleep(0.1)
+    except RuntimeError:
+        stop_process_groups([proc], 5.0)
+        raise
+    return proc
+
+
+def _start_floor(env: dict[str, str], port: int) -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "benchmarks.api_floor_app:app", "--host", "127.0.0.1",
+                             "--port", str(port), "--log-level", "warning", "--no-access-log"],
                             env={**env, "PYTHONPATH": str(ROOT)}, cwd=ROOT, start_new_session=True)
     try:
-        wait_ready(f"http://127.0.0.1:{port}", proc, 60, path=ready_path)
+        wait_ready(f"http://127.0.0.1:{port}", proc, 60, path="/docs")
     except RuntimeError:
         stop_process_groups([proc], 5.0)
         raise
@@ -270,11 +297,31 @@ async def _python_load(port: int, key: str, ids: list[str], seconds: int, connec
             "p99_ms": float(np.percentile(arr, 99)), "non_2xx": errors}
 
 
-def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path) -> dict[str, Any]:
-    """The POST load: wrk when installed, else the asyncio client (the table says which)."""
+def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path,
+          servers: list[int] | None = None) -> dict[str, Any]:
+    """The POST load: wrk when installed, else the asyncio client (the table says which). With ``servers`` (the
+    server processes' pids), how many of the connections each holds halfway through, fewest first."""
+    from service.api_server import sockets_by_process
+
+    held: dict[int, int] = {}
+    if servers:
+        timer = threading.Timer(seconds / 2, lambda: held.update(sockets_by_process(port, servers)))
+        timer.start()
     if shutil.which("wrk"):
-        return _wrk(port, key, ids, seconds, connections, work)
-    return asyncio.run(_python_load(port, key, ids, seconds, connections))
+        out = _wrk(port, key, ids, seconds, connections, work)
+    else:
+        out = asyncio.run(_python_load(port, key, ids, seconds, connections))
+    if servers:
+        timer.join()
+        out["connections_per_process"] = sorted(held.values())
+    return out
+
+
+def _server_processes(root: int, workers: int) -> list[int]:
+    """The processes serving requests under ``root``: itself for one worker, else its spawned children."""
+    if workers == 1:
+        return [root]
+    return [pid for pid in _process_tree(root)[1:] if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
 
 
 def _cancel_pending_jobs(settings: Any) -> None:
@@ -339,6 +386,27 @@ def _median_round(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return {**ordered[(len(ordered) - 1) // 2], "rounds": runs}
 
 
+def _configurations(workers: str, listeners: str) -> list[tuple[int, str]]:
+    """(server processes, listener) to run: one process has one listener; several run with each of ``listeners``."""
+    out: list[tuple[int, str]] = []
+    for w in (int(x) for x in workers.split(",")):
+        out += [(w, "reuseport")] if w == 1 else [(w, listener) for listener in listeners.split(",")]
+    return out
+
+
+def _shared_ratios(load: list[dict[str, Any]]) -> None:
+    """Each SO_REUSEPORT configuration's throughput over the shared socket's with the same processes and
+    connections, round by round (the two ran back to back), as the median of the rounds' ratios."""
+    shared = {(r["uvicorn_workers"], r["connections"]): r for r in load if r["listener"] == "shared"}
+    for r in load:
+        base = shared.get((r["uvicorn_workers"], r["connections"]))
+        if r["listener"] == "reuseport" and base is not None and r["uvicorn_workers"] > 1:
+            ratios = sorted(a["requests_per_s"] / b["requests_per_s"] for a, b in zip(r["rounds"], base["rounds"],
+                                                                                       strict=True))
+            r["vs_shared"] = ratios[(len(ratios) - 1) // 2]
+            r["vs_shared_rounds"] = ratios
+
+
 def _spread(run: dict[str, Any]) -> str:
     values = sorted(r["requests_per_s"] for r in run["rounds"])
     return f"{values[0]:.0f}–{values[-1]:.0f}"
@@ -347,10 +415,13 @@ def _spread(run: dict[str, Any]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=int, default=10)
-    parser.add_argument("--connections", type=int, default=32)
+    parser.add_argument("--connections", default="32", help="wrk connections (a comma-separated list: each)")
     parser.add_argument("--trajectories", type=int, default=5000)
     parser.add_argument("--samples", type=int, default=10)
-    parser.add_argument("--workers", default="1,2")
+    parser.add_argument("--workers", default="1,2", help="API server processes (a comma-separated list: each)")
+    parser.add_argument("--listeners", default="reuseport,shared",
+                        help="for several processes: reuseport (rff-service api's own listener per process) and/or "
+                             "shared (uvicorn's one socket for all, the baseline)")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of every configuration")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "api_load.json"))
     args = parser.parse_args()
@@ -374,35 +445,43 @@ def main() -> int:
 
         migrate(settings)
         key, ids = seed(settings, args.trajectories, work)
+        configs = _configurations(args.workers, args.listeners)
+        connections = [int(c) for c in args.connections.split(",")]
         rounds: list[dict[str, Any]] = []
         for _ in range(args.rounds):  # interleaved, so a drift of the machine's speed hits every configuration
-            port = _free_port()
-            floor_api = _start_api(env, port, 1, ("benchmarks.api_floor_app:app",), "/docs")
-            try:
-                floor = _load(port, key, ids, args.seconds, args.connections, work)
-                floor.pop("raw", None)
-            finally:
-                _stop(floor_api)
-            round_rows = []
-            for workers in [int(w) for w in args.workers.split(",")]:
-                _vacuum(db_url)
+            round_floor, round_rows = [], []
+            for conns in connections:
                 port = _free_port()
-                api = _start_api(env, port, workers)
+                floor_api = _start_floor(env, port)
                 try:
-                    row = _load(port, key, ids, args.seconds, args.connections, work)
-                    row.pop("raw", None)
-                    pids = [p for p in _process_tree(api.pid)]
-                    mem = [_rss_mb(p) for p in pids]
-                    row.update({"uvicorn_workers": workers, "rss_mb_per_process": [round(m, 1) for m, _ in mem],
-                                "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem),
-                                "of_floor": row["requests_per_s"] / floor["requests_per_s"]})
+                    floor = _load(port, key, ids, args.seconds, conns, work)
+                    floor.pop("raw", None)
+                    floor["connections"] = conns
                 finally:
-                    _stop(api)
-                row.update(_audit_check(settings))
-                round_rows.append(row)
-            rounds.append({"framework_floor": floor, "load": round_rows})
-        results["framework_floor"] = _median_round([r["framework_floor"] for r in rounds])
+                    _stop(floor_api)
+                round_floor.append(floor)
+                for workers, listener in configs:
+                    _vacuum(db_url)
+                    port = _free_port()
+                    api = _start_api(env, port, workers, listener)
+                    try:
+                        row = _load(port, key, ids, args.seconds, conns, work, _server_processes(api.pid, workers))
+                        row.pop("raw", None)
+                        pids = [p for p in _process_tree(api.pid)]
+                        mem = [_rss_mb(p) for p in pids]
+                        row.update({"uvicorn_workers": workers, "listener": listener, "connections": conns,
+                                    "rss_mb_per_process": [round(m, 1) for m, _ in mem],
+                                    "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem),
+                                    "of_floor": row["requests_per_s"] / floor["requests_per_s"]})
+                    finally:
+                        _stop(api)
+                    row.update(_audit_check(settings))
+                    round_rows.append(row)
+            rounds.append({"framework_floor": round_floor, "load": round_rows})
+        results["framework_floor"] = [_median_round([r["framework_floor"][i] for r in rounds])
+                                      for i in range(len(connections))]
         results["load"] = [_median_round([r["load"][i] for r in rounds]) for i in range(len(rounds[0]["load"]))]
+        _shared_ratios(results["load"])
         _cancel_pending_jobs(settings)
         redis.Redis.from_url(REDIS_URL).flushdb()
         results["enqueue_to_start"]["redis"] = _enqueue_to_start(env, settings, args.samples, work)
@@ -420,17 +499,22 @@ def main() -> int:
         _admin(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)')
         shutil.rmtree(work, ignore_errors=True)
 
-    rows = [{"uvicorn workers": r["uvicorn_workers"], "generator": r["generator"],
+    rows = [{"connections": r["connections"], "uvicorn workers": r["uvicorn_workers"],
+             "listener": r["listener"] if r["uvicorn_workers"] > 1 else "", "generator": r["generator"],
              "req/s": f"{r['requests_per_s']:.0f}", "rounds' req/s": _spread(r), "p50 ms": f"{r['p50_ms']:.1f}",
-             "p99 ms": f"{r['p99_ms']:.1f}", "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}",
-             "torch": r["torch_loaded"], "of floor": f"{r['of_floor']:.1%}",
+             "p99 ms": f"{r['p99_ms']:.1f}", "vs shared": f"{r['vs_shared']:.2f}×" if "vs_shared" in r else "",
+             "conns/process": "/".join(map(str, r["connections_per_process"])),
+             "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}", "torch": r["torch_loaded"],
+             "of floor": f"{r['of_floor']:.1%}",
              "audit chain": "ok" if all(x["audit_chain_ok"] for x in r["rounds"]) else "BAD"}
             for r in results["load"]]
-    f = results["framework_floor"]
-    rows.append({"uvicorn workers": "1 (floor: no work)", "generator": f["generator"],
-                 "req/s": f"{f['requests_per_s']:.0f}", "rounds' req/s": _spread(f), "p50 ms": f"{f['p50_ms']:.1f}",
-                 "p99 ms": f"{f['p99_ms']:.1f}", "non-2xx": f["non_2xx"], "API RSS max MB": "", "torch": "",
-                 "of floor": "100%", "audit chain": ""})
+    for f in results["framework_floor"]:
+        rows.append({"connections": f["connections"], "uvicorn workers": "1 (floor: no work)", "listener": "",
+                     "generator": f["generator"], "req/s": f"{f['requests_per_s']:.0f}", "rounds' req/s": _spread(f),
+                     "p50 ms": f"{f['p50_ms']:.1f}", "p99 ms": f"{f['p99_ms']:.1f}", "vs shared": "",
+                     "conns/process": "",
+                     "non-2xx": f["non_2xx"], "API RSS max MB": "", "torch": "", "of floor": "100%",
+                     "audit chain": ""})
     print(format_table(rows, title=f"POST /v1/deletion-requests (PostgreSQL + Redis), median of {args.rounds} "
                                    "interleaved rounds"))
     e = results["enqueue_to_start"]

@@ -1,12 +1,13 @@
 """``rff serve`` and the operator commands: prestart (wait for the database, migrate, bootstrap a key) and the
 single-machine supervisor.
 
-``rff serve`` runs the whole service on one machine: the API (uvicorn, ``--api-workers`` processes) and a Celery
-worker (prefork, ``--concurrency`` children, with the sweeper's beat embedded) as child processes of one
-supervisor; when one of them exits, the supervisor stops the rest and exits with its code. With no
-``RFF_DATABASE_URL`` / ``RFF_BROKER_URL`` this is the embedded default (SQLite and kombu's SQLAlchemy transport
-under ``RFF_DATA_DIR``); with them set it is one node of the production shape (see docker-compose.yml, where the
-API and the workers are separate containers running the same image).
+``rff serve`` runs the whole service on one machine: the API (``--api-workers`` uvicorn processes, each on its own
+``SO_REUSEPORT`` listener: :mod:`service.api_server`) and a Celery worker (prefork, ``--concurrency`` children,
+with the sweeper's beat embedded) as child processes of one supervisor; when one of them exits, the supervisor
+stops the rest and exits with its code. With no ``RFF_DATABASE_URL`` / ``RFF_BROKER_URL`` this is the embedded
+default (SQLite and kombu's SQLAlchemy transport under ``RFF_DATA_DIR``); with them set it is one node of the
+production shape (see docker-compose.yml, where the API and the workers are separate containers running the same
+image).
 
 The children are separate processes started with ``exec`` semantics (not ``fork`` of this one), so no torch or
 SQLAlchemy state crosses into them.
@@ -23,6 +24,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from service import api_server
 from service.settings import Settings, get_settings
 
 __all__ = ["migrate", "prestart", "register", "serve", "stop_process_groups", "wait_for_database", "wait_ready"]
@@ -107,8 +109,8 @@ def prestart(settings: Settings) -> str | None:
 
 def _children(args: argparse.Namespace, settings: Settings) -> list[list[str]]:
     py = sys.executable
-    api = [py, "-m", "uvicorn", "--factory", "service.api.app:create_app", "--host", args.host, "--port",
-           str(args.port), "--workers", str(args.api_workers), "--log-level", args.log_level]
+    api = [py, "-m", "service.api_server", "--host", args.host, "--port", str(args.port), "--workers",
+           str(args.api_workers), "--log-level", args.log_level]
     out = [api]
     if not args.no_worker:
         out.append([py, "-m", "celery", "-A", "worker.app", "--quiet", "worker", "--pool", "prefork", "--concurrency",
@@ -184,17 +186,21 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Entry point of the ``rff.cli`` group: adds ``serve``, ``migrate``, ``create-key``, ``chain-audit`` and
+    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit`` and
     ``service-demo``."""
     p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
                                      "server)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
+    p.add_argument("--api-workers", type=int, default=1, help="API server processes (service.api_server)")
     p.add_argument("--concurrency", type=int, default=1, help="Celery worker processes (one job each)")
     p.add_argument("--no-worker", action="store_true", help="serve the API only")
     p.add_argument("--log-level", default="warning")
     p.set_defaults(func=serve)
+    p = sub.add_parser("api", help="serve the API alone: uvicorn processes, each on its own SO_REUSEPORT listener, "
+                                   "supervised (what the API container runs)")
+    api_server.add_arguments(p)
+    p.set_defaults(func=api_server.run_from_args)
     p = sub.add_parser("migrate", help="wait for the database and apply the Alembic migrations")
     p.add_argument("--revision", default="head")
     p.set_defaults(func=_cmd_migrate)
@@ -213,7 +219,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, migrate, "
+    parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, api, migrate, "
                                      "create-key, chain-audit, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)

@@ -11,6 +11,7 @@ from pathlib import Path
 import yaml
 
 from rff_core.cli import build_parser
+from service.api_server import APP, run_from_args
 from service.serve import register
 from service.settings import Settings
 
@@ -25,16 +26,19 @@ def test_compose_has_the_production_services_wired_to_real_code() -> None:
     services = _compose()["services"]
     assert {"postgres", "redis", "migrate", "api", "worker", "worker-short", "flower"} <= set(services)
     settings = Settings(_env_file=None)
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
     api = services["api"]["command"]
-    module, factory = api[api.index("--factory") + 1].split(":")
+    assert api[:2] == ["rff-service", "api"]
+    api_args = parser.parse_args(api[1:])
+    assert api_args.func is run_from_args and api_args.workers == 2 and api_args.listener == "reuseport"
+    module, factory = APP.split(":")
     assert callable(getattr(importlib.import_module(module), factory))
     for name, queue in (("worker", settings.long_queue), ("worker-short", settings.short_queue)):
         cmd = services[name]["command"]
         assert cmd[cmd.index("-A") + 1] == "worker.app" and cmd[cmd.index("-Q") + 1] == queue
     assert "--beat" in services["worker-short"]["command"]  # the sweeper's schedule runs somewhere
     assert services["migrate"]["command"] == ["rff-service", "migrate"]
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers())
     assert parser.parse_args(["migrate"]).func.__name__ == "_cmd_migrate"
     assert build_parser().parse_args(["migrate"]).func.__name__ == "_cmd_migrate"  # `rff migrate` too
     env = services["api"]["environment"]
