@@ -9,8 +9,10 @@ on Redis and on the embedded broker, and the API process's resident memory.
    column is the median over the rounds of each round's ratio): ``wrk`` (C, from Debian's package; a Python
    asyncio client is the fallback, and the table says which) POSTs ``/v1/deletion-requests`` naming one random
    trajectory each, with a unique ``Idempotency-Key``, for ``--seconds`` over ``--connections`` connections (each
-   count of a list in turn); halfway through, the connections each server process holds are counted
-   ("conns/process"). Every POST does the full work:
+   count of a list in turn), after ``--warmup`` seconds of the same load whose figures are kept apart (a fresh
+   server's first requests compile statements, prepare them on new database connections and fill caches:
+   measured cold, they alone were the p99.9 and the maximum, 250–350 ms, of a 10 s run); halfway through, the
+   connections each server process holds are counted ("conns/process"). Every POST does the full work:
    auth (cached for ``RFF_AUTH_CACHE_S``), idempotency claim, keyed-hash lookup, lineage query, request + job
    rows and audit events (to the outbox; each API process's chainer moves them into the hash chain, and the
    run checks that none is left behind), commit, enqueue to Redis. Requests are taken in batches by each API
@@ -33,7 +35,7 @@ The load generator shares the machine's cores with the server, so figures on 2 c
 Goals (issue 4): ≥ 1000 req/s, p99 < 50 ms, API RSS ≤ 200 MB. Prints a table; writes
 ``benchmarks/results/api_load.json``.
 
-    python benchmarks/api_load.py [--seconds 10] [--connections 32[,16,...]] [--samples 10] [--rounds 3]
+    python benchmarks/api_load.py [--seconds 10] [--warmup 3] [--connections 32[,16,...]] [--samples 10] [--rounds 3]
                                   [--workers 1,2] [--listeners reuseport,shared]
 """
 
@@ -234,11 +236,12 @@ _WRK_LUA = """
 local ids = {%s}
 local counter = 0
 local threads = 0
--- setup() runs in the main state once per thread: give each thread its own tag (math.random is not seeded per
--- thread, so random tags would collide and turn requests into idempotency conflicts).
+-- setup() runs in the main state once per thread: give each thread its own tag under the run's own nonce
+-- (math.random is not seeded per thread, so random tags would collide and turn requests into idempotency
+-- conflicts).
 function setup(thread)
   threads = threads + 1
-  thread:set("thread_tag", "t" .. threads .. "-" .. os.time())
+  thread:set("thread_tag", "%s-t" .. threads)
 end
 request = function()
   counter = counter + 1
@@ -253,7 +256,7 @@ end
 
 def _wrk(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path) -> dict[str, Any]:
     script = work / "post.lua"
-    script.write_text(_WRK_LUA % (", ".join(f'"{i}"' for i in ids[:2000]), key))
+    script.write_text(_WRK_LUA % (", ".join(f'"{i}"' for i in ids[:2000]), uuid.uuid4().hex, key))
     out = subprocess.run(["wrk", "-t2", f"-c{connections}", f"-d{seconds}s", "--latency", "-s", str(script),
                           f"http://127.0.0.1:{port}"], capture_output=True, text=True, check=True).stdout
 
@@ -297,23 +300,35 @@ async def _python_load(port: int, key: str, ids: list[str], seconds: int, connec
             "p99_ms": float(np.percentile(arr, 99)), "non_2xx": errors}
 
 
-def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path,
+def _generate(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path) -> dict[str, Any]:
+    """The POST load: wrk when installed, else the asyncio client (the table says which)."""
+    if shutil.which("wrk"):
+        return _wrk(port, key, ids, seconds, connections, work)
+    return asyncio.run(_python_load(port, key, ids, seconds, connections))
+
+
+def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, work: Path, warmup_s: int,
           servers: list[int] | None = None) -> dict[str, Any]:
-    """The POST load: wrk when installed, else the asyncio client (the table says which). With ``servers`` (the
-    server processes' pids), how many of the connections each holds halfway through, fewest first."""
+    """``warmup_s`` of load (its figures kept under ``warmup``, apart), then the measured ``seconds``. With
+    ``servers`` (the server processes' pids), how many of the connections each holds halfway through the
+    measured run, fewest first."""
     from service.api_server import sockets_by_process
 
+    warmup = None
+    if warmup_s > 0:
+        warmup = _generate(port, key, ids, warmup_s, connections, work)
+        warmup.pop("raw", None)
     held: dict[int, int] = {}
     if servers:
         timer = threading.Timer(seconds / 2, lambda: held.update(sockets_by_process(port, servers)))
         timer.start()
-    if shutil.which("wrk"):
-        out = _wrk(port, key, ids, seconds, connections, work)
-    else:
-        out = asyncio.run(_python_load(port, key, ids, seconds, connections))
+    out = _generate(port, key, ids, seconds, connections, work)
+    out.pop("raw", None)
     if servers:
         timer.join()
         out["connections_per_process"] = sorted(held.values())
+    if warmup is not None:
+        out["warmup"] = warmup
     return out
 
 
@@ -415,6 +430,8 @@ def _spread(run: dict[str, Any]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=3, help="seconds of load before each measured run (reported "
+                                                                "apart in the JSON)")
     parser.add_argument("--connections", default="32", help="wrk connections (a comma-separated list: each)")
     parser.add_argument("--trajectories", type=int, default=5000)
     parser.add_argument("--samples", type=int, default=10)
@@ -454,8 +471,7 @@ def main() -> int:
                 port = _free_port()
                 floor_api = _start_floor(env, port)
                 try:
-                    floor = _load(port, key, ids, args.seconds, conns, work)
-                    floor.pop("raw", None)
+                    floor = _load(port, key, ids, args.seconds, conns, work, args.warmup)
                     floor["connections"] = conns
                 finally:
                     _stop(floor_api)
@@ -465,8 +481,8 @@ def main() -> int:
                     port = _free_port()
                     api = _start_api(env, port, workers, listener)
                     try:
-                        row = _load(port, key, ids, args.seconds, conns, work, _server_processes(api.pid, workers))
-                        row.pop("raw", None)
+                        row = _load(port, key, ids, args.seconds, conns, work, args.warmup,
+                                    _server_processes(api.pid, workers))
                         pids = [p for p in _process_tree(api.pid)]
                         mem = [_rss_mb(p) for p in pids]
                         row.update({"uvicorn_workers": workers, "listener": listener, "connections": conns,
