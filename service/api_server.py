@@ -184,6 +184,11 @@ class Rebalancer:
     hashes the new connection afresh. Only a connection whose current request has not been answered yet is
     marked (an idle one might be carrying a request that has not arrived), so no request is ever refused or
     lost; an overloaded process sheds a share at each tick until the split is even.
+
+    It reads uvicorn's per-connection state (``Server.server_state.connections``, each HTTP protocol's ``cycle``
+    with ``response_started`` and ``keep_alive``: what uvicorn's own graceful shutdown uses), not a public API. A
+    uvicorn without them turns rebalancing off with a logged error, and the test on real processes
+    (tests/service/test_api_server.py) fails, rather than the server.
     """
 
     def __init__(self, counts: Any, slot: int) -> None:
@@ -191,9 +196,20 @@ class Rebalancer:
         self.slot = slot
         self.retiring: set[Any] = set()
         self.shed = 0
+        self.enabled = True
 
     def tick(self, connections: set[Any]) -> int:
         """Publish this process's count and mark its excess; returns how many connections it marked now."""
+        if not self.enabled:
+            return 0
+        try:
+            return self._tick(connections)
+        except AttributeError:  # a uvicorn whose connections look otherwise: serve on, unbalanced
+            log.exception("connection rebalancing is off: this uvicorn's connection state is not what it expects")
+            self.enabled = False
+            return 0
+
+    def _tick(self, connections: set[Any]) -> int:
         self.retiring &= connections  # those closed since are gone
         mine = len(connections)
         self.counts[self.slot] = mine

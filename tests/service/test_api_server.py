@@ -195,6 +195,21 @@ def test_rebalancer_marks_only_the_excess_and_only_unanswered_requests() -> None
     assert len(mine) == 16 and rebalancer.tick(mine) == 0  # at its share: nothing to shed
 
 
+def test_rebalancer_turns_itself_off_on_connections_it_does_not_know(caplog: pytest.LogCaptureFixture) -> None:
+    class Cycle:  # a uvicorn that renamed response_started
+        keep_alive = True
+
+    class Conn:
+        cycle = Cycle()
+
+    rebalancer = Rebalancer([0, 0], 0)
+    with caplog.at_level("ERROR", logger="rff.api_server"):
+        assert rebalancer.tick({Conn() for _ in range(4)}) == 0
+    assert not rebalancer.enabled and "rebalancing is off" in caplog.text
+    assert rebalancer.tick({Conn()}) == 0  # and stays off, quietly
+    assert caplog.text.count("rebalancing is off") == 1
+
+
 def test_shared_listener_is_uvicorns_one_socket(tmp_path: Path) -> None:
     served = _start(tmp_path, "--workers", "2", "--listener", "shared")
     try:
