@@ -178,8 +178,10 @@ class Rebalancer:
 
     The hash spreads connections by chance: 32 connections over 2 listeners split 16/16 only one time in seven,
     and 12/20 or worse one time in five. Long-lived connections keep that split for their whole life. So every
-    process publishes how many connections it holds (``counts``, shared memory, one slot per process) and, on each
-    of uvicorn's ticks (10 a second), marks the ones it holds beyond ``ceil(total / processes)`` to close after
+    process publishes how many connections it holds (``counts``, shared memory, one slot per process; -1 while a
+    slot's process is not serving yet, so a restart does not send connections away to a listener that is not
+    there) and, on each of uvicorn's ticks (10 a second), marks the ones it holds beyond ``ceil(total / serving
+    processes)`` to close after
     their current response — uvicorn then sends ``Connection: close``, the client reconnects, and the kernel
     hashes the new connection afresh. Only a connection whose current request has not been answered yet is
     marked (an idle one might be carrying a request that has not arrived), so no request is ever refused or
@@ -213,7 +215,8 @@ class Rebalancer:
         self.retiring &= connections  # those closed since are gone
         mine = len(connections)
         self.counts[self.slot] = mine
-        fair = -(-sum(self.counts[:]) // len(self.counts))
+        serving = [c for c in self.counts[:] if c >= 0]  # a slot starting or restarting reads -1: no share
+        fair = -(-sum(serving) // len(serving))
         excess = mine - fair - len(self.retiring)
         marked = 0
         for conn in connections:
@@ -281,7 +284,7 @@ class Supervisor:
 
     def _start(self, slot: int) -> _Slot:
         ready = self._context.Event()
-        self._counts[slot] = 0
+        self._counts[slot] = -1  # not serving until its first tick
         process = self._context.Process(target=_serve, args=(self.options, ready, self._counts, slot),
                                         name=f"rff-api-{slot}", daemon=False)
         process.start()
@@ -324,7 +327,7 @@ class Supervisor:
                 if slot.process.is_alive():
                     continue
                 slot.process.join()
-                self._counts[i] = 0  # its connections died with it
+                self._counts[i] = -1  # its connections died with it; no share until its successor serves
                 if not slot.ready.is_set():
                     print(f"rff-service api: a server process failed to start (exit {slot.process.exitcode}); "
                           "stopping", file=sys.stderr, flush=True)

@@ -195,6 +195,21 @@ def test_rebalancer_marks_only_the_excess_and_only_unanswered_requests() -> None
     assert len(mine) == 16 and rebalancer.tick(mine) == 0  # at its share: nothing to shed
 
 
+def test_rebalancer_gives_no_share_to_a_process_not_serving_yet() -> None:
+    class Cycle:
+        response_started, keep_alive = False, True
+
+    class Conn:
+        def __init__(self) -> None:
+            self.cycle = Cycle()
+
+    counts = [0, -1, 10]  # slot 1 is restarting; slot 2 serves 10
+    mine = {Conn() for _ in range(22)}
+    rebalancer = Rebalancer(counts, 0)
+    assert rebalancer.tick(mine) == 6  # 32 over the 2 serving: 16 each, not ceil(32 / 3) = 11
+    assert counts == [22, -1, 10]
+
+
 def test_rebalancer_turns_itself_off_on_connections_it_does_not_know(caplog: pytest.LogCaptureFixture) -> None:
     class Cycle:  # a uvicorn that renamed response_started
         keep_alive = True
