@@ -6,7 +6,8 @@ error, request-size limits and metrics middleware. ``enqueue`` (default: the Cel
 :func:`service.queue.enqueue_jobs`, sending a commit's jobs as one batch) is what is called with each committed
 job ID; tests pass a recorder.
 
-Serve with ``uvicorn --factory service.api.app:create_app`` or ``uvicorn service.api.app:app`` (the module
+Serve with ``rff-service api`` (:mod:`service.api_server`: several processes, each on its own ``SO_REUSEPORT``
+listener), or with ``uvicorn --factory service.api.app:create_app`` or ``uvicorn service.api.app:app`` (the module
 attribute ``app`` is built from the environment's settings on first access, not at import).
 
 The API process never imports torch (resident memory stays small): it parses datasets with ``rff_core.data``
