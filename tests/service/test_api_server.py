@@ -109,6 +109,14 @@ def two_workers(tmp_path: Path) -> Iterator[Served]:
         _stop(served)
 
 
+def _alive(pid: int) -> bool:
+    """Running (not gone, not a zombie waiting to be reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def _open_connections(port: int, count: int) -> list[socket.socket]:
     """``count`` keep-alive connections, each having been answered once (so each is accepted by a server)."""
     conns = []
@@ -120,19 +128,24 @@ def _open_connections(port: int, count: int) -> list[socket.socket]:
     return conns
 
 
-def test_each_process_has_its_own_listener_and_gets_connections(two_workers: Served) -> None:
-    children = two_workers.wait_processes(2)
-    assert listening_sockets(two_workers.port) == 2
-    # One listener each, not one shared.
-    assert sorted(sockets_by_process(two_workers.port, children, "listen").values()) == [1, 1]
-    conns = _open_connections(two_workers.port, 32)
+def test_each_process_has_its_own_listener_and_gets_connections(tmp_path: Path) -> None:
+    # The kernel's split alone: with rebalancing, a connection answered while its process is over its share
+    # would be closed after that answer.
+    served = _start(tmp_path, "--workers", "2", "--no-rebalance")
+    conns: list[socket.socket] = []
     try:
-        held = sockets_by_process(two_workers.port, children)
+        children = served.wait_processes(2)
+        assert listening_sockets(served.port) == 2
+        # One listener each, not one shared.
+        assert sorted(sockets_by_process(served.port, children, "listen").values()) == [1, 1]
+        conns = _open_connections(served.port, 32)
+        held = sockets_by_process(served.port, children)
         assert sum(held.values()) == 32
         assert min(held.values()) >= 1, held  # all 32 on one process by the hash: p = 2^-31
     finally:
         for s in conns:
             s.close()
+        _stop(served)
 
 
 def test_connections_are_rebalanced_to_an_even_split_without_failing_a_request(two_workers: Served) -> None:
@@ -238,6 +251,8 @@ def test_shared_listener_is_uvicorns_one_socket(tmp_path: Path) -> None:
 def test_a_crashed_process_is_restarted_and_the_other_keeps_serving(two_workers: Served) -> None:
     first, second = two_workers.wait_processes(2)
     os.kill(first, signal.SIGKILL)
+    while _alive(first):  # its listener closes as it dies
+        time.sleep(0.01)
     for _ in range(20):  # its listener left the group with it: new connections go to the other
         assert httpx.get(f"{two_workers.url}/healthz", timeout=10).status_code == 200
     deadline = time.monotonic() + 60
