@@ -66,6 +66,7 @@ sys.path.insert(0, str(ROOT))
 
 from rff_core.data import Episode, TrajectoryDataset  # noqa: E402
 from rff_core.reporting import format_table, write_json  # noqa: E402
+from service.api_server import listening_sockets, server_processes, sockets_by_process  # noqa: E402
 from service.serve import stop_process_groups, wait_ready  # noqa: E402
 
 PG_ADMIN = os.environ.get("RFF_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
@@ -177,8 +178,6 @@ def _audit_check(settings: Any) -> dict[str, Any]:
 
 def _start_api(env: dict[str, str], port: int, workers: int, listener: str = "reuseport") -> subprocess.Popen[bytes]:
     """The API as deployed (``rff-service api``), once every one of its processes listens and it answers."""
-    from service.api_server import listening_sockets
-
     proc = subprocess.Popen([sys.executable, "-m", "service.api_server", "--host", "127.0.0.1", "--port", str(port),
                              "--workers", str(workers), "--listener", listener, "--log-level", "warning",
                              "--no-access-log"], env={**env, "PYTHONPATH": str(ROOT)}, cwd=ROOT, start_new_session=True)
@@ -312,8 +311,6 @@ def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, w
     """``warmup_s`` of load (its figures kept under ``warmup``, apart), then the measured ``seconds``. With
     ``servers`` (the server processes' pids), how many of the connections each holds halfway through the
     measured run, fewest first."""
-    from service.api_server import sockets_by_process
-
     warmup = None
     if warmup_s > 0:
         warmup = _generate(port, key, ids, warmup_s, connections, work)
@@ -330,13 +327,6 @@ def _load(port: int, key: str, ids: list[str], seconds: int, connections: int, w
     if warmup is not None:
         out["warmup"] = warmup
     return out
-
-
-def _server_processes(root: int, workers: int) -> list[int]:
-    """The processes serving requests under ``root``: itself for one worker, else its spawned children."""
-    if workers == 1:
-        return [root]
-    return [pid for pid in _process_tree(root)[1:] if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
 
 
 def _cancel_pending_jobs(settings: Any) -> None:
@@ -481,10 +471,10 @@ def main() -> int:
                     port = _free_port()
                     api = _start_api(env, port, workers, listener)
                     try:
-                        row = _load(port, key, ids, args.seconds, conns, work, args.warmup,
-                                    _server_processes(api.pid, workers))
-                        pids = [p for p in _process_tree(api.pid)]
-                        mem = [_rss_mb(p) for p in pids]
+                        # One process serves alone; several are the supervisor's spawned children.
+                        servers = server_processes(api.pid) or [api.pid]
+                        row = _load(port, key, ids, args.seconds, conns, work, args.warmup, servers)
+                        mem = [_rss_mb(p) for p in _process_tree(api.pid)]
                         row.update({"uvicorn_workers": workers, "listener": listener, "connections": conns,
                                     "rss_mb_per_process": [round(m, 1) for m, _ in mem],
                                     "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem),

@@ -54,7 +54,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["APP", "ServerOptions", "Supervisor", "listening_sockets", "main", "reuseport_available",
-           "reuseport_socket", "sockets_by_process"]
+           "reuseport_socket", "server_processes", "sockets_by_process"]
 
 APP = "service.api.app:create_app"
 """The app factory every server process serves."""
@@ -147,6 +147,23 @@ def sockets_by_process(port: int, pids: Sequence[int], state: str = "established
     return counts
 
 
+def server_processes(pid: int) -> list[int]:
+    """The server processes a supervisor ``pid`` spawned (``rff-service api``, or uvicorn's ``--workers``): its
+    children started by ``multiprocessing``'s spawn, not its resource tracker (Linux)."""
+    children = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:  # gone meanwhile
+            continue
+        if ppid == pid and b"spawn_main" in cmdline:
+            children.append(int(entry.name))
+    return sorted(children)
+
+
 @dataclass(frozen=True)
 class ServerOptions:
     """What each server process runs (picklable: it crosses into spawned processes)."""
@@ -181,11 +198,10 @@ class Rebalancer:
     process publishes how many connections it holds (``counts``, shared memory, one slot per process; -1 while a
     slot's process is not serving yet, so a restart does not send connections away to a listener that is not
     there) and, on each of uvicorn's ticks (10 a second), marks the ones it holds beyond ``ceil(total / serving
-    processes)`` to close after
-    their current response — uvicorn then sends ``Connection: close``, the client reconnects, and the kernel
-    hashes the new connection afresh. Only a connection whose current request has not been answered yet is
-    marked (an idle one might be carrying a request that has not arrived), so no request is ever refused or
-    lost; an overloaded process sheds a share at each tick until the split is even.
+    processes)`` to close after their current response — uvicorn then sends ``Connection: close``, the client
+    reconnects, and the kernel hashes the new connection afresh. Only a connection whose current request has not
+    been answered yet is marked (an idle one might be carrying a request that has not arrived), so no request is
+    ever refused or lost; an overloaded process sheds a share at each tick until the split is even.
 
     It reads uvicorn's per-connection state (``Server.server_state.connections``, each HTTP protocol's ``cycle``
     with ``response_started`` and ``keep_alive``: what uvicorn's own graceful shutdown uses), not a public API. A
@@ -276,7 +292,6 @@ class Supervisor:
         self.restart_delay_s = restart_delay_s
         self.startup_timeout_s = startup_timeout_s
         self.stop_timeout_s = stop_timeout_s
-        self.restarts = 0
         self._context = multiprocessing.get_context("spawn")
         self._counts = self._context.Array("i", workers, lock=False)  # connections per slot (Rebalancer)
         self._slots: list[_Slot] = []
@@ -338,7 +353,6 @@ class Supervisor:
                 print(f"rff-service api: server process {slot.process.pid} exited with {slot.process.exitcode}; "
                       "restarting it", file=sys.stderr, flush=True)
                 self._slots[i] = self._start(i)
-                self.restarts += 1
             if not announced and all(s.ready.is_set() for s in self._slots):
                 announced = True
                 print(f"rff-service api: ready, {self.workers} processes on http://{o.host}:{o.port} "
@@ -365,10 +379,17 @@ def serve_api(options: ServerOptions, workers: int, listener: str = "reuseport")
     return 0
 
 
+def _at_least_one(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"at least 1 server process, not {value}")
+    return value
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--workers", type=int, default=1, help="server processes")
+    p.add_argument("--workers", type=_at_least_one, default=1, help="server processes")
     p.add_argument("--listener", choices=LISTENERS, default="reuseport",
                    help="reuseport: a listener per process, connections spread by the kernel (Linux); shared: "
                         "uvicorn's one socket for all")

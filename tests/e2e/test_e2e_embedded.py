@@ -8,7 +8,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from service_support import free_port
 
 from rff_core.data import Episode, TrajectoryDataset
 from rff_core.data.formats import to_npz
@@ -40,12 +40,6 @@ def _dataset() -> TrajectoryDataset:
     return TrajectoryDataset.from_episodes("teleop", "HalfCheetah-v5", episodes)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _poll(client: httpx.Client, location: str, timeout_s: float = 240) -> dict:
     deadline, seen = time.monotonic() + timeout_s, []
     while time.monotonic() < deadline:
@@ -60,7 +54,7 @@ def _poll(client: httpx.Client, location: str, timeout_s: float = 240) -> dict:
 
 @pytest.fixture
 def served(tmp_path: Path):  # type: ignore[no-untyped-def]
-    port = _free_port()
+    port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("RFF_")}
     env.update({"RFF_DATA_DIR": str(tmp_path / "svc"), "RFF_ENV": "development", "RFF_WORKER_THREADS": "1",
                 "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0", "RFF_AUDIT_SHADOW_COUNT": "1",

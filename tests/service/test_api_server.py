@@ -17,32 +17,20 @@ from pathlib import Path
 
 import httpx
 import pytest
+from service_support import free_port
 
-from service.api_server import Rebalancer, listening_sockets, main, reuseport_socket, sockets_by_process
+from service.api_server import (
+    Rebalancer,
+    listening_sockets,
+    main,
+    reuseport_socket,
+    server_processes,
+    sockets_by_process,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_REUSEPORT balancing is Linux's")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-                cmdline = (entry / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if ppid == pid and b"multiprocessing" in cmdline and b"resource_tracker" not in cmdline:
-                out.append(int(entry.name))
-    return sorted(out)
 
 
 @dataclass
@@ -60,7 +48,7 @@ class Served:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             assert self.proc.poll() is None, f"the supervisor exited with {self.proc.returncode}"
-            children = _children(self.proc.pid)
+            children = server_processes(self.proc.pid)
             if len(children) == count and listening_sockets(self.port) == (listeners or count):
                 try:
                     if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
@@ -82,7 +70,7 @@ def _env(tmp_path: Path, **extra: str) -> dict[str, str]:
 
 
 def _start(tmp_path: Path, *args: str, **env: str) -> Served:
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "service.api_server", "--port", str(port), *args], cwd=ROOT,
                             env=_env(tmp_path, **env), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -257,12 +245,12 @@ def test_a_crashed_process_is_restarted_and_the_other_keeps_serving(two_workers:
         assert httpx.get(f"{two_workers.url}/healthz", timeout=10).status_code == 200
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        children = _children(two_workers.proc.pid)
+        children = server_processes(two_workers.proc.pid)
         if len(children) == 2 and first not in children and listening_sockets(two_workers.port) == 2:
             break
         time.sleep(0.2)
     else:
-        pytest.fail(f"the killed process was not replaced: {_children(two_workers.proc.pid)}")
+        pytest.fail(f"the killed process was not replaced: {server_processes(two_workers.proc.pid)}")
     assert second in children
     code, _, err = _stop(two_workers)
     assert code == 0
@@ -279,18 +267,19 @@ def test_sigterm_stops_every_process_and_exits_zero(two_workers: Served) -> None
 
 
 def test_a_process_that_cannot_start_stops_the_supervisor(tmp_path: Path) -> None:
-    # Production refuses the placeholder secret: the app cannot be built, so restarting would only loop.
+    # In production the settings refuse the development default secret (settings.py), so the app cannot be built
+    # and restarting would only loop.
     served = _start(tmp_path, "--workers", "2", RFF_ENV="production")
     _, err = served.proc.communicate(timeout=90)
     assert served.proc.returncode == 1
     assert "a server process failed to start" in err and "RFF_SECRET_KEY is a placeholder" in err
-    assert _children(served.proc.pid) == [] and listening_sockets(served.port) == 0
+    assert server_processes(served.proc.pid) == [] and listening_sockets(served.port) == 0
 
 
 @pytest.mark.parametrize("squatter", ["plain", "reuseport"])
 def test_an_address_in_use_is_refused_before_anything_starts(squatter: str, capsys: pytest.CaptureFixture[str]
                                                              ) -> None:
-    port = _free_port()
+    port = free_port()
     if squatter == "plain":
         other = socket.socket()
         other.bind(("127.0.0.1", port))
@@ -328,3 +317,10 @@ def test_socket_accounting_counts_what_each_process_holds() -> None:
 def test_port_zero_is_refused_with_several_processes(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--port", "0", "--workers", "2"]) == 1
     assert "port 0 cannot be shared" in capsys.readouterr().err
+
+
+def test_fewer_than_one_process_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["--port", str(free_port()), "--workers", "0"])
+    assert exit_.value.code == 2  # argparse's usage error, before anything starts
+    assert "at least 1 server process, not 0" in capsys.readouterr().err
