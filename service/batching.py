@@ -14,6 +14,11 @@ with two API processes on two cores, 1 ms of linger took the deletion-request lo
 to 653–681 req/s and its API CPU per request from 2.2 to 1.7 ms. An idle thread (previous batch of one) does not
 wait: a lone request gets no added latency.
 
+**After the answers.** ``after_batch(items, outcomes)``, when given, runs on the batch's thread once the callers
+have their outcomes (the coroutines' wake-up is queued first): work the callers need not wait for, such as the
+intake's enqueue of the jobs it committed. Its exceptions are logged, never given to callers, whose answers are
+out.
+
 Coroutines waiting in :meth:`BatchRunner.run` are woken once per batch and event loop (one
 ``call_soon_threadsafe`` settling all of that loop's items), not once per item: each thread-safe wake-up writes to
 the loop's self-pipe and costs the loop a select round.
@@ -62,13 +67,15 @@ def _settle(pairs: list[tuple[asyncio.Future[Any], Any]]) -> None:
 
 class BatchRunner(Generic[T, R]):
     def __init__(self, handle: Callable[[Sequence[T]], Sequence[R | BaseException]], *, max_batch: int,
-                 threads: int = 1, linger_s: float = 0.0, name: str = "batch") -> None:
+                 threads: int = 1, linger_s: float = 0.0, name: str = "batch",
+                 after_batch: Callable[[Sequence[T], Sequence[R | BaseException]], None] | None = None) -> None:
         if max_batch < 1 or threads < 1:
             raise ValueError("max_batch and threads must be at least 1")
         if linger_s < 0:
             raise ValueError("linger_s must not be negative")
         self._linger_s = linger_s
         self._handle = handle
+        self._after_batch = after_batch
         self._max_batch = max_batch
         self._queue: queue.SimpleQueue[tuple[T, Future[R] | _Awaiting] | object] = queue.SimpleQueue()
         self._threads = [threading.Thread(target=self._run, name=f"{name}-{i}", daemon=True) for i in range(threads)]
@@ -76,6 +83,8 @@ class BatchRunner(Generic[T, R]):
         self._started = self._stopped = False
         self.batches = 0
         self.items = 0
+        self._done = threading.Condition()
+        self._submitted = self._finished = 0  # items; finished counts after after_batch
 
     def start(self) -> None:
         with self._lock:
@@ -102,7 +111,16 @@ class BatchRunner(Generic[T, R]):
             raise RuntimeError("the batch runner is stopped")
         if not self._started:
             self.start()
+        with self._done:
+            self._submitted += 1
         self._queue.put((item, sink))
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Wait until every item submitted before this call is handled, its ``after_batch`` included; False if
+        ``timeout`` passed first."""
+        with self._done:
+            target = self._submitted
+            return self._done.wait_for(lambda: self._finished >= target, timeout)
 
     def stop(self, timeout: float = 30.0) -> None:
         """Handle what is queued, then end the threads."""
@@ -163,3 +181,11 @@ class BatchRunner(Generic[T, R]):
                 loop.call_soon_threadsafe(_settle, pairs)
             except RuntimeError:  # the loop is closed: nobody is waiting any more
                 log.warning("dropped %d outcome(s) for a closed event loop", len(pairs))
+        if self._after_batch is not None:
+            try:
+                self._after_batch(items, outcomes)
+            except Exception:  # the callers have their answers; nothing to give it to
+                log.exception("after_batch failed for a batch of %d", len(items))
+        with self._done:
+            self._finished += len(items)
+            self._done.notify_all()

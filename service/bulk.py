@@ -43,6 +43,7 @@ from sqlalchemy import (
     TableValuedAlias,
     Text,
     TypeDecorator,
+    UpdateBase,
     any_,
     bindparam,
     cast,
@@ -55,7 +56,8 @@ from sqlalchemy.orm import Session
 
 from service.db import dialect_of
 
-__all__ = ["in_list", "insert_rows", "insert_tables", "recordset", "recordset_json", "recordset_rows", "with_defaults"]
+__all__ = ["Then", "in_list", "insert_rows", "insert_tables", "recordset", "recordset_json", "recordset_rows",
+           "with_defaults"]
 
 
 def in_list(column: ColumnElement[Any], name: str, *, postgresql: bool) -> ColumnElement[bool]:
@@ -93,11 +95,12 @@ def _recordset_insert(table: Table, names: tuple[str, ...], param: str = "rows",
 
 
 @functools.cache
-def _recordset_inserts(spec: tuple[tuple[Table, tuple[str, ...]], ...]) -> Insert:
+def _recordset_inserts(spec: tuple[tuple[Table, tuple[str, ...]], ...], then: UpdateBase | None = None) -> UpdateBase:
     """One statement inserting into each table of ``spec`` the columns named, from ``:rows_0``, ``:rows_1``, …:
-    every insert but the last as a data-modifying CTE."""
-    *ctes, last = (_recordset_insert(table, names, f"rows_{i}", f"bound_{i}") for i, (table, names) in enumerate(spec))
-    return last.add_cte(*(ins.cte(f"written_{i}") for i, ins in enumerate(ctes)))
+    every insert but the last as a data-modifying CTE — or every insert a CTE of ``then``."""
+    inserts = [_recordset_insert(table, names, f"rows_{i}", f"bound_{i}") for i, (table, names) in enumerate(spec)]
+    main = inserts.pop() if then is None else then
+    return main.add_cte(*(ins.cte(f"written_{i}") for i, ins in enumerate(inserts)))
 
 
 @functools.cache
@@ -157,22 +160,37 @@ def with_defaults(table: Table, rows: Sequence[Mapping[str, Any]]) -> tuple[tupl
     return names, out
 
 
-def insert_tables(db: Session | Connection, writes: Sequence[tuple[Table, Sequence[Mapping[str, Any]]]]) -> None:
+Then = tuple[UpdateBase, Any]
+"""A statement (built once: it keys a cache) and its parameters, for :func:`insert_tables` to run after the inserts."""
+
+
+def insert_tables(db: Session | Connection, writes: Sequence[tuple[Table, Sequence[Mapping[str, Any]]]],
+                  then: Then | None = None) -> None:
     """:func:`insert_rows` for several tables at once: on PostgreSQL one statement for all of them (the inserts
     before the last as data-modifying CTEs; foreign keys are checked at the end of the statement, so a row may
-    reference one inserted by an earlier table of ``writes``), elsewhere one executemany per table, in order."""
+    reference one inserted by an earlier table of ``writes``), elsewhere one executemany per table, in order.
+
+    ``then`` (say an ``UPDATE … FROM`` a recordset; its parameters must not be named ``rows_<n>``) runs after them:
+    on PostgreSQL as the main statement, every insert one of its CTEs, so that inserts and update are one
+    statement and commit together even without a transaction (:func:`service.db.single_write_session`). All the
+    parts see the same snapshot: ``then`` must not read the rows inserted."""
     writes = [(table, rows) for table, rows in writes if rows]
     dialect = dialect_of(db)
-    if dialect.name != "postgresql" or len(writes) < 2:
+    if dialect.name != "postgresql" or (len(writes) < 2 and then is None) or not writes:
         for table, rows in writes:
             insert_rows(db, table, rows)
+        if then is not None:
+            db.execute(*then)
         return
     spec, params = [], {}
     for i, (table, rows) in enumerate(writes):
         names, full = with_defaults(table, rows)
         spec.append((table, names))
         params[f"rows_{i}"] = recordset_json(table, full, dialect)
-    db.execute(_recordset_inserts(tuple(spec)), params)
+    if then is None:
+        db.execute(_recordset_inserts(tuple(spec)), params)
+    else:
+        db.execute(_recordset_inserts(tuple(spec), then[0]), {**params, **then[1]})
 
 
 def insert_rows(db: Session | Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:

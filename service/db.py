@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 from sqlalchemy import Connection, Dialect, Engine, create_engine, event
@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.settings import Settings
 
 __all__ = ["autocommit_connection", "dialect_of", "dispose_engines", "get_engine", "get_sessionmaker", "is_sqlite",
-           "make_engine", "on_postgresql", "session_scope"]
+           "make_engine", "on_postgresql", "session_scope", "single_write_session"]
 
 _SQLITE_BUSY_MS = 30_000
 _NO_BEGIN = "rff_no_begin"
@@ -96,9 +96,8 @@ def get_sessionmaker(settings: Settings) -> sessionmaker[Session]:
 
 
 @contextmanager
-def session_scope(settings: Settings) -> Iterator[Session]:
-    """One transaction: commit if the block succeeds, roll back if it raises."""
-    session = get_sessionmaker(settings)()
+def _committed(session: Session) -> Iterator[Session]:
+    """Commit ``session`` if the block succeeds, roll it back if it raises; close it either way."""
     try:
         yield session
         session.commit()
@@ -107,6 +106,11 @@ def session_scope(settings: Settings) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+def session_scope(settings: Settings) -> AbstractContextManager[Session]:
+    """One transaction: commit if the block succeeds, roll back if it raises."""
+    return _committed(get_sessionmaker(settings)())
 
 
 @contextmanager
@@ -121,6 +125,21 @@ def autocommit_connection(settings: Settings) -> Iterator[Connection]:
             yield conn.execution_options(**{_NO_BEGIN: True})
         else:
             yield conn.execution_options(isolation_level="AUTOCOMMIT")
+
+
+@contextmanager
+def single_write_session(settings: Settings) -> Iterator[Session]:
+    """A session for a unit of work that reads, then writes everything in **one statement**: on PostgreSQL each
+    statement commits on its own (an autocommitted connection: no BEGIN and COMMIT round trips), so the caller's
+    single writing statement is what makes the work atomic — a second writing statement would commit apart. The
+    session's commit events still fire (the audit chainer is woken as usual). Its reads see what each statement's
+    snapshot sees, as in a READ COMMITTED transaction. On SQLite it is :func:`session_scope`'s transaction."""
+    if is_sqlite(settings.resolved_database_url):
+        with session_scope(settings) as session:
+            yield session
+        return
+    with autocommit_connection(settings) as conn, _committed(Session(bind=conn, expire_on_commit=False)) as session:
+        yield session
 
 
 def dispose_engines() -> None:

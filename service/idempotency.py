@@ -36,15 +36,15 @@ from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.bulk import recordset, recordset_json, recordset_rows
-from service.db import autocommit_connection, is_sqlite, on_postgresql, session_scope
+from service.bulk import Then, recordset, recordset_json, recordset_rows
+from service.db import autocommit_connection, is_sqlite, session_scope
 from service.models import IdempotencyKey, utcnow
 from service.problems import PROBLEM_JSON, ProblemError
 from service.security import canonical_json
 from service.settings import Settings
 
 __all__ = ["HEADER", "MAX_KEY_LENGTH", "STALE_CLAIM_S", "StoredResponse", "claim", "claim_many", "fingerprint",
-           "parse_key", "record", "record_many", "release"]
+           "parse_key", "record", "record_many_statement", "release"]
 
 HEADER = "Idempotency-Key"
 MAX_KEY_LENGTH = 255
@@ -206,19 +206,19 @@ def claim_many(settings: Settings, claims: Sequence[tuple[str, str, str, str]]) 
         return {(t, k) for t, k in conn.exec_driver_sql(_claim_sql(conn.dialect), {"rows": rows})}
 
 
-def record_many(session: Session, records: Sequence[tuple[str, str, StoredResponse]]) -> None:
-    """:func:`record` for several ``(tenant_id, key, response)`` in one statement (Core: the ORM's bulk UPDATE
-    costs several times more per row)."""
+def record_many_statement(dialect: Dialect, records: Sequence[tuple[str, str, StoredResponse]]) -> Then | None:
+    """The statement storing the answers of several ``(tenant_id, key, response)``, with its parameters (None for
+    none): one ``UPDATE … FROM`` their recordset on PostgreSQL, which :func:`service.bulk.insert_tables` can run
+    in the statement of a batch's inserts; an executemany elsewhere. Core: the ORM's bulk UPDATE costs several
+    times more per row."""
     if not records:
-        return
-    conn = session.connection()
-    if on_postgresql(conn):
+        return None
+    if dialect.name == "postgresql":
         rows = [{"tenant_id": t, "key": k, "response_status": r.status, "response_body": r.body,
                  "response_headers": r.headers} for t, k, r in records]
-        conn.execute(_record_statement(True), {"rows": recordset_json(IdempotencyKey.__table__, rows, conn.dialect)})
-    else:
-        conn.execute(_record_statement(False), [{"t": t, "k": k, "response_status": r.status, "response_body": r.body,
-                                                 "response_headers": r.headers} for t, k, r in records])
+        return _record_statement(True), {"rows": recordset_json(IdempotencyKey.__table__, rows, dialect)}
+    return _record_statement(False), [{"t": t, "k": k, "response_status": r.status, "response_body": r.body,
+                                       "response_headers": r.headers} for t, k, r in records]
 
 
 def record(session: Session, *, tenant_id: str, key: str, response: StoredResponse) -> None:

@@ -3,8 +3,8 @@
 ``create_app(settings, enqueue=...)`` builds one app: the ``/v1`` routers, the unversioned operational
 endpoints (``/healthz``, ``/readyz``, ``/metrics``, ``/problems/{slug}``), problem+json handlers for every
 error, request-size limits and metrics middleware. ``enqueue`` (default: the Celery producer,
-:func:`service.queue.enqueue_jobs`, sending a commit's jobs as one batch) is what is called with each committed
-job ID; tests pass a recorder.
+:func:`service.queue.enqueue_jobs`, sending a commit's jobs as one batch, once their requests are answered) is
+what is called with each committed job ID; tests pass a recorder.
 
 Serve with ``rff-service api`` (:mod:`service.api_server`: several processes, each on its own ``SO_REUSEPORT``
 listener), or with ``uvicorn --factory service.api.app:create_app`` or ``uvicorn service.api.app:app`` (the module
@@ -35,7 +35,7 @@ from service.api.auth_cache import AuthCache
 from service.api.common import enqueue_committed
 from service.api.deps import SECURITY_SCHEMES, AppState
 from service.api.gc_tuning import tune_gc
-from service.api.intake import Accepted, Intake, accept_batch
+from service.api.intake import Accepted, Intake, accept_batch, newly_accepted
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import PageTokenCodec
 from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
@@ -122,18 +122,25 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
     chainer = AuditChainer(settings)
     state: AppState
 
-    def committed(accepted: list[Accepted]) -> None:
-        state.metrics.deletion_requests.inc(len(accepted))
-        state.metrics.deletion_trajectories.inc(sum(a.trajectories for a in accepted))
-        enqueue_committed(state, [job for a in accepted for job in a.jobs])
-
     def take(items: Sequence[Intake]) -> list[Accepted | BaseException]:
         metrics.intake_batch_size.observe(len(items))
-        return accept_batch(settings, items, committed)
+        outcomes = accept_batch(settings, items)
+        accepted = newly_accepted(outcomes)
+        metrics.deletion_requests.inc(len(accepted))
+        metrics.deletion_trajectories.inc(sum(a.trajectories for a in accepted))
+        return outcomes
+
+    def enqueue_accepted(_items: Sequence[Intake], outcomes: Sequence[Accepted | BaseException]) -> None:
+        # After the answers are out: a job's row is committed, so a send that fails or never happens (a crash
+        # here) is the sweeper's, as for a message lost later; the clients need not wait for the broker.
+        jobs = [job for a in newly_accepted(outcomes) for job in a.jobs]
+        if jobs:
+            enqueue_committed(state, jobs)
 
     intake: BatchRunner[Intake, Accepted] = BatchRunner(take, max_batch=settings.intake_max_batch,
                                                         threads=settings.intake_threads,
-                                                        linger_s=settings.intake_linger_ms / 1000, name="rff-intake")
+                                                        linger_s=settings.intake_linger_ms / 1000, name="rff-intake",
+                                                        after_batch=enqueue_accepted)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

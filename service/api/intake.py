@@ -13,17 +13,19 @@ version) whose dataset version holds any of them ("forget me everywhere"). Named
 version holds are listed in the answer (``trajectories_not_held``): no job unlearns or purges them.
 
 **Batches.** Each API process hands requests to a :class:`service.batching.BatchRunner`, whose threads take
-every request waiting and run :func:`accept_batch` on them: one idempotency claim for all, then one
-transaction for all of them — the lookups made once for the batch (the tenant's datasets, the keyed hashes of
-every named ID, the current model versions holding any of them), then per request the checks and its rows
-(request, trajectory rows, jobs, and the audit events to the outbox, keyed hashes only — one INSERT statement
-for the four tables and the whole batch, :func:`service.bulk.insert_tables`; the free-text reason logged as
-its SHA-256, since the log is append-only and the reason may carry personal data), the stored answers of keyed
-requests, one commit — then the jobs are enqueued by name. Under load, round trips and commits are paid once per
-batch instead of once per request; a lone request is a batch of one. A request's problem is its own: it is
-stored (for a keyed request) and answered, and the others of its batch go on. If the batch transaction fails
-unexpectedly, each request is retried alone, so one bad request cannot fail the others; one that fails alone
-too releases its claim (a retry with the same key runs again).
+every request waiting and run :func:`accept_batch` on them: one idempotency claim for all (committed on its own),
+then the lookups made once for the batch (the tenant's datasets, the keyed hashes of every named ID, the current
+model versions holding any of them), then per request the checks and its rows (request, trajectory rows, jobs,
+and the audit events to the outbox, keyed hashes only; the free-text reason logged as its SHA-256, since the log
+is append-only and the reason may carry personal data) and the stored answers of keyed requests — all written by
+**one statement** for the whole batch (:func:`service.bulk.insert_tables`: the inserts as CTEs of the answers'
+UPDATE). That statement alone makes the batch atomic, so on PostgreSQL the batch runs without a transaction
+(:func:`service.db.single_write_session`: no BEGIN and COMMIT round trips; its lookups see what a READ COMMITTED
+transaction's would). The caller answers, then enqueues the jobs of :func:`newly_accepted` by name. Under load,
+round trips are paid once per batch instead of once per request; a lone request is a batch of one. A request's
+problem is its own: it is stored (for a keyed request) and answered, and the others of its batch go on. If the
+batch fails unexpectedly, each request is retried alone, so one bad request cannot fail the others; one that
+fails alone too releases its claim (a retry with the same key runs again).
 
 Idempotency follows :mod:`service.idempotency`: a key claimed by an earlier request (or twice in one batch) is
 replayed (completed), refused with 422 (another body) or 409 (still in flight).
@@ -46,7 +48,7 @@ from service.api.schemas import DeletionRequestAccepted, DeletionRequestCreate
 from service.audit_log import append_event, take_deferred
 from service.auth import Principal
 from service.bulk import insert_tables
-from service.db import session_scope
+from service.db import dialect_of, single_write_session
 from service.models import (
     AuditOutbox,
     Dataset,
@@ -65,7 +67,7 @@ from service.problems import ProblemError
 from service.security import trajectory_key
 from service.settings import Settings
 
-__all__ = ["LIST_CAP", "ROUTE", "Accepted", "Intake", "NewJob", "accept_batch", "too_many"]
+__all__ = ["LIST_CAP", "ROUTE", "Accepted", "Intake", "NewJob", "accept_batch", "newly_accepted", "too_many"]
 
 ROUTE = "POST /v1/deletion-requests"
 """The route name idempotency keys are scoped to."""
@@ -230,12 +232,14 @@ class _Rows:
     named: list[dict[str, Any]] = field(default_factory=list)
     jobs: list[dict[str, Any]] = field(default_factory=list)
 
-    def insert(self, session: Session) -> None:
-        """These rows and the audit events deferred on ``session``, in one statement."""
+    def write(self, session: Session, answers: Sequence[tuple[str, str, idempotency.StoredResponse]]) -> None:
+        """These rows, the audit events deferred on ``session`` and the keyed requests' ``answers``, in one
+        statement (on PostgreSQL; the batch's session is a :func:`service.db.single_write_session`)."""
         # In foreign-key order; column defaults (created_at, attempts, ...) are filled in per row.
         insert_tables(session, [(DeletionRequest.__table__, self.requests),
                                 (DeletionRequestTrajectory.__table__, self.named), (Job.__table__, self.jobs),
-                                (AuditOutbox.__table__, take_deferred(session))])
+                                (AuditOutbox.__table__, take_deferred(session))],
+                      then=idempotency.record_many_statement(dialect_of(session), answers))
 
 
 def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRequestCreate,
@@ -398,19 +402,23 @@ def _accept_in(session: Session, settings: Settings, items: Sequence[Intake], ru
         it = items[i]
         if it.key is not None:  # domain problems are stored and replayed like answers
             records.append((it.principal.tenant_id, it.key, idempotency.StoredResponse.of_problem(exc, it.instance)))
-    rows.insert(session)
-    idempotency.record_many(session, records)
+    rows.write(session, records)
 
 
-def accept_batch(settings: Settings, items: Sequence[Intake],
-                 on_committed: Callable[[list[Accepted]], None]) -> list[Outcome]:
-    """Accept (or refuse) ``items`` as described in the module docstring; one outcome per item, in order.
-    ``on_committed`` gets the accepted (not replayed) outcomes after their commit: it enqueues their jobs."""
+def newly_accepted(outcomes: Sequence[Outcome]) -> list[Accepted]:
+    """The outcomes of :func:`accept_batch` that committed new work (accepted, not replayed): their jobs are to be
+    enqueued."""
+    return [o for o in outcomes if isinstance(o, Accepted) and not o.replayed]
+
+
+def accept_batch(settings: Settings, items: Sequence[Intake]) -> list[Outcome]:
+    """Accept (or refuse) ``items`` as described in the module docstring; one outcome per item, in order. What it
+    accepted is committed when it returns; the caller enqueues the jobs of :func:`newly_accepted`."""
     outcomes: list[Outcome | None] = [None] * len(items)
     run = _claim(settings, items, outcomes)
     if run:
         try:
-            with session_scope(settings) as session:
+            with single_write_session(settings) as session:
                 _accept_in(session, settings, items, run, outcomes)
         except Exception:
             if len(run) == 1:
@@ -419,14 +427,11 @@ def accept_batch(settings: Settings, items: Sequence[Intake],
             for i in run:  # isolate the request that broke the batch: each alone, in its own transaction
                 outcomes[i] = None
                 try:
-                    with session_scope(settings) as session:
+                    with single_write_session(settings) as session:
                         _accept_in(session, settings, items, [i], outcomes)
                 except Exception as exc:
                     _release(settings, items[i])
                     outcomes[i] = exc
-    accepted = [o for o in outcomes if isinstance(o, Accepted) and not o.replayed]
-    if accepted:
-        on_committed(accepted)
     assert all(o is not None for o in outcomes)
     return outcomes  # type: ignore[return-value]
 

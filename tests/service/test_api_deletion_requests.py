@@ -314,7 +314,7 @@ def test_malformed_json_is_400(bare) -> None:  # type: ignore[no-untyped-def]
 
 
 def test_enqueue_failure_still_accepts_and_leaves_the_job_for_the_sweeper(db, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    client, _ = make_client(db, Recorder(fail=True))
+    client, recorder = make_client(db, Recorder(fail=True))
     tenant = make_tenant(db)
     ds = upload_npz(client, tenant, tmp_path, "ds", ["a", "b"])
     add_model(db, tenant, "m", ds["latest_version"]["id"], tmp_path)
@@ -326,6 +326,7 @@ def test_enqueue_failure_still_accepts_and_leaves_the_job_for_the_sweeper(db, tm
         # committed and pending, stamped at commit: the sweeper re-sends it once enqueue_grace_s has passed, as
         # for any lost message (tests/worker/test_worker_sweeper.py)
         assert job.status == "pending" and job.enqueued_at is not None and job.started_at is None
+    assert recorder.sent == []  # waits for the send, which comes after the answer
     assert 'rff_job_enqueue_failures_total{kind="unlearn"} 1.0' in client.get("/metrics").text
 
 

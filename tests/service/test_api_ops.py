@@ -129,12 +129,13 @@ def test_openapi_declares_problem_json_and_stable_operation_ids(pg_settings) -> 
 
 
 def test_metrics_count_requests_by_route_template_and_jobs_by_status(pg_settings, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    client, _ = make_client(pg_settings)
+    client, recorder = make_client(pg_settings)
     tenant = make_tenant(pg_settings)
     ds = upload_npz(client, tenant, tmp_path, "ds", ["m1", "m2"])
     add_model(pg_settings, tenant, "m", ds["latest_version"]["id"], tmp_path)
     client.post("/v1/deletion-requests", headers=tenant.headers("requester"),
                 json={"trajectory_ids": ["m1", "m2"], "reason": "r"})
+    assert len(recorder.sent) == 1  # the job is sent after the answer: wait for it
     client.get("/v1/jobs/123", headers=tenant.headers())
     client.get("/v1/jobs/456", headers=tenant.headers())
     client.get("/not/a/route")

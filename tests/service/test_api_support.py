@@ -28,6 +28,7 @@ from rff_core.data import Episode, TrajectoryDataset, to_npz
 from service import lineage
 from service.api.app import create_app
 from service.auth import bootstrap, create_api_key
+from service.batching import BatchRunner
 from service.db import dispose_engines, session_scope
 from service.models import (
     ApiKey,
@@ -57,13 +58,22 @@ OBS_DIM, ACT_DIM = 3, 2
 class Recorder:
     """Stands in for the Celery producer: records the job IDs the API would send."""
 
-    sent: list[str] = field(default_factory=list)
     fail: bool = False
+    intake: BatchRunner[Any, Any] | None = None
+    """The app's intake (set by :func:`make_client`): it sends a batch's jobs after answering."""
+    _sent: list[str] = field(default_factory=list)
 
     def __call__(self, settings: Settings, job_id: str) -> None:
         if self.fail:
             raise ConnectionError("broker down (test)")
-        self.sent.append(job_id)
+        self._sent.append(job_id)
+
+    @property
+    def sent(self) -> list[str]:
+        """The job IDs sent, once the intake has handled every request made so far."""
+        if self.intake is not None:
+            assert self.intake.wait_idle(30), "the intake did not finish its requests"
+        return list(self._sent)
 
 
 @dataclass
@@ -78,6 +88,7 @@ class Tenant:
 def make_client(settings: Settings, recorder: Recorder | None = None) -> tuple[TestClient, Recorder]:
     recorder = recorder or Recorder()
     app = create_app(settings, enqueue=recorder)
+    recorder.intake = app.state.rff.intake
     return TestClient(app, raise_server_exceptions=False), recorder
 
 

@@ -179,3 +179,31 @@ def test_a_busy_runner_lingers_for_companions_an_idle_one_does_not() -> None:
 def test_a_negative_linger_is_refused() -> None:
     with pytest.raises(ValueError, match="linger_s"):
         BatchRunner(lambda items: items, max_batch=1, linger_s=-1)
+
+
+def test_after_batch_runs_once_the_callers_have_their_outcomes_and_its_failure_is_only_logged(caplog) -> None:  # type: ignore[no-untyped-def]
+    after_started = threading.Event()
+    release_after = threading.Event()
+    seen: list[tuple[list[int], list[object]]] = []
+
+    def after(items: Sequence[int], outcomes: Sequence[int | BaseException]) -> None:
+        seen.append((list(items), list(outcomes)))
+        after_started.set()
+        release_after.wait(10)
+        if 99 in items:
+            raise RuntimeError("broker down")
+
+    runner: BatchRunner[int, int] = BatchRunner(lambda items: [i * 10 for i in items], max_batch=4, name="t",
+                                                after_batch=after)
+    first = runner.submit(1)
+    assert first.result(10) == 10  # answered while after_batch still holds the thread
+    assert after_started.wait(10) and seen == [([1], [10])]
+    assert not runner.wait_idle(0.1)  # not idle until after_batch is done
+    release_after.set()
+    assert runner.wait_idle(10)
+    failing = runner.submit(99)
+    assert failing.result(10) == 990 and runner.wait_idle(10)  # its after_batch failed: the caller never knows
+    assert "after_batch failed" in caplog.text
+    assert runner.submit(2).result(10) == 20  # and the runner goes on
+    runner.stop()
+    assert [s[0] for s in seen] == [[1], [99], [2]]

@@ -1,17 +1,18 @@
 """service.bulk on real PostgreSQL and on SQLite: lists bound as one parameter, many rows inserted by one
 statement whose text does not depend on their number, values bound as their columns bind them, several tables'
-rows (parents and their children) inserted by one statement."""
+rows (parents and their children) inserted by one statement, with an update after them in the same statement,
+which alone makes the write atomic in a session without a transaction."""
 
 from __future__ import annotations
 
 from datetime import UTC, datetime, timedelta, timezone
 
 import pytest
-from sqlalchemy import event, select
+from sqlalchemy import bindparam, event, select, update
 from sqlalchemy.exc import IntegrityError
 
 from service.bulk import in_list, insert_rows, insert_tables
-from service.db import get_engine, on_postgresql, session_scope
+from service.db import autocommit_connection, get_engine, on_postgresql, session_scope, single_write_session
 from service.models import AuditOutbox, Dataset, Tenant
 
 
@@ -129,3 +130,53 @@ def test_insert_tables_checks_foreign_keys_and_writes_nothing_when_one_fails(pg_
                           (Dataset.__table__, [{"tenant_id": "bulk-missing", "name": "bulk-orphan"}])])
     with session_scope(pg_settings) as s:
         assert s.get(Tenant, "bulk-ok") is None
+
+
+@pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
+def test_insert_tables_then_runs_an_update_in_the_same_statement(backend: str, pg_settings, sqlite_settings) -> None:  # type: ignore[no-untyped-def]
+    settings = pg_settings if backend == "postgresql" else sqlite_settings
+    with session_scope(settings) as s:
+        insert_rows(s, Tenant.__table__, [{"id": "bulk-u1", "name": "bulk-u1-old"}])
+    rename = update(Tenant.__table__).where(Tenant.__table__.c.id == bindparam("tid")).values(name=bindparam("new"))
+    sent, stop = _statements(settings, "tenants")
+    try:
+        with single_write_session(settings) as s:
+            insert_tables(s, [(Tenant.__table__, [{"id": "bulk-u2", "name": "bulk-u2"}]),
+                              (Dataset.__table__, [{"tenant_id": "bulk-u2", "name": "bulk-u2-d"}])],
+                          then=(rename, {"tid": "bulk-u1", "new": "bulk-u1-new"}))
+    finally:
+        stop()
+    if backend == "postgresql":  # both inserts are CTEs of the update
+        assert len(sent) == 1 and "INSERT INTO datasets " in sent[0] and "UPDATE tenants SET name" in sent[0]
+    with session_scope(settings) as s:
+        assert s.get(Tenant, "bulk-u1").name == "bulk-u1-new"
+        assert s.execute(select(Dataset.tenant_id).where(Dataset.name == "bulk-u2-d")).scalar_one() == "bulk-u2"
+
+
+@pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
+def test_a_failing_update_writes_none_of_the_inserts_without_a_transaction(backend: str, pg_settings,  # type: ignore[no-untyped-def]
+                                                                            sqlite_settings) -> None:
+    settings = pg_settings if backend == "postgresql" else sqlite_settings
+    with session_scope(settings) as s:
+        insert_rows(s, Tenant.__table__, [{"id": "bulk-f1", "name": "bulk-f1"}, {"id": "bulk-f2", "name": "bulk-f2"}])
+    # The update breaks the names' uniqueness: the statement (on SQLite, the transaction) fails as a whole.
+    clash = update(Tenant.__table__).where(Tenant.__table__.c.id == "bulk-f2").values(name="bulk-f1")
+    with pytest.raises(IntegrityError), single_write_session(settings) as s:
+        insert_tables(s, [(Tenant.__table__, [{"id": "bulk-f3", "name": "bulk-f3"}]),
+                          (Dataset.__table__, [{"tenant_id": "bulk-f3", "name": "bulk-f3-d"}])], then=(clash, {}))
+    with session_scope(settings) as s:
+        assert s.get(Tenant, "bulk-f3") is None and s.get(Tenant, "bulk-f2").name == "bulk-f2"
+        assert s.execute(select(Dataset).where(Dataset.name == "bulk-f3-d")).first() is None
+
+
+def test_single_write_session_commits_each_statement_on_postgresql_and_is_one_transaction_on_sqlite(  # type: ignore[no-untyped-def]
+        pg_settings, sqlite_settings) -> None:
+    for settings, seen_before_the_end in ((pg_settings, True), (sqlite_settings, False)):
+        name = f"bulk-ws-{seen_before_the_end}"
+        with single_write_session(settings) as s:
+            insert_rows(s, Tenant.__table__, [{"name": name}])
+            with autocommit_connection(settings) as other:  # another connection, while the session is open
+                seen = other.execute(select(Tenant.name).where(Tenant.name == name)).first() is not None
+        assert seen == seen_before_the_end
+        with session_scope(settings) as s:
+            assert s.execute(select(Tenant.name).where(Tenant.name == name)).scalar_one() == name

@@ -14,7 +14,7 @@ from test_api_support import add_model, make_client, make_tenant, module_databas
 
 from service import idempotency
 from service.api import intake
-from service.api.intake import ROUTE, Accepted, Intake, accept_batch
+from service.api.intake import ROUTE, Accepted, Intake, accept_batch, newly_accepted
 from service.api.schemas import DeletionRequestCreate
 from service.audit_log import on_queued
 from service.auth import authenticate
@@ -57,8 +57,7 @@ def _requests(env) -> int:  # type: ignore[no-untyped-def]
 
 def test_one_batch_gives_each_request_its_own_answer(env) -> None:  # type: ignore[no-untyped-def]
     settings = env["settings"]
-    done: list[list[Accepted]] = []
-    earlier = accept_batch(settings, [_item(env, [IDS[0]], key="k-earlier")], done.append)[0]
+    earlier = accept_batch(settings, [_item(env, [IDS[0]], key="k-earlier")])[0]
     assert isinstance(earlier, Accepted) and not earlier.replayed
     before = _requests(env)
     items = [
@@ -69,8 +68,7 @@ def test_one_batch_gives_each_request_its_own_answer(env) -> None:  # type: igno
         _item(env, [IDS[0]], key="k-earlier"),           # replay of the earlier answer
         _item(env, [IDS[5]], key="k-earlier", reason="another body"),  # same key, other body: 422
     ]
-    done.clear()
-    outcomes = accept_batch(settings, items, done.append)
+    outcomes = accept_batch(settings, items)
     assert isinstance(outcomes[0], Accepted) and outcomes[0].response.status == 202
     assert isinstance(outcomes[1], ProblemError) and outcomes[1].slug == "unknown-trajectories"
     assert isinstance(outcomes[2], Accepted) and outcomes[2].response.status == 202
@@ -79,16 +77,16 @@ def test_one_batch_gives_each_request_its_own_answer(env) -> None:  # type: igno
     assert outcomes[4].response.body == earlier.response.body and outcomes[4].jobs == []
     assert isinstance(outcomes[5], ProblemError) and outcomes[5].status == 422
     assert _requests(env) == before + 2  # only the two accepted ones were written
-    # Their jobs were handed over for enqueueing once, after the commit; the replay enqueues nothing.
-    assert [[j.id for j in a.jobs] for batch in done for a in batch] == [[j.id for j in o.jobs]
-                                                                         for o in (outcomes[0], outcomes[2])]
+    # Only they have jobs to enqueue; the replay enqueues nothing.
+    assert [[j.id for j in a.jobs] for a in newly_accepted(outcomes)] == [[j.id for j in o.jobs]
+                                                                          for o in (outcomes[0], outcomes[2])]
     with session_scope(settings) as s:
         stored = {r.key: r for r in s.execute(select(IdempotencyKey).where(
             IdempotencyKey.tenant_id == env["tenant"].id)).scalars()}
     assert stored["k-unknown"].completed and stored["k-unknown"].response_status == 422
     assert stored["k-dup"].completed and stored["k-dup"].response_body == outcomes[2].response.body
     # The stored problem replays identically.
-    again = accept_batch(settings, [_item(env, ["nobody/ep9"], key="k-unknown")], done.append)[0]
+    again = accept_batch(settings, [_item(env, ["nobody/ep9"], key="k-unknown")])[0]
     assert isinstance(again, Accepted) and again.replayed and again.response.status == 422
 
 
@@ -101,7 +99,7 @@ def _statements(settings, items) -> list[str]:  # type: ignore[no-untyped-def]
     engine = get_engine(settings)
     event.listen(engine, "before_cursor_execute", on_execute)
     try:
-        outcomes = accept_batch(settings, items, lambda accepted: None)
+        outcomes = accept_batch(settings, items)
     finally:
         event.remove(engine, "before_cursor_execute", on_execute)
     assert all(isinstance(o, Accepted) for o in outcomes)
@@ -112,10 +110,13 @@ def test_the_lookups_and_writes_are_made_once_per_batch(env) -> None:  # type: i
     one = _statements(env["settings"], [_item(env, [IDS[6]], key=uuid.uuid4().hex)])
     ten = _statements(env["settings"], [_item(env, [i], key=uuid.uuid4().hex) for i in IDS[7:12] + IDS[7:12]])
     assert ten == one  # the same statements whatever the batch size
-    # The batch's rows and its audit events (to the outbox) go in one statement.
+    # The batch's rows, its audit events (to the outbox) and the keyed requests' answers go in one statement:
+    # the batch runs without a transaction, so that statement alone makes it atomic.
     (writes,) = [sql for sql in ten if "INSERT INTO deletion_requests " in sql]
     assert all(f"INSERT INTO {table} " in writes for table in ("deletion_request_trajectories", "jobs", "audit_outbox"))
-    assert not [sql for sql in ten if sql is not writes and "INSERT INTO audit_outbox " in sql]
+    assert "UPDATE idempotency_keys SET completed" in writes
+    writing = [sql for sql in ten if sql.lstrip().upper().startswith(("INSERT", "UPDATE", "DELETE", "WITH"))]
+    assert writing == [ten[0], writes] and ten[0].startswith("INSERT INTO idempotency_keys ")  # the claim, first
 
 
 def test_the_chainer_is_woken_once_the_batch_and_its_events_are_committed(env) -> None:  # type: ignore[no-untyped-def]
@@ -123,7 +124,7 @@ def test_the_chainer_is_woken_once_the_batch_and_its_events_are_committed(env) -
     stop = on_queued(lambda: woken.append(_requests(env)))  # what a woken chainer would see committed
     try:
         before = _requests(env)
-        outcomes = accept_batch(env["settings"], [_item(env, [IDS[6]]), _item(env, [IDS[7]])], lambda a: None)
+        outcomes = accept_batch(env["settings"], [_item(env, [IDS[6]]), _item(env, [IDS[7]])])
     finally:
         stop()
     assert all(isinstance(o, Accepted) for o in outcomes)
@@ -141,8 +142,7 @@ def test_a_request_that_breaks_the_transaction_fails_alone_and_releases_its_key(
     monkeypatch.setattr(intake, "_write", flaky)
     before = _requests(env)
     outcomes = accept_batch(env["settings"], [_item(env, [IDS[8]], key="k-ok"),
-                                              _item(env, [IDS[9]], key="k-poison", reason="poison")],
-                            lambda accepted: None)
+                                              _item(env, [IDS[9]], key="k-poison", reason="poison")])
     assert isinstance(outcomes[0], Accepted)
     assert isinstance(outcomes[1], RuntimeError)
     assert _requests(env) == before + 1
@@ -171,7 +171,8 @@ def test_concurrent_posts_share_batches_and_are_all_answered(env) -> None:  # ty
     assert runner.items == 24
     with session_scope(env["settings"]) as s:
         jobs = s.execute(select(func.count()).select_from(Job).where(Job.tenant_id == env["tenant"].id)).scalar_one()
-    assert jobs == 24 and sorted(env["recorder"].sent) == sorted(set(env["recorder"].sent))
+    sent = env["recorder"].sent
+    assert jobs == 24 and len(sent) == 24 and len(set(sent)) == 24  # each job sent once
 
 
 def test_claim_many_claims_each_key_once_on_sqlite_too(sqlite_settings) -> None:  # type: ignore[no-untyped-def]
