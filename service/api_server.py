@@ -16,14 +16,24 @@ splits unevenly often enough (12/20 or worse one time in five), so each process 
 holds beyond its fair share (:class:`Rebalancer`): they close after their current response and reconnect, and
 the split settles at 16/16 within a second.
 
-**Supervision.** The parent imports nothing of the app; it starts ``workers`` processes (``spawn``: each a fresh
-interpreter), and waits until every one has finished its startup (its lifespan ran and its listener accepts) before
-it says ``ready``. A process that dies after its startup is restarted, at most once per ``restart_delay_s`` per
-slot; its listener left the group when it died, so meanwhile the others take every new connection (its own open
-connections and the ones waiting in its accept queue are lost with it, as with any crashed worker). A process that
-dies *before* finishing its startup (bad settings, an app that cannot start) would die again: the supervisor stops
-the others and exits with status 1. SIGTERM or SIGINT stops every process gracefully (uvicorn's shutdown: in-flight
-requests finish, the lifespan's shutdown drains the intake and chains the audit outbox) and the supervisor exits 0.
+**The audit chain.** With several processes the parent chains the audit outbox for all of them (an
+:class:`service.audit_chainer.AuditChainer` thread polling every ``audit_chain_poll_s``) and their own chainers are
+off (``RFF_API_AUDIT_CHAINER=false``): a chainer in each server process hashed its rounds under the same
+interpreter lock as the requests. With 2 processes under benchmarks/api_load.py's POST load (24 connections),
+moving it here took 484/501/531 to 524/531/572 req/s, three interleaved pairs. Events are chained within about
+``audit_chain_poll_s + audit_chain_min_interval_s`` of their commit (every reader of the chain chains what is
+pending first), and a last round after the servers stopped chains what they left.
+
+**Supervision.** The parent imports nothing of the app but the chainer; it starts ``workers`` processes
+(``spawn``: each a fresh interpreter), and waits until every one has finished its startup (its lifespan ran and its
+listener accepts) before it says ``ready``. Settings that cannot run (a placeholder secret in production) are
+refused by the parent before any process starts. A process that dies after its startup is restarted, at most once
+per ``restart_delay_s`` per slot; its listener left the group when it died, so meanwhile the others take every new
+connection (its own open connections and the ones waiting in its accept queue are lost with it, as with any
+crashed worker). A process that dies *before* finishing its startup (an app that cannot start) would die again: the
+supervisor stops the others and exits with status 1. SIGTERM or SIGINT stops every process gracefully (uvicorn's
+shutdown: in-flight requests finish, the lifespan's shutdown drains the intake) and the supervisor exits 0 after
+its chainer's last round.
 
 Before starting anything the parent binds the address *without* ``SO_REUSEPORT``: if something already listens
 there — another program, or another ``rff-service api`` (with ``SO_REUSEPORT``, a second server of the same user
@@ -39,6 +49,7 @@ would otherwise silently join the group and take half the connections) — it re
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -46,7 +57,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.context import SpawnProcess
 from multiprocessing.synchronize import Event as EventType
@@ -60,6 +71,9 @@ APP = "service.api.app:create_app"
 """The app factory every server process serves."""
 
 LISTENERS = ("reuseport", "shared")
+
+CHAINER_ENV = "RFF_API_AUDIT_CHAINER"
+"""The setting (``Settings.api_audit_chainer``) that turns a server process's own audit chainer off."""
 
 log = logging.getLogger("rff.api_server")
 
@@ -366,13 +380,44 @@ class Supervisor:
         return 0
 
 
+@contextlib.contextmanager
+def chaining_here() -> Iterator[None]:
+    """While the block runs, this process chains the audit outbox (an :class:`service.audit_chainer.AuditChainer`
+    thread, polling every ``audit_chain_poll_s``) and the server processes it spawns do not
+    (``RFF_API_AUDIT_CHAINER=false`` in their environment). After the block — the servers stopped, their intakes
+    drained — a last round chains what they left."""
+    from service.audit_chainer import AuditChainer
+    from service.settings import Settings
+
+    chainer = AuditChainer(Settings())  # invalid settings fail here, before any server starts
+    previous = os.environ.get(CHAINER_ENV)
+    os.environ[CHAINER_ENV] = "false"  # inherited by the spawned processes
+    chainer.start()
+    try:
+        yield
+    finally:
+        chainer.stop()
+        if previous is None:
+            os.environ.pop(CHAINER_ENV, None)
+        else:
+            os.environ[CHAINER_ENV] = previous
+
+
 def serve_api(options: ServerOptions, workers: int, listener: str = "reuseport") -> int:
     """Serve the API with ``workers`` processes; ``listener``: ``reuseport`` (this module) or ``shared``
-    (uvicorn's ``--workers``, also what one worker or a platform without ``SO_REUSEPORT`` gets)."""
+    (uvicorn's ``--workers``, also what one worker or a platform without ``SO_REUSEPORT`` gets). With several,
+    this process chains the audit outbox for all of them (:func:`chaining_here`)."""
     if listener not in LISTENERS:
         raise ValueError(f"listener must be one of {', '.join(LISTENERS)}, not {listener!r}")
-    if listener == "reuseport" and workers > 1 and reuseport_available():
-        return Supervisor(options, workers).run()
+    if workers == 1:
+        return _uvicorn(options, workers)
+    with chaining_here():
+        if listener == "reuseport" and reuseport_available():
+            return Supervisor(options, workers).run()
+        return _uvicorn(options, workers)
+
+
+def _uvicorn(options: ServerOptions, workers: int) -> int:
     import uvicorn
 
     uvicorn.run(options.app, host=options.host, port=options.port, workers=workers, **options.uvicorn_kwargs())

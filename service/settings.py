@@ -124,6 +124,11 @@ class Settings(BaseSettings):
     intake_max_batch: int = Field(default=64, ge=1)
     """At most this many deletion requests share one transaction."""
 
+    api_audit_chainer: bool = True
+    """Whether each API process runs its own audit chainer thread. ``rff-service api`` with several processes sets
+    it false in them and runs one chainer in its parent process instead (service.api_server): chaining then
+    shares no interpreter lock with the requests."""
+
     audit_chain_batch: int = Field(default=1000, ge=1)
     """Outbox events the audit chainer moves into the hash chain per transaction (one head lock each)."""
 

@@ -15,7 +15,8 @@ and checks checkpoints from their headers, and enqueues work by task name.
 
 Once started, the app tunes the process's garbage collector (:mod:`service.api.gc_tuning`). While the app runs
 (its lifespan), an :class:`service.audit_chainer.AuditChainer` thread moves the audit events
-its requests committed to the outbox into the hash chain, and the deletion-request intake's batch threads
+its requests committed to the outbox into the hash chain (unless ``api_audit_chainer`` is off: ``rff-service api``
+chains in its parent process when it runs several), and the deletion-request intake's batch threads
 (:mod:`service.api.intake`) take the requests.
 """
 
@@ -144,7 +145,8 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        chainer.start()
+        if settings.api_audit_chainer:
+            chainer.start()
         intake.start()
         if enqueue is None:
             warm_up(settings)

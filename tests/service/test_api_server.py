@@ -1,5 +1,6 @@
 """``rff-service api`` (service.api_server): every server process on its own SO_REUSEPORT listener, connections
-spread over them, a crashed process restarted, a clean stop on SIGTERM, and refusals before anything starts.
+spread over them, a crashed process restarted, a clean stop on SIGTERM, refusals before anything starts, and the
+audit outbox chained by the parent for all of them.
 Real processes on real sockets; the kernel's tables are read from /proc."""
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from service_support import free_port
 
 from service.api_server import (
     Rebalancer,
+    ServerOptions,
+    Supervisor,
     listening_sockets,
     main,
     reuseport_socket,
@@ -266,13 +269,50 @@ def test_sigterm_stops_every_process_and_exits_zero(two_workers: Served) -> None
     assert listening_sockets(two_workers.port) == 0
 
 
-def test_a_process_that_cannot_start_stops_the_supervisor(tmp_path: Path) -> None:
-    # In production the settings refuse the development default secret (settings.py), so the app cannot be built
-    # and restarting would only loop.
+def test_settings_that_cannot_run_are_refused_before_any_process_starts(tmp_path: Path) -> None:
+    # In production the settings refuse the development default secret (settings.py); the parent, which chains
+    # the audit log for its processes, reads them first.
     served = _start(tmp_path, "--workers", "2", RFF_ENV="production")
-    _, err = served.proc.communicate(timeout=90)
+    out, err = served.proc.communicate(timeout=90)
     assert served.proc.returncode == 1
-    assert "a server process failed to start" in err and "RFF_SECRET_KEY is a placeholder" in err
+    assert "RFF_SECRET_KEY is a placeholder" in err and "ready" not in out
+
+
+def test_a_process_that_cannot_start_stops_the_supervisor(capsys: pytest.CaptureFixture[str]) -> None:
+    # An app that cannot be loaded fails in every process the same way: restarting would only loop.
+    options = ServerOptions(port=free_port(), app="service.no_such_module:create_app")
+    assert Supervisor(options, 2, startup_timeout_s=60).run() == 1
+    assert "a server process failed to start" in capsys.readouterr().err
+
+
+def test_several_processes_leave_the_audit_chain_to_their_parent(tmp_path: Path) -> None:
+    from service.audit_log import append_event, pending_count, verify_chain
+    from service.auth import bootstrap
+    from service.db import dispose_engines, session_scope
+    from service.models import Tenant
+    from service.settings import Settings
+
+    served = _start(tmp_path, "--workers", "2", RFF_AUDIT_CHAIN_POLL_S="0.1")
+    try:
+        for pid in served.wait_processes(2):  # their own chainers are off
+            assert b"RFF_API_AUDIT_CHAINER=false" in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        settings = Settings(env="development", data_dir=tmp_path / "svc")
+        bootstrap(settings, "chained")
+        with session_scope(settings) as s:
+            tenant = s.query(Tenant).filter_by(name="chained").one()
+            append_event(s, tenant_id=tenant.id, event_type="test.deferred", actor="test", defer=True)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # nobody in this process chains: only the server's parent can
+            with session_scope(settings) as s:
+                if pending_count(s) == 0:
+                    break
+            time.sleep(0.1)
+        with session_scope(settings) as s:
+            assert pending_count(s) == 0 and verify_chain(s).ok
+    finally:
+        code, _, err = _stop(served)
+        dispose_engines()
+    assert code == 0, err
     assert server_processes(served.proc.pid) == [] and listening_sockets(served.port) == 0
 
 

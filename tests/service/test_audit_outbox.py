@@ -1,10 +1,12 @@
 """The audit outbox on real PostgreSQL: deferred events commit with their transaction (or not at all), are chained
 exactly once and in causal order, by concurrent chainers too; the chainer thread wakes on commit; the outbox
 refuses UPDATE; verification reports pending events and rows forged beyond the head; the pending probe reads the
-primary-key index, not the heap full of chained (deleted) rows."""
+primary-key index, not the heap full of chained (deleted) rows; an API process chains only with its own chainer on,
+and ``rff-service api``'s parent chains for the server processes it starts."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -188,3 +190,48 @@ def test_the_pending_probe_reads_the_index_not_the_chained_rows_vacuum_has_not_r
     with autocommit_connection(pg_settings) as conn:
         plan = "\n".join(conn.exec_driver_sql("EXPLAIN (ANALYZE, BUFFERS) " + statement, parameters).scalars())
     assert "audit_outbox_pkey" in plan and "Seq Scan" not in plan, plan
+
+
+def _pending_after(settings, timeout_s: float) -> int:  # type: ignore[no-untyped-def]
+    """The events left in the outbox once it is empty or ``timeout_s`` has passed."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with session_scope(settings) as s:
+            left = pending_count(s)
+        if left == 0 or time.monotonic() > deadline:
+            return left
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("own_chainer", [True, False])
+def test_an_api_process_chains_only_with_its_own_chainer_on(pg_settings, tenant_id, own_chainer: bool) -> None:  # type: ignore[no-untyped-def]
+    from test_api_support import TestClient
+
+    from service.api.app import create_app
+
+    chain_all(pg_settings)  # start from an empty outbox
+    settings = pg_settings.model_copy(update={"api_audit_chainer": own_chainer, "audit_chain_poll_s": 0.05})
+    with TestClient(create_app(settings, enqueue=lambda s, j: None)):  # the lifespan runs
+        _defer(settings, tenant_id, 1)  # what a request of this process queues (it wakes the chainer)
+        # Off, ~20 of its polls pass and none may chain it.
+        assert _pending_after(settings, 10 if own_chainer else 1) == (0 if own_chainer else 1)
+    chain_all(pg_settings)
+
+
+def test_chaining_here_chains_for_the_processes_it_starts_and_turns_theirs_off(pg_settings, tenant_id,  # type: ignore[no-untyped-def]
+                                                                                monkeypatch) -> None:
+    from service.api_server import CHAINER_ENV, chaining_here
+
+    chain_all(pg_settings)
+    monkeypatch.setenv("RFF_DATABASE_URL", pg_settings.resolved_database_url)
+    monkeypatch.setenv("RFF_AUDIT_CHAIN_POLL_S", "0.05")
+    monkeypatch.delenv(CHAINER_ENV, raising=False)
+    with chaining_here():
+        assert os.environ[CHAINER_ENV] == "false"  # what a spawned server process inherits
+        _defer(pg_settings, tenant_id, 2)  # as another process would: no wake-up here, only its polls find them
+        assert _pending_after(pg_settings, 10) == 0
+        _defer(pg_settings, tenant_id, 1, tag="last")  # queued just before the stop: the last round takes it
+    assert CHAINER_ENV not in os.environ
+    with session_scope(pg_settings) as s:
+        assert pending_count(s) == 0
+    assert ("test.deferred", "last0") in _chain_types(pg_settings) and _verify(pg_settings).ok
