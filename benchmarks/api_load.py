@@ -22,6 +22,9 @@ on Redis and on the embedded broker, and the API process's resident memory.
    outbox's chained rows, the idempotency keys' superseded versions).
    The same load against ``benchmarks/api_floor_app.py`` (the same route and body schema under the same server,
    doing no work) gives the framework floor on this machine: the table reports each run as a fraction of it.
+   With ``--baseline-ref REV``, each process count also runs the API of git revision ``REV`` (checked out in a
+   temporary worktree; it must share this tree's migrations), and the "vs REV" column is this tree's throughput
+   over its, the median of the rounds' ratios: the same machine and database, minutes apart, in every round.
    The floor and every configuration run in ``--rounds`` interleaved rounds (floor, 1, 2, 2 shared, floor, …):
    this machine's speed drifts by a third over minutes, and interleaving puts every configuration under each phase
    of it. The table gives each configuration's median round (with its latencies and its own round's floor) and
@@ -36,6 +39,7 @@ Goals (issue 4): ≥ 1000 req/s, p99 < 50 ms, API RSS ≤ 200 MB. Prints a table
 ``benchmarks/results/api_load.json``.
 
     python benchmarks/api_load.py [--seconds 10] [--warmup 3] [--connections 32[,16,...]] [--samples 10] [--rounds 3]
+                                  [--baseline-ref REV]
                                   [--workers 1,2] [--listeners reuseport,shared]
 """
 
@@ -154,9 +158,10 @@ def seed(settings: Any, n_traj: int, work: Path) -> tuple[str, list[str]]:
     return key, list(data.ids)
 
 
-def _audit_check(settings: Any) -> dict[str, Any]:
-    """After an API run: every accepted request's two events are chained, none is left in the outbox, and the
-    chain verifies."""
+def _audit_check(settings: Any, verify: bool = False) -> dict[str, Any]:
+    """After an API run: every accepted request's received event is chained and none is left in the outbox; with
+    ``verify``, the whole chain is recomputed too (once, after the last run: it grows with every run, and
+    recomputing it after each took minutes by the last rounds)."""
     from sqlalchemy import func, select
 
     from service.audit_log import pending_count, verify_chain
@@ -168,19 +173,43 @@ def _audit_check(settings: Any) -> dict[str, Any]:
         received = s.execute(select(func.count()).select_from(AuditEvent).where(
             AuditEvent.event_type == "deletion_request.received")).scalar_one()
         left = pending_count(s)
-        chain = verify_chain(s)
-    if received != requests or left or not chain.ok:
+        chain = verify_chain(s) if verify else None
+    if received != requests or left or (chain is not None and not chain.ok):
         raise RuntimeError(f"audit log incomplete after the load: {requests} requests, {received} received events "
-                           f"chained, {left} left in the outbox, chain ok: {chain.ok} ({chain.reason})")
-    return {"requests_in_db": requests, "audit_chain_ok": chain.ok, "audit_events_checked": chain.checked,
-            "outbox_left": left}
+                           f"chained, {left} left in the outbox"
+                           + ("" if chain is None else f", chain ok: {chain.ok} ({chain.reason})"))
+    out: dict[str, Any] = {"requests_in_db": requests, "outbox_left": left}
+    if chain is not None:
+        out.update(audit_chain_ok=chain.ok, audit_events_checked=chain.checked)
+    return out
 
 
-def _start_api(env: dict[str, str], port: int, workers: int, listener: str = "reuseport") -> subprocess.Popen[bytes]:
-    """The API as deployed (``rff-service api``), once every one of its processes listens and it answers."""
+def _worktree(ref: str, work: Path) -> Path:
+    """``ref`` checked out (detached) in a temporary git worktree, for a baseline run of older code against the
+    same database: it must share this tree's migrations (the schema is migrated once, by this tree)."""
+    path = work / "baseline"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), ref], check=True,
+                   capture_output=True, text=True)
+    theirs = sorted(p.name for p in (path / "migrations" / "versions").glob("*.py"))
+    ours = sorted(p.name for p in (ROOT / "migrations" / "versions").glob("*.py"))
+    if theirs != ours:
+        _remove_worktree(path)
+        raise SystemExit(f"--baseline-ref {ref}: its migrations differ from this tree's; it cannot share the database")
+    return path
+
+
+def _remove_worktree(path: Path) -> None:
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
+
+
+def _start_api(env: dict[str, str], port: int, workers: int, listener: str = "reuseport",
+               root: Path = ROOT) -> subprocess.Popen[bytes]:
+    """The API as deployed (``rff-service api``, from the tree at ``root``), once every one of its processes listens
+    and it answers."""
     proc = subprocess.Popen([sys.executable, "-m", "service.api_server", "--host", "127.0.0.1", "--port", str(port),
                              "--workers", str(workers), "--listener", listener, "--log-level", "warning",
-                             "--no-access-log"], env={**env, "PYTHONPATH": str(ROOT)}, cwd=ROOT, start_new_session=True)
+                             "--no-access-log"], env={**env, "PYTHONPATH": str(root)}, cwd=root,
+                            start_new_session=True)
     listeners = workers if listener == "reuseport" and workers > 1 else 1
     try:
         wait_ready(f"http://127.0.0.1:{port}", proc, 60)
@@ -391,12 +420,31 @@ def _median_round(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return {**ordered[(len(ordered) - 1) // 2], "rounds": runs}
 
 
-def _configurations(workers: str, listeners: str) -> list[tuple[int, str]]:
-    """(server processes, listener) to run: one process has one listener; several run with each of ``listeners``."""
-    out: list[tuple[int, str]] = []
+def _configurations(workers: str, listeners: str, baseline_ref: str | None) -> list[tuple[int, str, str]]:
+    """(server processes, listener, code) to run: one process has one listener; several run with each of
+    ``listeners``; with ``baseline_ref``, each process count also runs that revision's code (its own listener).
+    ``code`` is ``HEAD`` (this tree) or the ref."""
+    out: list[tuple[int, str, str]] = []
     for w in (int(x) for x in workers.split(",")):
-        out += [(w, "reuseport")] if w == 1 else [(w, listener) for listener in listeners.split(",")]
+        out += [(w, "reuseport", "HEAD")] if w == 1 else [(w, listener, "HEAD") for listener in listeners.split(",")]
+        if baseline_ref:
+            out.append((w, "reuseport", baseline_ref))
     return out
+
+
+def _median_ratio(runs: list[dict[str, Any]], bases: list[dict[str, Any]]) -> tuple[float, list[float]]:
+    """The median over the rounds of each round's throughput ratio (the two ran back to back), and the ratios."""
+    ratios = sorted(a["requests_per_s"] / b["requests_per_s"] for a, b in zip(runs, bases, strict=True))
+    return ratios[(len(ratios) - 1) // 2], ratios
+
+
+def _ref_ratios(load: list[dict[str, Any]], ref: str) -> None:
+    """This tree's throughput over the baseline revision's with the same processes, listener and connections."""
+    base = {(r["uvicorn_workers"], r["connections"]): r for r in load if r["code"] == ref}
+    for r in load:
+        b = base.get((r["uvicorn_workers"], r["connections"]))
+        if r["code"] == "HEAD" and r["listener"] == "reuseport" and b is not None:
+            r["vs_ref"], r["vs_ref_rounds"] = _median_ratio(r["rounds"], b["rounds"])
 
 
 def _shared_ratios(load: list[dict[str, Any]]) -> None:
@@ -405,11 +453,8 @@ def _shared_ratios(load: list[dict[str, Any]]) -> None:
     shared = {(r["uvicorn_workers"], r["connections"]): r for r in load if r["listener"] == "shared"}
     for r in load:
         base = shared.get((r["uvicorn_workers"], r["connections"]))
-        if r["listener"] == "reuseport" and base is not None and r["uvicorn_workers"] > 1:
-            ratios = sorted(a["requests_per_s"] / b["requests_per_s"] for a, b in zip(r["rounds"], base["rounds"],
-                                                                                       strict=True))
-            r["vs_shared"] = ratios[(len(ratios) - 1) // 2]
-            r["vs_shared_rounds"] = ratios
+        if r["listener"] == "reuseport" and r["code"] == "HEAD" and base is not None and r["uvicorn_workers"] > 1:
+            r["vs_shared"], r["vs_shared_rounds"] = _median_ratio(r["rounds"], base["rounds"])
 
 
 def _spread(run: dict[str, Any]) -> str:
@@ -430,6 +475,9 @@ def main() -> int:
                         help="for several processes: reuseport (rff-service api's own listener per process) and/or "
                              "shared (uvicorn's one socket for all, the baseline)")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of every configuration")
+    parser.add_argument("--baseline-ref", default=None,
+                        help="a git revision whose API also runs, from a temporary worktree, with each process count "
+                             "(its own listener): the 'vs ref' column is this tree's throughput over its, per round")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "api_load.json"))
     args = parser.parse_args()
 
@@ -452,7 +500,10 @@ def main() -> int:
 
         migrate(settings)
         key, ids = seed(settings, args.trajectories, work)
-        configs = _configurations(args.workers, args.listeners)
+        configs = _configurations(args.workers, args.listeners, args.baseline_ref)
+        roots = {"HEAD": ROOT}
+        if args.baseline_ref:
+            roots[args.baseline_ref] = _worktree(args.baseline_ref, work)
         connections = [int(c) for c in args.connections.split(",")]
         rounds: list[dict[str, Any]] = []
         for _ in range(args.rounds):  # interleaved, so a drift of the machine's speed hits every configuration
@@ -466,16 +517,17 @@ def main() -> int:
                 finally:
                     _stop(floor_api)
                 round_floor.append(floor)
-                for workers, listener in configs:
+                for workers, listener, code in configs:
                     _vacuum(db_url)
                     port = _free_port()
-                    api = _start_api(env, port, workers, listener)
+                    api = _start_api(env, port, workers, listener, roots[code])
                     try:
                         # One process serves alone; several are the supervisor's spawned children.
                         servers = server_processes(api.pid) or [api.pid]
                         row = _load(port, key, ids, args.seconds, conns, work, args.warmup, servers)
                         mem = [_rss_mb(p) for p in _process_tree(api.pid)]
-                        row.update({"uvicorn_workers": workers, "listener": listener, "connections": conns,
+                        row.update({"uvicorn_workers": workers, "listener": listener, "code": code,
+                                    "connections": conns,
                                     "rss_mb_per_process": [round(m, 1) for m, _ in mem],
                                     "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem),
                                     "of_floor": row["requests_per_s"] / floor["requests_per_s"]})
@@ -488,6 +540,9 @@ def main() -> int:
                                       for i in range(len(connections))]
         results["load"] = [_median_round([r["load"][i] for r in rounds]) for i in range(len(rounds[0]["load"]))]
         _shared_ratios(results["load"])
+        if args.baseline_ref:
+            _ref_ratios(results["load"], args.baseline_ref)
+        results["audit_chain"] = _audit_check(settings, verify=True)
         _cancel_pending_jobs(settings)
         redis.Redis.from_url(REDIS_URL).flushdb()
         results["enqueue_to_start"]["redis"] = _enqueue_to_start(env, settings, args.samples, work)
@@ -503,26 +558,32 @@ def main() -> int:
 
         dispose_engines()
         _admin(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)')
+        if args.baseline_ref and (work / "baseline").exists():
+            _remove_worktree(work / "baseline")
         shutil.rmtree(work, ignore_errors=True)
 
-    rows = [{"connections": r["connections"], "uvicorn workers": r["uvicorn_workers"],
-             "listener": r["listener"] if r["uvicorn_workers"] > 1 else "", "generator": r["generator"],
+    ref = args.baseline_ref
+    rows = [{"connections": r["connections"], "API processes": r["uvicorn_workers"],
+             "listener": r["listener"] if r["uvicorn_workers"] > 1 else "", "code": r["code"],
+             "generator": r["generator"],
              "req/s": f"{r['requests_per_s']:.0f}", "rounds' req/s": _spread(r), "p50 ms": f"{r['p50_ms']:.1f}",
              "p99 ms": f"{r['p99_ms']:.1f}", "vs shared": f"{r['vs_shared']:.2f}×" if "vs_shared" in r else "",
+             **({f"vs {ref}": f"{r['vs_ref']:.2f}×" if "vs_ref" in r else ""} if ref else {}),
              "conns/process": "/".join(map(str, r["connections_per_process"])),
              "non-2xx": r["non_2xx"], "API RSS max MB": f"{r['rss_mb_max']:.0f}", "torch": r["torch_loaded"],
-             "of floor": f"{r['of_floor']:.1%}",
-             "audit chain": "ok" if all(x["audit_chain_ok"] for x in r["rounds"]) else "BAD"}
+             "of floor": f"{r['of_floor']:.1%}"}
             for r in results["load"]]
     for f in results["framework_floor"]:
-        rows.append({"connections": f["connections"], "uvicorn workers": "1 (floor: no work)", "listener": "",
-                     "generator": f["generator"], "req/s": f"{f['requests_per_s']:.0f}", "rounds' req/s": _spread(f),
-                     "p50 ms": f"{f['p50_ms']:.1f}", "p99 ms": f"{f['p99_ms']:.1f}", "vs shared": "",
-                     "conns/process": "",
-                     "non-2xx": f["non_2xx"], "API RSS max MB": "", "torch": "", "of floor": "100%",
-                     "audit chain": ""})
+        rows.append({"connections": f["connections"], "API processes": "1 (floor: no work)", "listener": "",
+                     "code": "", "generator": f["generator"], "req/s": f"{f['requests_per_s']:.0f}",
+                     "rounds' req/s": _spread(f), "p50 ms": f"{f['p50_ms']:.1f}", "p99 ms": f"{f['p99_ms']:.1f}",
+                     "vs shared": "", **({f"vs {ref}": ""} if ref else {}), "conns/process": "",
+                     "non-2xx": f["non_2xx"], "API RSS max MB": "", "torch": "", "of floor": "100%"})
+    chain = results["audit_chain"]
     print(format_table(rows, title=f"POST /v1/deletion-requests (PostgreSQL + Redis), median of {args.rounds} "
                                    "interleaved rounds"))
+    print(f"audit chain after every run: {chain['requests_in_db']} requests, all chained, "
+          f"{chain['audit_events_checked']} events verified: {'ok' if chain['audit_chain_ok'] else 'BAD'}")
     e = results["enqueue_to_start"]
     print(format_table([{"broker": k, "p50 ms": f"{v['p50_ms']:.0f}", "max ms": f"{v['max_ms']:.0f}",
                          "samples": v["samples"]} for k, v in e.items()], title="enqueue → start"))
