@@ -187,10 +187,8 @@ def insert_tables(db: Session | Connection, writes: Sequence[tuple[Table, Sequen
         names, full = with_defaults(table, rows)
         spec.append((table, names))
         params[f"rows_{i}"] = recordset_json(table, full, dialect)
-    if then is None:
-        db.execute(_recordset_inserts(tuple(spec)), params)
-    else:
-        db.execute(_recordset_inserts(tuple(spec), then[0]), {**params, **then[1]})
+    statement, then_params = then if then is not None else (None, {})
+    db.execute(_recordset_inserts(tuple(spec), statement), {**params, **then_params})
 
 
 def insert_rows(db: Session | Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:

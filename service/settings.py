@@ -122,7 +122,7 @@ class Settings(BaseSettings):
     request is never held."""
 
     intake_max_batch: int = Field(default=64, ge=1)
-    """At most this many deletion requests share one transaction."""
+    """At most this many deletion requests share one batch (its lookups and its one writing statement)."""
 
     api_audit_chainer: bool = True
     """Whether each API process runs its own audit chainer thread. ``rff-service api`` with several processes sets

@@ -424,7 +424,7 @@ def accept_batch(settings: Settings, items: Sequence[Intake]) -> list[Outcome]:
             if len(run) == 1:
                 _release(settings, items[run[0]])
                 raise
-            for i in run:  # isolate the request that broke the batch: each alone, in its own transaction
+            for i in run:  # isolate the request that broke the batch: each alone, with its own write
                 outcomes[i] = None
                 try:
                     with single_write_session(settings) as session:
