@@ -37,6 +37,7 @@ from service.api.common import enqueue_committed
 from service.api.deps import SECURITY_SCHEMES, AppState
 from service.api.gc_tuning import tune_gc
 from service.api.intake import Accepted, Intake, accept_batch, newly_accepted
+from service.api.json_body import openapi_request_body
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import PageTokenCodec
 from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
@@ -80,6 +81,7 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         return app.openapi_schema
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     _declare_security(doc)
+    _declare_json_bodies(doc)
     problem_ref = {"$ref": "#/components/schemas/ProblemDetails"}
     for operations in doc.get("paths", {}).values():
         for operation in operations.values():
@@ -99,7 +101,12 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
 
 
 def _authenticates(dependant: Dependant) -> bool:
-    return any(getattr(d.call, "authenticates", False) or _authenticates(d) for d in dependant.dependencies)
+    # A dependency made by service.api.deps.require, or an endpoint calling one itself (marked the same way).
+    return getattr(dependant.call, "authenticates", False) or any(_authenticates(d) for d in dependant.dependencies)
+
+
+def _api_routes() -> list[APIRoute]:
+    return [r for router in _ROUTERS for r in router.routes if isinstance(r, APIRoute)]
 
 
 def _declare_security(doc: dict[str, Any]) -> None:
@@ -107,12 +114,23 @@ def _declare_security(doc: dict[str, Any]) -> None:
     the requirement of either of them."""
     doc.setdefault("components", {})["securitySchemes"] = SECURITY_SCHEMES
     either = [{name: []} for name in SECURITY_SCHEMES]
-    for route in (r for router in _ROUTERS for r in router.routes):
-        if isinstance(route, APIRoute) and _authenticates(route.dependant):
+    for route in _api_routes():
+        if _authenticates(route.dependant):
             for method in route.methods:
                 operation = doc["paths"].get(route.path_format, {}).get(method.lower())
                 if operation is not None:
                     operation["security"] = either
+
+
+def _declare_json_bodies(doc: dict[str, Any]) -> None:
+    """The request body of each endpoint that validates its own (:mod:`service.api.json_body`), as FastAPI
+    declares a body parameter's."""
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    for route in _api_routes():
+        body = openapi_request_body(route.endpoint, schemas)
+        if body is not None:
+            for method in route.methods:
+                doc["paths"][route.path_format][method.lower()]["requestBody"] = body
 
 
 def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = None) -> FastAPI:

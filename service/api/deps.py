@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
@@ -43,6 +43,7 @@ __all__ = [
     "SessionDep",
     "SettingsDep",
     "StateDep",
+    "authenticates",
     "get_principal",
     "require",
 ]
@@ -173,8 +174,17 @@ def require(*scopes: str) -> Callable[[Request], Awaitable[Principal]]:
                                f"key has: {held}.", required_scopes=sorted({*scopes, "admin"}))
         return principal
 
-    check.authenticates = True  # type: ignore[attr-defined]
-    return check
+    return authenticates(check)
+
+
+E = TypeVar("E", bound=Callable[..., Any])
+
+
+def authenticates(call: E) -> E:
+    """Mark ``call`` as authenticating, for the OpenAPI document's security requirements: a :func:`require` check,
+    or an endpoint that awaits one itself instead of declaring it."""
+    call.authenticates = True  # type: ignore[attr-defined]
+    return call
 
 
 Reader = Annotated[Principal, Depends(require(*READ_SCOPES))]

@@ -267,7 +267,7 @@ def test_selector_names_behaviour_instead_of_ids(env) -> None:  # type: ignore[n
     ({"trajectory_ids": ["a"], "reason": "r", "method_config": {"x": "y" * 17000}}, "method_config", "bytes"),
     ({"trajectory_ids": ["a"], "reason": "r", "method_config": {"a": {"b": {"c": {"d": {"e": {"f": {}}}}}}}},
      "method_config", "deeper"),
-    ({"trajectory_ids": "a", "reason": "r"}, "trajectory_ids", "list"),
+    ({"trajectory_ids": "a", "reason": "r"}, "trajectory_ids", "valid array"),
 ], ids=["empty-ids", "empty-reason", "blank-reason", "long-reason", "extra-field", "bad-method", "neither",
         "both", "selector-extra", "empty-id", "big-config", "deep-config", "ids-not-a-list"])
 def test_validation_errors_name_the_field(bare, body, field, fragment) -> None:  # type: ignore[no-untyped-def]

@@ -9,9 +9,9 @@ problem *before* anything is written; what it checks and writes, and how request
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Header, Request
+from fastapi import APIRouter, Request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -21,9 +21,10 @@ from service.api.common import (
     job_ref,
     problems,
 )
-from service.api.deps import AppState, Auditor, PageDep, Reader, Requester, SessionDep, StateDep
+from service.api.deps import AppState, Auditor, PageDep, Reader, SessionDep, StateDep, authenticates, require
 from service.api.idempotent import respond
 from service.api.intake import LIST_CAP, ROUTE, Intake, too_many
+from service.api.json_body import declares_json_body, json_body
 from service.api.pagination import paginate
 from service.api.schemas import (
     CertificateOut,
@@ -48,29 +49,39 @@ __all__ = ["LIST_CAP", "overall_status", "router"]
 
 router = APIRouter(prefix="/v1/deletion-requests", tags=["deletion requests"])
 
+_requester = require("requester")
+
+_IDEMPOTENCY_KEY_PARAMETER = {
+    "name": "Idempotency-Key", "in": "header", "required": False,
+    "schema": {"type": "string", "maxLength": idempotency.MAX_KEY_LENGTH},
+    "description": "Makes retries safe (≤ 255 characters); the same key with another body answers 422."}
+
+
 @router.post("", status_code=202, response_model=DeletionRequestAccepted, operation_id="createDeletionRequest",
              summary="Ask for trajectories to be forgotten (202 + Location of the first job)",
              responses={**problems(400, 401, 403, 409, 413, 422),
                         202: {"headers": {"Location": {"description": "The first job of the request",
                                                        "schema": {"type": "string"}},
                                           "Idempotent-Replayed": {"description": "'true' on a replay",
-                                                                  "schema": {"type": "string"}}}}})
-async def create_deletion_request(
-    body: DeletionRequestCreate, principal: Requester, request: Request,
-    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key",
-                                                  description="Makes retries safe (≤ 255 characters); the same "
-                                                              "key with another body answers 422.")] = None,
-) -> Any:
-    # async: nothing here blocks; the work runs in the process's intake batches (service.api.intake). The app state
-    # is read from the request, not a dependency: each dependency costs FastAPI a node to solve per request.
+                                                                  "schema": {"type": "string"}}}}},
+             openapi_extra={"parameters": [_IDEMPOTENCY_KEY_PARAMETER]})
+@authenticates
+@declares_json_body(DeletionRequestCreate)
+async def create_deletion_request(request: Request) -> Any:
+    # The busiest route takes only the request: the caller, the body and the key are read here, not declared as
+    # FastAPI parameters, whose per-request solving was about a quarter of the event loop's work per request
+    # (service.api.json_body raises the validation errors FastAPI would). async: nothing here blocks; the work runs
+    # in the process's intake batches (service.api.intake).
     state: AppState = request.app.state.rff
-    key = idempotency.parse_key(idempotency_key)
+    principal = await _requester(request)
+    body = await json_body(request, DeletionRequestCreate)
+    key = idempotency.parse_key(request.headers.get("idempotency-key"))
     settings = state.settings
     if body.trajectory_ids is not None and len(body.trajectory_ids) > settings.max_trajectory_ids:
         raise too_many(len(body.trajectory_ids), settings.max_trajectory_ids, "got")
     fp = "" if key is None else idempotency.fingerprint(ROUTE, body.model_dump(mode="json", exclude_unset=True))
     outcome = await state.intake.run(
-        Intake(principal=principal, body=body, key=key, instance=request.url.path, fingerprint=fp))
+        Intake(principal=principal, body=body, key=key, instance=request.scope["path"], fingerprint=fp))
     return respond(outcome.response, replayed=outcome.replayed)
 
 
