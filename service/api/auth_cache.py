@@ -6,14 +6,22 @@ presented key (the key itself is not kept). Revoking a key through this process 
 revoked through *another* API process stops working here within ``auth_cache_s`` — the trade this cache makes,
 as a signed-token scheme would with its expiry. ``auth_cache_s = 0`` turns the cache off (every request checks
 the database). Unknown or bad keys are never cached, so a key created elsewhere works at once.
+
+**One lookup per key at a time** (:meth:`AuthCache.get_or_load`): under load, a hot key's entry expiring sent
+every request that arrived before the first lookup finished to its own thread-pool hop and query (12 at a time per
+process at 24 connections, every ``auth_cache_s``); they now wait for the first one's. A lookup that began before
+:meth:`AuthCache.forget_key` is not cached, and a request after it starts a lookup of its own. With
+``auth_cache_s = 0`` every request still does its own lookup.
 """
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Awaitable, Callable
 
 from service.auth import Principal
 
@@ -26,6 +34,8 @@ class AuthCache:
         self.max_entries = max_entries
         self._entries: OrderedDict[bytes, tuple[Principal, float]] = OrderedDict()
         self._lock = threading.Lock()
+        self._loading: dict[bytes, asyncio.Future[Principal | None]] = {}
+        self._generation = 0  # bumped by forget_key: a lookup begun before it is not cached
 
     @staticmethod
     def _digest(raw_key: str) -> bytes:
@@ -47,15 +57,47 @@ class AuthCache:
     def put(self, raw_key: str, principal: Principal) -> None:
         if self.ttl_s <= 0:
             return
+        with self._lock:
+            self._store(self._digest(raw_key), principal)
+
+    def _store(self, digest: bytes, principal: Principal) -> None:
+        # Under self._lock.
+        self._entries[digest] = (principal, time.monotonic() + self.ttl_s)
+        self._entries.move_to_end(digest)
+        while len(self._entries) > self.max_entries:
+            self._entries.popitem(last=False)
+
+    async def get_or_load(self, raw_key: str, load: Callable[[], Awaitable[Principal | None]]) -> Principal | None:
+        """The principal cached for ``raw_key``, else the result of ``await load()`` (cached when not None), one
+        ``load`` per key at a time: callers that miss meanwhile wait for it. Call from the event loop."""
+        hit = self.get(raw_key)
+        if hit is not None or self.ttl_s <= 0:
+            return hit if hit is not None else await load()
         digest = self._digest(raw_key)
         with self._lock:
-            self._entries[digest] = (principal, time.monotonic() + self.ttl_s)
-            self._entries.move_to_end(digest)
-            while len(self._entries) > self.max_entries:
-                self._entries.popitem(last=False)
+            pending = self._loading.get(digest)
+            if pending is None:
+                pending = self._loading[digest] = asyncio.ensure_future(self._load(digest, load, self._generation))
+        # Shielded: a caller that gives up (its client went away) does not cancel the others' lookup.
+        return await asyncio.shield(pending)
+
+    async def _load(self, digest: bytes, load: Callable[[], Awaitable[Principal | None]],
+                    generation: int) -> Principal | None:
+        try:
+            principal = await load()
+        finally:
+            with self._lock:
+                if self._loading.get(digest) is asyncio.current_task():
+                    del self._loading[digest]
+        with self._lock:
+            if principal is not None and generation == self._generation:
+                self._store(digest, principal)
+        return principal
 
     def forget_key(self, key_id: str) -> None:
         """Drop every entry of the key ``key_id`` (it was revoked)."""
         with self._lock:
             for digest in [d for d, (p, _) in self._entries.items() if p.key_id == key_id]:
                 del self._entries[digest]
+            self._generation += 1
+            self._loading.clear()  # later callers look the key up afresh

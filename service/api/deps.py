@@ -138,11 +138,7 @@ async def get_principal(request: Request) -> Principal:
                   if authorization else "No API key: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'.")
         raise ProblemError(401, "unauthenticated", detail, headers=_CHALLENGE)
     raw = raw.strip()
-    principal = state.auth_cache.get(raw)
-    if principal is None:
-        principal = await run_in_threadpool(_authenticate, state.settings, raw)
-        if principal is not None:
-            state.auth_cache.put(raw, principal)
+    principal = await state.auth_cache.get_or_load(raw, lambda: run_in_threadpool(_authenticate, state.settings, raw))
     if principal is None:
         raise ProblemError(401, "unauthenticated", "The API key is malformed, unknown or revoked.",
                            headers={"WWW-Authenticate": 'Bearer realm="rff", error="invalid_token"'})

@@ -3,6 +3,7 @@ once, one through another process within ``auth_cache_s``, and ``auth_cache_s = 
 
 from __future__ import annotations
 
+import asyncio
 import time
 
 from test_api_support import make_client, make_tenant
@@ -32,6 +33,82 @@ def test_a_zero_ttl_caches_nothing_and_the_size_is_bounded() -> None:
     for i in range(3):
         small.put(f"key-{i}", Principal(key_id=f"k{i}", tenant_id="t", scopes=frozenset()))
     assert small.get("key-0") is None and small.get("key-2") is not None  # the oldest went first
+
+
+class _Lookup:
+    """A key lookup that takes ``delay_s``, counting its calls; ``answers`` pops one result (or exception) per call."""
+
+    def __init__(self, *answers: Principal | Exception | None, delay_s: float = 0.05) -> None:
+        self.answers = list(answers)
+        self.calls = 0
+        self.delay_s = delay_s
+
+    async def __call__(self) -> Principal | None:
+        self.calls += 1
+        answer = self.answers.pop(0)
+        await asyncio.sleep(self.delay_s)
+        if isinstance(answer, Exception):
+            raise answer
+        return answer
+
+
+def test_callers_that_miss_together_share_one_lookup() -> None:
+    async def scenario() -> None:
+        cache, lookup = AuthCache(60), _Lookup(P)
+        got = await asyncio.gather(*(cache.get_or_load("rff_a_secret", lookup) for _ in range(12)))
+        assert got == [P] * 12 and lookup.calls == 1
+        assert cache.get("rff_a_secret") == P  # and the result is cached
+        assert await cache.get_or_load("rff_a_secret", lookup) == P and lookup.calls == 1
+
+    asyncio.run(scenario())
+
+
+def test_a_bad_key_or_a_failed_lookup_is_shared_but_not_kept() -> None:
+    async def scenario() -> None:
+        cache, lookup = AuthCache(60), _Lookup(None, RuntimeError("database away"), P)
+        assert await asyncio.gather(*(cache.get_or_load("k", lookup) for _ in range(3))) == [None] * 3
+        failed = await asyncio.gather(*(cache.get_or_load("k", lookup) for _ in range(3)), return_exceptions=True)
+        assert [str(e) for e in failed] == ["database away"] * 3
+        assert lookup.calls == 2 and cache.get("k") is None
+        assert await cache.get_or_load("k", lookup) == P and lookup.calls == 3
+
+    asyncio.run(scenario())
+
+
+def test_a_lookup_begun_before_a_revocation_is_not_cached_nor_joined_after_it() -> None:
+    async def scenario() -> None:
+        cache, lookup = AuthCache(60), _Lookup(P, None, delay_s=0.1)
+        before = asyncio.ensure_future(cache.get_or_load("rff_a_secret", lookup))
+        await asyncio.sleep(0.02)
+        cache.forget_key("k1")  # revoked while the first lookup runs
+        after = await cache.get_or_load("rff_a_secret", lookup)
+        assert after is None and lookup.calls == 2  # its own lookup, which sees the revocation
+        assert await before == P  # the caller that came before the revocation gets what it looked up
+        assert cache.get("rff_a_secret") is None
+
+    asyncio.run(scenario())
+
+
+def test_a_caller_giving_up_does_not_cancel_the_others_lookup() -> None:
+    async def scenario() -> None:
+        cache, lookup = AuthCache(60), _Lookup(P, delay_s=0.1)
+        first = asyncio.ensure_future(cache.get_or_load("k", lookup))
+        await asyncio.sleep(0.01)
+        second = asyncio.ensure_future(cache.get_or_load("k", lookup))
+        await asyncio.sleep(0.01)
+        first.cancel()
+        assert await second == P and lookup.calls == 1 and first.cancelled()
+
+    asyncio.run(scenario())
+
+
+def test_without_a_ttl_every_caller_looks_up() -> None:
+    async def scenario() -> None:
+        cache, lookup = AuthCache(0), _Lookup(P, P, P)
+        assert await asyncio.gather(*(cache.get_or_load("k", lookup) for _ in range(3))) == [P] * 3
+        assert lookup.calls == 3
+
+    asyncio.run(scenario())
 
 
 def _revoke_elsewhere(settings, ttl: float):  # type: ignore[no-untyped-def]
