@@ -27,8 +27,11 @@ on Redis and on the embedded broker, and the API process's resident memory.
    over its, the median of the rounds' ratios: the same machine and database, minutes apart, in every round.
    The floor and every configuration run in ``--rounds`` interleaved rounds (floor, 1, 2, 2 shared, floor, …):
    this machine's speed drifts by a third over minutes, and interleaving puts every configuration under each phase
-   of it. The table gives each configuration's median round (with its latencies and its own round's floor) and
-   the range over the rounds; the JSON keeps every round.
+   of it. On every other round the configurations of one process count run in reverse order, so that none is
+   always the first after the floor (the first API run on a fresh database was the slowest here: PostgreSQL
+   spent 1.6 ms of CPU per request in it against 0.7 in the runs after). The table gives each configuration's
+   median round (with its latencies and its own round's floor) and the range over the rounds; the JSON keeps every
+   round, each run with its ``run_position`` after the floor.
 3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
 4. Enqueue-to-start: a real worker (``celery -A worker.app worker``) on Redis and on the embedded
    ``sqla+sqlite`` broker; ``--samples`` jobs are enqueued one at a time and the latency is the job row's
@@ -432,6 +435,18 @@ def _configurations(workers: str, listeners: str, baseline_ref: str | None) -> l
     return out
 
 
+def _run_order(configs: list[tuple[int, str, str]], round_index: int) -> list[int]:
+    """The indices of ``configs`` in the order round ``round_index`` runs them: as listed, except that on odd
+    rounds those of each process count go in reverse."""
+    order = list(range(len(configs)))
+    if round_index % 2 == 0:
+        return order
+    out: list[int] = []
+    for workers in dict.fromkeys(c[0] for c in configs):
+        out += reversed([i for i in order if configs[i][0] == workers])
+    return out
+
+
 def _median_ratio(runs: list[dict[str, Any]], bases: list[dict[str, Any]]) -> tuple[float, list[float]]:
     """The median over the rounds of each round's throughput ratio (the two ran back to back), and the ratios."""
     ratios = sorted(a["requests_per_s"] / b["requests_per_s"] for a, b in zip(runs, bases, strict=True))
@@ -506,8 +521,9 @@ def main() -> int:
             roots[args.baseline_ref] = _worktree(args.baseline_ref, work)
         connections = [int(c) for c in args.connections.split(",")]
         rounds: list[dict[str, Any]] = []
-        for _ in range(args.rounds):  # interleaved, so a drift of the machine's speed hits every configuration
-            round_floor, round_rows = [], []
+        for round_index in range(args.rounds):  # interleaved: a drift of the machine's speed hits every configuration
+            round_floor: list[dict[str, Any]] = []
+            round_rows: list[dict[str, Any] | None] = [None] * (len(configs) * len(connections))
             for conns in connections:
                 port = _free_port()
                 floor_api = _start_floor(env, port)
@@ -517,7 +533,8 @@ def main() -> int:
                 finally:
                     _stop(floor_api)
                 round_floor.append(floor)
-                for workers, listener, code in configs:
+                for position, index in enumerate(_run_order(configs, round_index)):
+                    workers, listener, code = configs[index]
                     _vacuum(db_url)
                     port = _free_port()
                     api = _start_api(env, port, workers, listener, roots[code])
@@ -527,14 +544,14 @@ def main() -> int:
                         row = _load(port, key, ids, args.seconds, conns, work, args.warmup, servers)
                         mem = [_rss_mb(p) for p in _process_tree(api.pid)]
                         row.update({"uvicorn_workers": workers, "listener": listener, "code": code,
-                                    "connections": conns,
+                                    "connections": conns, "run_position": position,
                                     "rss_mb_per_process": [round(m, 1) for m, _ in mem],
                                     "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem),
                                     "of_floor": row["requests_per_s"] / floor["requests_per_s"]})
                     finally:
                         _stop(api)
                     row.update(_audit_check(settings))
-                    round_rows.append(row)
+                    round_rows[connections.index(conns) * len(configs) + index] = row
             rounds.append({"framework_floor": round_floor, "load": round_rows})
         results["framework_floor"] = [_median_round([r["framework_floor"][i] for r in rounds])
                                       for i in range(len(connections))]
