@@ -27,11 +27,12 @@ on Redis and on the embedded broker, and the API process's resident memory.
    over its, the median of the rounds' ratios: the same machine and database, minutes apart, in every round.
    The floor and every configuration run in ``--rounds`` interleaved rounds (floor, 1, 2, 2 shared, floor, …):
    this machine's speed drifts by a third over minutes, and interleaving puts every configuration under each phase
-   of it. On every other round the configurations of one process count run in reverse order, so that none is
-   always the first after the floor (the first API run on a fresh database was the slowest here: PostgreSQL
-   spent 1.6 ms of CPU per request in it against 0.7 in the runs after). The table gives each configuration's
-   median round (with its latencies and its own round's floor) and the range over the rounds; the JSON keeps every
-   round, each run with its ``run_position`` after the floor.
+   of it. The first API run on a fresh database was much the slowest here (PostgreSQL spent 1.4–1.7 ms of CPU per
+   request in it against 0.7 in the runs after, whichever code ran first), so one run of the first configuration
+   goes before the rounds, its figures kept apart (``first_run`` in the JSON); and on every other round the
+   configurations of one process count run in reverse order, so that none is always first after the floor. The
+   table gives each configuration's median round (with its latencies and its own round's floor) and the range over
+   the rounds; the JSON keeps every round, each run with its ``run_position`` after the floor.
 3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
 4. Enqueue-to-start: a real worker (``celery -A worker.app worker``) on Redis and on the embedded
    ``sqla+sqlite`` broker; ``--samples`` jobs are enqueued one at a time and the latency is the job row's
@@ -520,6 +521,27 @@ def main() -> int:
         if args.baseline_ref:
             roots[args.baseline_ref] = _worktree(args.baseline_ref, work)
         connections = [int(c) for c in args.connections.split(",")]
+
+        def run(config: tuple[int, str, str], conns: int) -> dict[str, Any]:
+            workers, listener, code = config
+            _vacuum(db_url)
+            port = _free_port()
+            api = _start_api(env, port, workers, listener, roots[code])
+            try:
+                # One process serves alone; several are the supervisor's spawned children.
+                servers = server_processes(api.pid) or [api.pid]
+                row = _load(port, key, ids, args.seconds, conns, work, args.warmup, servers)
+                mem = [_rss_mb(p) for p in _process_tree(api.pid)]
+                row.update({"uvicorn_workers": workers, "listener": listener, "code": code, "connections": conns,
+                            "rss_mb_per_process": [round(m, 1) for m, _ in mem],
+                            "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem)})
+            finally:
+                _stop(api)
+            row.update(_audit_check(settings))
+            return row
+
+        # Kept apart: the first API run on a fresh database was much the slowest (see the module docstring).
+        results["first_run"] = run(configs[0], connections[0])
         rounds: list[dict[str, Any]] = []
         for round_index in range(args.rounds):  # interleaved: a drift of the machine's speed hits every configuration
             round_floor: list[dict[str, Any]] = []
@@ -534,23 +556,8 @@ def main() -> int:
                     _stop(floor_api)
                 round_floor.append(floor)
                 for position, index in enumerate(_run_order(configs, round_index)):
-                    workers, listener, code = configs[index]
-                    _vacuum(db_url)
-                    port = _free_port()
-                    api = _start_api(env, port, workers, listener, roots[code])
-                    try:
-                        # One process serves alone; several are the supervisor's spawned children.
-                        servers = server_processes(api.pid) or [api.pid]
-                        row = _load(port, key, ids, args.seconds, conns, work, args.warmup, servers)
-                        mem = [_rss_mb(p) for p in _process_tree(api.pid)]
-                        row.update({"uvicorn_workers": workers, "listener": listener, "code": code,
-                                    "connections": conns, "run_position": position,
-                                    "rss_mb_per_process": [round(m, 1) for m, _ in mem],
-                                    "rss_mb_max": max(m for m, _ in mem), "torch_loaded": any(t for _, t in mem),
-                                    "of_floor": row["requests_per_s"] / floor["requests_per_s"]})
-                    finally:
-                        _stop(api)
-                    row.update(_audit_check(settings))
+                    row = run(configs[index], conns)
+                    row.update(run_position=position, of_floor=row["requests_per_s"] / floor["requests_per_s"])
                     round_rows[connections.index(conns) * len(configs) + index] = row
             rounds.append({"framework_floor": round_floor, "load": round_rows})
         results["framework_floor"] = [_median_round([r["framework_floor"][i] for r in rounds])

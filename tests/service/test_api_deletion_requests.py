@@ -313,6 +313,15 @@ def test_malformed_json_is_400(bare) -> None:  # type: ignore[no-untyped-def]
     assert body["type"] == "/problems/malformed-json" and "not valid JSON" in body["detail"]
 
 
+def test_the_caller_is_checked_before_the_body_is_read(bare) -> None:  # type: ignore[no-untyped-def]
+    malformed = {"content": b'{"trajectory_ids": [', "headers": {"Content-Type": "application/json"}}
+    anonymous = _problem(bare["client"].post("/v1/deletion-requests", **malformed), 401)
+    assert anonymous["type"] == "/problems/unauthenticated"
+    auditor = {**malformed["headers"], **bare["tenant"].headers("auditor")}
+    r = bare["client"].post("/v1/deletion-requests", content=malformed["content"], headers=auditor)
+    assert _problem(r, 403)["required_scopes"] == ["admin", "requester"]
+
+
 def test_enqueue_failure_still_accepts_and_leaves_the_job_for_the_sweeper(db, tmp_path) -> None:  # type: ignore[no-untyped-def]
     client, recorder = make_client(db, Recorder(fail=True))
     tenant = make_tenant(db)

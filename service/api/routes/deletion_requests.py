@@ -70,8 +70,10 @@ _IDEMPOTENCY_KEY_PARAMETER = {
 async def create_deletion_request(request: Request) -> Any:
     # The busiest route takes only the request: the caller, the body and the key are read here, not declared as
     # FastAPI parameters, whose per-request solving was about a quarter of the event loop's work per request
-    # (service.api.json_body raises the validation errors FastAPI would). async: nothing here blocks; the work runs
-    # in the process's intake batches (service.api.intake).
+    # (service.api.json_body raises the validation errors FastAPI would). The caller is checked before the body is
+    # read, so an unauthenticated caller learns nothing about its body (FastAPI parsed the JSON first: a malformed
+    # body answered 400 before the 401). async: nothing here blocks; the work runs in the process's intake batches
+    # (service.api.intake).
     state: AppState = request.app.state.rff
     principal = await _requester(request)
     body = await json_body(request, DeletionRequestCreate)
