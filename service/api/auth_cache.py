@@ -34,7 +34,9 @@ class AuthCache:
         self.max_entries = max_entries
         self._entries: OrderedDict[bytes, tuple[Principal, float]] = OrderedDict()
         self._lock = threading.Lock()
-        self._loading: dict[bytes, asyncio.Future[Principal | None]] = {}
+        # Per event loop: a task can be awaited only from its own (a test client runs each request in a loop of its
+        # own; uvicorn has one per process).
+        self._loading: dict[tuple[asyncio.AbstractEventLoop, bytes], asyncio.Task[Principal | None]] = {}
         self._generation = 0  # bumped by forget_key: a lookup begun before it is not cached
 
     @staticmethod
@@ -69,29 +71,30 @@ class AuthCache:
 
     async def get_or_load(self, raw_key: str, load: Callable[[], Awaitable[Principal | None]]) -> Principal | None:
         """The principal cached for ``raw_key``, else the result of ``await load()`` (cached when not None), one
-        ``load`` per key at a time: callers that miss meanwhile wait for it. Call from the event loop."""
+        ``load`` per key and event loop at a time: callers that miss meanwhile wait for it."""
         hit = self.get(raw_key)
         if hit is not None or self.ttl_s <= 0:
             return hit if hit is not None else await load()
         digest = self._digest(raw_key)
+        slot = (asyncio.get_running_loop(), digest)
         with self._lock:
-            pending = self._loading.get(digest)
+            pending = self._loading.get(slot)
             if pending is None:
-                pending = self._loading[digest] = asyncio.ensure_future(self._load(digest, load, self._generation))
+                pending = self._loading[slot] = asyncio.ensure_future(self._load(slot, load, self._generation))
         # Shielded: a caller that gives up (its client went away) does not cancel the others' lookup.
         return await asyncio.shield(pending)
 
-    async def _load(self, digest: bytes, load: Callable[[], Awaitable[Principal | None]],
-                    generation: int) -> Principal | None:
+    async def _load(self, slot: tuple[asyncio.AbstractEventLoop, bytes],
+                    load: Callable[[], Awaitable[Principal | None]], generation: int) -> Principal | None:
         try:
             principal = await load()
         finally:
             with self._lock:
-                if self._loading.get(digest) is asyncio.current_task():
-                    del self._loading[digest]
+                if self._loading.get(slot) is asyncio.current_task():
+                    del self._loading[slot]
         with self._lock:
             if principal is not None and generation == self._generation:
-                self._store(digest, principal)
+                self._store(slot[1], principal)
         return principal
 
     def forget_key(self, key_id: str) -> None:

@@ -102,6 +102,31 @@ def test_a_caller_giving_up_does_not_cancel_the_others_lookup() -> None:
     asyncio.run(scenario())
 
 
+def test_callers_on_different_event_loops_each_get_an_answer() -> None:
+    # A test client runs each request in an event loop of its own: a lookup is shared only within its loop.
+    import threading
+
+    cache, results, errors = AuthCache(60), [], []
+    started = threading.Barrier(2)
+
+    async def one() -> None:
+        started.wait()
+        results.append(await cache.get_or_load("k", _Lookup(P, delay_s=0.1)))
+
+    def in_own_loop() -> None:
+        try:
+            asyncio.run(one())
+        except Exception as exc:  # what a loop-bound shared lookup raised ("attached to a different loop")
+            errors.append(exc)
+
+    threads = [threading.Thread(target=in_own_loop) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and results == [P, P]
+
+
 def test_without_a_ttl_every_caller_looks_up() -> None:
     async def scenario() -> None:
         cache, lookup = AuthCache(0), _Lookup(P, P, P)
