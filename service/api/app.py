@@ -23,7 +23,7 @@ chains in its parent process when it runs several), and the deletion-request int
 from __future__ import annotations
 
 import threading
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Iterator, Sequence
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -109,6 +109,14 @@ def _api_routes() -> list[APIRoute]:
     return [r for router in _ROUTERS for r in router.routes if isinstance(r, APIRoute)]
 
 
+def _operations(doc: dict[str, Any], route: APIRoute) -> Iterator[dict[str, Any]]:
+    """The document's operations of ``route`` (none for a route left out of the schema)."""
+    for method in route.methods:
+        operation = doc["paths"].get(route.path_format, {}).get(method.lower())
+        if operation is not None:
+            yield operation
+
+
 def _declare_security(doc: dict[str, Any]) -> None:
     """The security schemes, and on each operation whose route authenticates (:func:`service.api.deps.require`)
     the requirement of either of them."""
@@ -116,10 +124,8 @@ def _declare_security(doc: dict[str, Any]) -> None:
     either = [{name: []} for name in SECURITY_SCHEMES]
     for route in _api_routes():
         if _authenticates(route.dependant):
-            for method in route.methods:
-                operation = doc["paths"].get(route.path_format, {}).get(method.lower())
-                if operation is not None:
-                    operation["security"] = either
+            for operation in _operations(doc, route):
+                operation["security"] = either
 
 
 def _declare_json_bodies(doc: dict[str, Any]) -> None:
@@ -129,8 +135,8 @@ def _declare_json_bodies(doc: dict[str, Any]) -> None:
     for route in _api_routes():
         body = openapi_request_body(route.endpoint, schemas)
         if body is not None:
-            for method in route.methods:
-                doc["paths"][route.path_format][method.lower()]["requestBody"] = body
+            for operation in _operations(doc, route):
+                operation["requestBody"] = body
 
 
 def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = None) -> FastAPI:

@@ -73,8 +73,10 @@ class AuthCache:
         """The principal cached for ``raw_key``, else the result of ``await load()`` (cached when not None), one
         ``load`` per key and event loop at a time: callers that miss meanwhile wait for it."""
         hit = self.get(raw_key)
-        if hit is not None or self.ttl_s <= 0:
-            return hit if hit is not None else await load()
+        if hit is not None:
+            return hit
+        if self.ttl_s <= 0:
+            return await load()
         digest = self._digest(raw_key)
         slot = (asyncio.get_running_loop(), digest)
         with self._lock:

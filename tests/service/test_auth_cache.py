@@ -4,6 +4,7 @@ once, one through another process within ``auth_cache_s``, and ``auth_cache_s = 
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 
 from test_api_support import make_client, make_tenant
@@ -104,8 +105,6 @@ def test_a_caller_giving_up_does_not_cancel_the_others_lookup() -> None:
 
 def test_callers_on_different_event_loops_each_get_an_answer() -> None:
     # A test client runs each request in an event loop of its own: a lookup is shared only within its loop.
-    import threading
-
     cache, results, errors = AuthCache(60), [], []
     started = threading.Barrier(2)
 
