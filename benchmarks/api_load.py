@@ -63,6 +63,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -454,23 +455,15 @@ def _median_ratio(runs: list[dict[str, Any]], bases: list[dict[str, Any]]) -> tu
     return ratios[(len(ratios) - 1) // 2], ratios
 
 
-def _ref_ratios(load: list[dict[str, Any]], ref: str) -> None:
-    """This tree's throughput over the baseline revision's with the same processes, listener and connections."""
-    base = {(r["uvicorn_workers"], r["connections"]): r for r in load if r["code"] == ref}
+def _paired_ratios(load: list[dict[str, Any]], is_base: Callable[[dict[str, Any]], bool], name: str) -> None:
+    """Each of this tree's SO_REUSEPORT configurations' throughput over the base's (``is_base``) with the same
+    processes and connections, round by round (the two ran in the same round), as the median of the rounds' ratios
+    (``name``) and the ratios (``name_rounds``)."""
+    bases = {(r["uvicorn_workers"], r["connections"]): r for r in load if is_base(r)}
     for r in load:
-        b = base.get((r["uvicorn_workers"], r["connections"]))
-        if r["code"] == "HEAD" and r["listener"] == "reuseport" and b is not None:
-            r["vs_ref"], r["vs_ref_rounds"] = _median_ratio(r["rounds"], b["rounds"])
-
-
-def _shared_ratios(load: list[dict[str, Any]]) -> None:
-    """Each SO_REUSEPORT configuration's throughput over the shared socket's with the same processes and
-    connections, round by round (the two ran back to back), as the median of the rounds' ratios."""
-    shared = {(r["uvicorn_workers"], r["connections"]): r for r in load if r["listener"] == "shared"}
-    for r in load:
-        base = shared.get((r["uvicorn_workers"], r["connections"]))
-        if r["listener"] == "reuseport" and r["code"] == "HEAD" and base is not None and r["uvicorn_workers"] > 1:
-            r["vs_shared"], r["vs_shared_rounds"] = _median_ratio(r["rounds"], base["rounds"])
+        base = bases.get((r["uvicorn_workers"], r["connections"]))
+        if base is not None and r["code"] == "HEAD" and r["listener"] == "reuseport":
+            r[name], r[f"{name}_rounds"] = _median_ratio(r["rounds"], base["rounds"])
 
 
 def _spread(run: dict[str, Any]) -> str:
@@ -546,7 +539,7 @@ def main() -> int:
         for round_index in range(args.rounds):  # interleaved: a drift of the machine's speed hits every configuration
             round_floor: list[dict[str, Any]] = []
             round_rows: list[dict[str, Any] | None] = [None] * (len(configs) * len(connections))
-            for conns in connections:
+            for c, conns in enumerate(connections):
                 port = _free_port()
                 floor_api = _start_floor(env, port)
                 try:
@@ -558,14 +551,15 @@ def main() -> int:
                 for position, index in enumerate(_run_order(configs, round_index)):
                     row = run(configs[index], conns)
                     row.update(run_position=position, of_floor=row["requests_per_s"] / floor["requests_per_s"])
-                    round_rows[connections.index(conns) * len(configs) + index] = row
+                    round_rows[c * len(configs) + index] = row
             rounds.append({"framework_floor": round_floor, "load": round_rows})
         results["framework_floor"] = [_median_round([r["framework_floor"][i] for r in rounds])
                                       for i in range(len(connections))]
         results["load"] = [_median_round([r["load"][i] for r in rounds]) for i in range(len(rounds[0]["load"]))]
-        _shared_ratios(results["load"])
+        # Against uvicorn's shared socket (several processes only), and against the baseline revision.
+        _paired_ratios(results["load"], lambda r: r["listener"] == "shared", "vs_shared")
         if args.baseline_ref:
-            _ref_ratios(results["load"], args.baseline_ref)
+            _paired_ratios(results["load"], lambda r: r["code"] == args.baseline_ref, "vs_ref")
         results["audit_chain"] = _audit_check(settings, verify=True)
         _cancel_pending_jobs(settings)
         redis.Redis.from_url(REDIS_URL).flushdb()
