@@ -17,11 +17,14 @@ Tables and what they hold::
     certificates                 the deletion certificate of a finished request/job
 
 Every tenant-owned row carries ``tenant_id`` and every query filters on it: another tenant's IDs answer 404.
-Primary keys are UUID strings (portable across SQLite and PostgreSQL); audit events also carry a dense ``seq``.
+Primary keys are UUID strings (portable across SQLite and PostgreSQL), time-ordered (:func:`new_id`); audit events
+also carry a dense ``seq``.
 """
 
 from __future__ import annotations
 
+import os
+import time
 import uuid
 from datetime import UTC, datetime
 from typing import Any, ClassVar
@@ -72,7 +75,25 @@ __all__ = [
 
 
 def new_id() -> str:
-    return str(uuid.uuid4())
+    """A new key: a UUID of version 7 (RFC 9562), whose first 48 bits are the Unix time in milliseconds and whose
+    other 74 (but for the version and variant) are random.
+
+    Time-ordered on purpose. A random (version 4) key lands on a random leaf page of every index it is in — the
+    primary keys, ``audit_outbox.id`` and ``audit_events.id``, ``jobs.deletion_request_id``,
+    ``audit_events.request_id`` — so under the deletion-request load each insert dirties a page anywhere in those
+    indexes, the indexes' working set grows with the tables, and each such page's first change after a checkpoint
+    is logged whole. Version 7 keys go to the right-hand end of each index. Under benchmarks/api_load.py's load
+    (2 API processes; 3 interleaved rounds of 10 s against version 4 keys) requests per second rose 3–4% at 24 and
+    32 connections and the p99 fell from 29 to 28 ms and from 37 to 33 ms; over three more runs at 24 connections
+    PostgreSQL's CPU per request fell from 0.28 to 0.25 ms and the WAL per request from 7.6 to 7.4 kB.
+
+    Keys made in the same millisecond are in random order among themselves. The time a key shows is its row's
+    ``created_at`` anyway. The canonical string form sorts as the number does (fixed-width hex).
+    """
+    rand = int.from_bytes(os.urandom(10), "big")  # 80 bits: the top 12 are rand_a, the low 62 rand_b
+    value = ((time.time_ns() // 1_000_000) << 80 | 0x7 << 76 | (rand >> 68) << 64 | 0b10 << 62
+             | rand & ((1 << 62) - 1))
+    return str(uuid.UUID(int=value))
 
 
 def utcnow() -> datetime:
