@@ -27,12 +27,17 @@ on Redis and on the embedded broker, and the API process's resident memory.
    over its, the median of the rounds' ratios: the same machine and database, minutes apart, in every round.
    The floor and every configuration run in ``--rounds`` interleaved rounds (floor, 1, 2, 2 shared, floor, …):
    this machine's speed drifts by a third over minutes, and interleaving puts every configuration under each phase
-   of it. The first API run on a fresh database was much the slowest here (PostgreSQL spent 1.4–1.7 ms of CPU per
-   request in it against 0.7 in the runs after, whichever code ran first), so one run of the first configuration
-   goes before the rounds, its figures kept apart (``first_run`` in the JSON); and on every other round the
-   configurations of one process count run in reverse order, so that none is always first after the floor. The
-   table gives each configuration's median round (with its latencies and its own round's floor) and the range over
-   the rounds; the JSON keeps every round, each run with its ``run_position`` after the floor.
+   of it. The first API run on a fresh database is much the slowest, whichever code runs first (PostgreSQL spent
+   0.8–1.4 ms of CPU per request in it against 0.23–0.29 in the runs after). The cause is PostgreSQL's plan cache:
+   each connection plans the foreign-key check on ``deletion_requests`` (from ``jobs`` and
+   ``deletion_request_trajectories``) once, while the table is still nearly empty, as a sequential scan, and keeps
+   that plan while the table grows: in one such 10 s run 24 638 sequential scans of it read 155 million rows. Only an
+   ANALYZE of the grown table replaces the plan; this machine's PostgreSQL runs without autovacuum, whose ANALYZE
+   passes would (the vacuum before each run does it here, so every later connection plans an index scan). So one
+   run of the first configuration goes before the rounds, its figures kept apart (``first_run`` in the JSON); and on
+   every other round the configurations of one process count run in reverse order, so that none is always first
+   after the floor. The table gives each configuration's median round (with its latencies and its own round's
+   floor) and the range over the rounds; the JSON keeps every round, each run with its ``run_position`` after the floor.
 3. Resident memory of every API process after the load (``VmRSS``), and whether libtorch is mapped.
 4. Enqueue-to-start: a real worker (``celery -A worker.app worker``) on Redis and on the embedded
    ``sqla+sqlite`` broker; ``--samples`` jobs are enqueued one at a time and the latency is the job row's
