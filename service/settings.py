@@ -119,9 +119,9 @@ class Settings(BaseSettings):
     intake_linger_ms: float = Field(default=1.0, ge=0)
     """Under load (its previous batch held several requests), an intake thread waits this long after a batch's
     first request for more before running it: larger batches, less CPU per request (service.batching). A lone
-    request is never held. The trade-off moves with the machine: on a day this machine ran twice as fast, 0 ms gave
-    1.05–1.11× the requests per second of 1 ms with 2 API processes but a p99 2–4 ms higher; 1 ms is kept for the
-    p99."""
+    request is never held. The trade-off moves with the machine: on a day this machine ran about twice as fast,
+    0 ms gave 1.05–1.11× the requests per second of 1 ms with 2 API processes but a p99 2–4 ms higher; 1 ms is
+    kept for the p99."""
 
     intake_max_batch: int = Field(default=64, ge=1)
     """At most this many deletion requests share one batch (its lookups and its one writing statement)."""
