@@ -88,15 +88,16 @@ class AuthCache:
 
     async def _load(self, slot: tuple[asyncio.AbstractEventLoop, bytes],
                     load: Callable[[], Awaitable[Principal | None]], generation: int) -> Principal | None:
+        principal = None
         try:
             principal = await load()
         finally:
+            # One critical section: no caller can miss both the finished lookup and its cached answer.
             with self._lock:
                 if self._loading.get(slot) is asyncio.current_task():
                     del self._loading[slot]
-        with self._lock:
-            if principal is not None and generation == self._generation:
-                self._store(slot[1], principal)
+                if principal is not None and generation == self._generation:
+                    self._store(slot[1], principal)
         return principal
 
     def forget_key(self, key_id: str) -> None:
