@@ -56,12 +56,6 @@ class AuthCache:
                 return None
             return entry[0]
 
-    def put(self, raw_key: str, principal: Principal) -> None:
-        if self.ttl_s <= 0:
-            return
-        with self._lock:
-            self._store(self._digest(raw_key), principal)
-
     def _store(self, digest: bytes, principal: Principal) -> None:
         # Under self._lock.
         self._entries[digest] = (principal, time.monotonic() + self.ttl_s)

@@ -15,24 +15,33 @@ from service.auth import Principal
 P = Principal(key_id="k1", tenant_id="t1", scopes=frozenset({"requester"}))
 
 
+def _fill(cache: AuthCache, raw_key: str, principal: Principal) -> None:
+    """Look ``raw_key`` up through the cache, the lookup answering ``principal`` (what a request does)."""
+
+    async def lookup() -> Principal:
+        return principal
+
+    assert asyncio.run(cache.get_or_load(raw_key, lookup)) == principal
+
+
 def test_entries_expire_and_can_be_forgotten() -> None:
     cache = AuthCache(0.2)
-    cache.put("rff_a_secret", P)
+    _fill(cache, "rff_a_secret", P)
     assert cache.get("rff_a_secret") == P and cache.get("rff_b_other") is None
     cache.forget_key("k1")
     assert cache.get("rff_a_secret") is None
-    cache.put("rff_a_secret", P)
+    _fill(cache, "rff_a_secret", P)
     time.sleep(0.25)
     assert cache.get("rff_a_secret") is None
 
 
 def test_a_zero_ttl_caches_nothing_and_the_size_is_bounded() -> None:
     off = AuthCache(0)
-    off.put("rff_a_secret", P)
+    _fill(off, "rff_a_secret", P)
     assert off.get("rff_a_secret") is None
     small = AuthCache(60, max_entries=2)
     for i in range(3):
-        small.put(f"key-{i}", Principal(key_id=f"k{i}", tenant_id="t", scopes=frozenset()))
+        _fill(small, f"key-{i}", Principal(key_id=f"k{i}", tenant_id="t", scopes=frozenset()))
     assert small.get("key-0") is None and small.get("key-2") is not None  # the oldest went first
 
 
