@@ -17,11 +17,7 @@ P = Principal(key_id="k1", tenant_id="t1", scopes=frozenset({"requester"}))
 
 def _fill(cache: AuthCache, raw_key: str, principal: Principal) -> None:
     """Look ``raw_key`` up through the cache, the lookup answering ``principal`` (what a request does)."""
-
-    async def lookup() -> Principal:
-        return principal
-
-    assert asyncio.run(cache.get_or_load(raw_key, lookup)) == principal
+    assert asyncio.run(cache.get_or_load(raw_key, _Lookup(principal, delay_s=0))) == principal
 
 
 def test_entries_expire_and_can_be_forgotten() -> None:
