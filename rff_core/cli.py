@@ -49,6 +49,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             seed=args.seed,
             device=args.device,
             holdout=args.holdout,
+            holdout_strategy=args.holdout_strategy,
+            holdout_seed=args.holdout_seed,
             checkpoint_every=args.checkpoint_every,
             log_every=args.log_every,
             overrides=parse_overrides(args.set),
@@ -87,6 +89,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _add_core_commands(sub: argparse._SubParsersAction) -> None:
+    from rff_core.data.dataset import HOLDOUT_STRATEGIES
+
     data = sub.add_parser("data", help="behaviour datasets")
     data_sub = data.add_subparsers(dest="data_command", required=True)
     from rff_core.collect.cli import add_collect_command
@@ -104,6 +108,9 @@ def _add_core_commands(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--device", default="auto", help="auto | cpu | cuda[:k]")
     tr.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     tr.add_argument("--holdout", type=float, default=0.1, help="fraction of trajectories never trained on")
+    tr.add_argument("--holdout-strategy", choices=HOLDOUT_STRATEGIES, default="stratified",
+                    help="stratified: seeded, by source, task and return decile (default); tail: the last ones")
+    tr.add_argument("--holdout-seed", type=int, default=0, help="seed of the stratified held-out draw")
     tr.add_argument("--checkpoint-every", type=int, default=5000)
     tr.add_argument("--log-every", type=int, default=1000)
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

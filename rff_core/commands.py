@@ -19,7 +19,7 @@ import torch
 from rff_core.agents.checkpoint import checkpoint_config, checkpoint_step, load_agent
 from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig, grad_norm_for
 from rff_core.agents.training import CHECKPOINT_DIR, RUN_FILE, TrainingResult, build_agent, train, truncate_jsonl
-from rff_core.data.dataset import TrajectoryDataset
+from rff_core.data.dataset import HoldoutStrategy, TrajectoryDataset
 from rff_core.envs import TaskReturnRange, get_suite
 from rff_core.evaluation import EvaluationResult, evaluate_policy
 from rff_core.reporting import format_table, write_json
@@ -48,6 +48,9 @@ class TrainRequest:
     seed: int = 0
     device: str = "auto"
     holdout: float = 0.1
+    holdout_strategy: HoldoutStrategy = "stratified"
+    """How the held-out trajectories are drawn (:meth:`TrajectoryDataset.split_holdout`); ``tail`` for old runs."""
+    holdout_seed: int = 0
     checkpoint_every: int = 5000
     log_every: int = 1000
     overrides: tuple[tuple[str, Any], ...] = ()
@@ -86,13 +89,27 @@ def config_for_dataset(dataset: TrajectoryDataset, overrides: tuple[tuple[str, A
     return replace(config, **dict(overrides))
 
 
+def _check_same_holdout(run_dir: Path, holdout_ids: tuple[str, ...]) -> None:
+    """A resumed run must keep the trajectories it held out: otherwise it would train on its own non-members."""
+    info_file = run_dir / RUN_FILE
+    if not info_file.exists():
+        return
+    info = json.loads(info_file.read_text())
+    before = info.get("holdout_ids")
+    if before is not None and list(before) != list(holdout_ids):
+        raise ValueError(f"{run_dir} resumes a run with another held-out split ({len(before)} trajectories, "
+                         f"strategy {info.get('holdout_strategy', 'tail')!r}); "
+                         "pass the same --holdout, --holdout-strategy and --holdout-seed, or use a new --out")
+
+
 def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[str, Any]]:
     """Train (or resume) the run in ``request.out`` on the non-held-out part of the dataset."""
     dataset = TrajectoryDataset.load(request.data)
-    split = dataset.split_holdout(request.holdout)
+    split = dataset.split_holdout(request.holdout, request.holdout_seed, strategy=request.holdout_strategy)
     run_dir = Path(request.out)
     agent = None
     if (run_dir / CHECKPOINT_DIR).exists():
+        _check_same_holdout(run_dir, split.holdout.ids)
         saved = checkpoint_config(run_dir / CHECKPOINT_DIR).to_dict()
         clashes = [f"{k}={v!r} (run has {saved.get(k)!r})" for k, v in request.overrides if saved.get(k) != v]
         if clashes:
@@ -122,6 +139,8 @@ def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[
         {
             "dataset_path": str(Path(request.data).resolve()),
             "holdout_fraction": request.holdout,
+            "holdout_strategy": request.holdout_strategy,
+            "holdout_seed": request.holdout_seed,
             "holdout_ids": list(split.holdout.ids),
             "train_trajectories": split.train.num_trajectories,
             "train_transitions": split.train.num_transitions,

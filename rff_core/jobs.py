@@ -40,7 +40,7 @@ import torch
 
 from rff_core.agents.checkpoint import load_agent, save_agent, weights_sha256
 from rff_core.commands import TrainRequest, config_for_dataset
-from rff_core.data.dataset import TrajectoryDataset
+from rff_core.data.dataset import HoldoutStrategy, TrajectoryDataset
 from rff_core.device import resolve_device
 from rff_core.envs import get_suite
 
@@ -131,7 +131,10 @@ class TrainJobSpec:
     seed: int = 0
     device: str = "auto"
     holdout: float = 0.1
-    """Fraction of trajectories held out of training (the audits' non-members), the tail in dataset order."""
+    """Fraction of trajectories held out of training (the audits' non-members)."""
+    holdout_strategy: HoldoutStrategy = "stratified"
+    """How they are drawn (:meth:`TrajectoryDataset.split_holdout`): by source, task and return decile."""
+    holdout_seed: int = 0
     agent_overrides: Mapping[str, Any] = field(default_factory=dict)
     """``DiffusionQLConfig`` fields to change (e.g. ``{"hidden_dim": 64}``)."""
     eval_episodes: int = 0
@@ -159,10 +162,11 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
     report = _Progress(progress, {"loading": 1, "training": 97, "evaluating": 2 if spec.eval_episodes else 0})
     report("loading")
     dataset = TrajectoryDataset.load(spec.dataset_dir)
-    split = dataset.split_holdout(spec.holdout)
+    split = dataset.split_holdout(spec.holdout, spec.holdout_seed, strategy=spec.holdout_strategy)
     overrides = tuple(sorted(dict(spec.agent_overrides).items()))
     request = TrainRequest(data=spec.dataset_dir, out=spec.out_dir, steps=spec.steps, seed=spec.seed,
-                           device=spec.device, holdout=spec.holdout, overrides=overrides)
+                           device=spec.device, holdout=spec.holdout, holdout_strategy=spec.holdout_strategy,
+                           holdout_seed=spec.holdout_seed, overrides=overrides)
     run_dir = Path(spec.out_dir)
     agent = None
     if not (run_dir / CHECKPOINT_DIR).exists():

@@ -161,6 +161,7 @@ def _compute_train(settings: Settings, store: ArtifactStore, plan: RunPlan, opti
     with materialize_dataset_version(store, plan.dataset_version) as data:
         spec = TrainJobSpec(dataset_dir=data, out_dir=work / "train", steps=options.steps, seed=options.seed,
                             device=settings.device, holdout=options.holdout,
+                            holdout_strategy=options.holdout_strategy, holdout_seed=options.holdout_seed,
                             agent_overrides=options.agent_overrides, eval_episodes=options.eval_episodes,
                             threads=settings.worker_threads)
         return train_job(spec, progress=recorder)

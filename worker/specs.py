@@ -10,7 +10,8 @@ The structured form is recognised by its ``method_config`` key (no method has a 
 does not say comes from the deployment's settings: ``eval_episodes``, and the audit's ``trajauditor``,
 ``shadow_count`` and ``shadow_steps`` (``RFF_AUDIT_*``), so operators size the per-request evidence in one place.
 
-``train`` jobs: ``{"steps": 1000, "seed": 0, "holdout": 0.1, "agent_overrides": {...}, "eval_episodes": 0}``,
+``train`` jobs: ``{"steps": 1000, "seed": 0, "holdout": 0.1, "holdout_strategy": "stratified", "holdout_seed": 0,
+"agent_overrides": {...}, "eval_episodes": 0}``,
 ``steps`` required (no evaluation unless ``eval_episodes`` says so). Unknown keys are refused with the list of
 valid ones, so a typo fails the job at once instead of being silently ignored. The method config's own fields
 are checked by rff_core (the job fails with its message).
@@ -22,12 +23,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from rff_core.data.dataset import HOLDOUT_STRATEGIES
 from service.settings import Settings
 
 __all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "train_options", "unlearn_options"]
 
 _UNLEARN_KEYS = ("method_config", "seed", "audit", "audit_overrides", "eval_episodes")
-_TRAIN_KEYS = ("steps", "seed", "holdout", "agent_overrides", "eval_episodes")
+_TRAIN_KEYS = ("steps", "seed", "holdout", "holdout_strategy", "holdout_seed", "agent_overrides", "eval_episodes")
 
 
 class JobConfigError(ValueError):
@@ -48,6 +50,8 @@ class TrainOptions:
     steps: int
     seed: int = 0
     holdout: float = 0.1
+    holdout_strategy: str = "stratified"
+    holdout_seed: int = 0
     agent_overrides: dict[str, Any] = field(default_factory=dict)
     eval_episodes: int = 0
 
@@ -100,6 +104,12 @@ def train_options(config: Mapping[str, Any] | None) -> TrainOptions:
     holdout = config.get("holdout", 0.1)
     if isinstance(holdout, bool) or not isinstance(holdout, int | float) or not 0.0 <= float(holdout) < 1.0:
         raise JobConfigError(f"job config field 'holdout' must be a fraction in [0, 1), got {holdout!r}")
+    strategy = config.get("holdout_strategy", "stratified")
+    if strategy not in HOLDOUT_STRATEGIES:
+        raise JobConfigError(f"job config field 'holdout_strategy' must be one of {', '.join(HOLDOUT_STRATEGIES)}, "
+                             f"got {strategy!r}")
     return TrainOptions(steps=_int(config, "steps", 1, minimum=1), seed=_int(config, "seed", 0, minimum=0),
-                        holdout=float(holdout), agent_overrides=_mapping(config, "agent_overrides"),
+                        holdout=float(holdout), holdout_strategy=strategy,
+                        holdout_seed=_int(config, "holdout_seed", 0, minimum=0),
+                        agent_overrides=_mapping(config, "agent_overrides"),
                         eval_episodes=_int(config, "eval_episodes", 0, minimum=0))

@@ -48,8 +48,10 @@ from rff_core.data.errors import (
 from rff_core.data.hashing import FIELD_ORDER, trajectory_content_hash
 
 __all__ = [
+    "HOLDOUT_STRATEGIES",
     "ForgetRetainSplit",
     "HoldoutSplit",
+    "HoldoutStrategy",
     "Selector",
     "TrajectoryDataset",
     "TransitionArrays",
@@ -106,6 +108,10 @@ class ForgetRetainSplit:
     @property
     def retain_ids(self) -> tuple[str, ...]:
         return self.retain.ids
+
+
+HoldoutStrategy = Literal["stratified", "tail", "random"]
+HOLDOUT_STRATEGIES: tuple[str, ...] = ("stratified", "tail", "random")
 
 
 @dataclass(frozen=True)
@@ -667,16 +673,20 @@ class TrajectoryDataset:
         fraction: float = 0.1,
         seed: int = 0,
         *,
-        strategy: Literal["tail", "random"] = "tail",
+        strategy: HoldoutStrategy = "stratified",
         stratify_by: Literal["task"] | None = None,
     ) -> HoldoutSplit:
         """Hold out ``fraction`` of the trajectories (deterministic; train and holdout partition the data).
 
-        * ``strategy="tail"`` (default): the *last* ``k`` trajectories in dataset order are held out
-          (as TrajDeleter keeps its last 10%); ``seed`` is unused.
+        * ``strategy="stratified"`` (default): a seeded draw within strata of source policy, task and return
+          decile that does not depend on dataset order (:mod:`rff_core.data.strata`); ``stratify_by`` is
+          implied (the task is part of every stratum).
+        * ``strategy="tail"``: the *last* ``k`` trajectories in dataset order are held out (as TrajDeleter
+          keeps its last 10%); ``seed`` is unused. Kept by name for old runs: on a file sorted by source it
+          holds out one source only.
         * ``strategy="random"``: ``np.random.default_rng(seed).permutation`` picks them.
-        * ``stratify_by="task"``: the rule is applied within each task (trajectories without a task form
-          one more group); groups are visited in ascending task order, ``None`` last.
+        * ``stratify_by="task"`` (tail and random): the rule is applied within each task (trajectories without
+          a task form one more group); groups are visited in ascending task order, ``None`` last.
 
         ``k = ceil(n * fraction)``, clipped to ``[1, n - 1]`` when ``fraction > 0`` and the group has
         ``n >= 2`` trajectories; a group of one trajectory keeps it for training.  Both parts keep
@@ -684,11 +694,18 @@ class TrajectoryDataset:
         """
         if not (0.0 <= float(fraction) < 1.0):
             raise DatasetError(f"fraction must be in [0, 1), got {fraction!r}")
-        if strategy not in ("tail", "random"):
-            raise DatasetError(f"strategy must be 'tail' or 'random', got {strategy!r}")
+        if strategy not in HOLDOUT_STRATEGIES:
+            raise DatasetError(f"strategy must be one of {', '.join(HOLDOUT_STRATEGIES)}, got {strategy!r}")
         if stratify_by not in (None, "task"):
             raise DatasetError(f"stratify_by must be None or 'task', got {stratify_by!r}")
         n = self.num_trajectories
+        if strategy == "stratified":
+            from rff_core.data.strata import stratified_choice
+
+            held_ids = set(stratified_choice(self, _holdout_count(n, float(fraction)), seed=seed, salt="holdout"))
+            hold = np.array([k for k, i in enumerate(self.ids) if i in held_ids], dtype=np.int64)
+            train = np.setdiff1d(np.arange(n, dtype=np.int64), hold, assume_unique=True)
+            return HoldoutSplit(train=self._take(train), holdout=self._take(hold))
         if stratify_by is None:
             groups = [np.arange(n, dtype=np.int64)]
         else:

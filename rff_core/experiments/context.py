@@ -162,8 +162,9 @@ class ExperimentContext:
         return dataset
 
     def holdout(self, dataset: TrajectoryDataset) -> HoldoutSplit:
-        """Training split and never-trained-on tail (per task on multi-task suites)."""
-        return dataset.split_holdout(self.profile.holdout_fraction,
+        """Training split and never-trained-on trajectories, stratified by source, task and return decile."""
+        return dataset.split_holdout(self.profile.holdout_fraction, self.profile.holdout_seed,
+                                     strategy=self.profile.holdout_strategy,
                                      stratify_by="task" if self.suite.multi_task else None)
 
     def return_range(self, dataset: TrajectoryDataset) -> TaskReturnRange | None:

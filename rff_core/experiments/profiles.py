@@ -59,8 +59,15 @@ class ExperimentProfile:
     """Seed of the collection. The dataset is fixed across replicate seeds, as the paper's D4RL data is."""
 
     holdout_fraction: float = 0.1
-    """Trajectories never trained on (the policy audit's non-member reference): the tail on single-task suites
-    (TrajDeleter keeps its last 10 %), the tail of every task on multi-task suites."""
+    """Trajectories never trained on (the audits' non-member reference)."""
+
+    holdout_strategy: str = "stratified"
+    """How they are drawn (:meth:`~rff_core.data.TrajectoryDataset.split_holdout`): ``stratified`` by source,
+    task and return decile, whatever the file's order; ``tail`` (TrajDeleter keeps its last 10 %) reproduces
+    the tables made before the stratified split."""
+
+    holdout_seed: int = 0
+    """Seed of the held-out draw, fixed across replicate seeds (the non-members are a property of the data)."""
 
     agent_overrides: dict[str, Any] = field(default_factory=dict)
     """:class:`~rff_core.agents.DiffusionQLConfig` fields replaced on top of

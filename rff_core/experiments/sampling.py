@@ -7,9 +7,11 @@ environment, we randomly sample one task as the behavior to unlearn".
   (capped at ``n − 1`` so that D_r is never empty) without replacement. The fraction counts trajectories, not
   transitions: the paper's D4RL trajectories all have 1000 steps except early terminations, and the audit
   judges whole trajectories. Unlike TrajDeleter's code (a contiguous block before the test tail, anchors
-  §2.1) the draw is uniform over the training trajectories, as the paper's text says. The generator is
-  ``numpy.random.default_rng([seed, round(fraction · 10⁶)])``, so each (seed, fraction) has its own
-  reproducible draw, independent of the other fractions; the IDs come back in dataset order.
+  §2.1) the draw is random, as the paper's text says, and **stratified** like the held-out split (source
+  policy, task, return decile: :mod:`rff_core.data.strata`), so D_f, D_r and the held-out set are exchangeable
+  and an audit that compares them measures membership, not a difference of source or skill. The draw is keyed
+  by ``(seed, fraction)`` (salt ``forget:<fraction>``), independent of the other fractions and of dataset
+  order; the IDs come back in dataset order.
 * :func:`choose_forget_task` draws one of the tasks present in the training data with
   ``default_rng([seed, 1])``.
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from rff_core.data.dataset import TrajectoryDataset
+from rff_core.data.strata import stratified_choice
 
 __all__ = ["choose_forget_task", "forget_count", "sample_forget_ids"]
 
@@ -33,13 +36,9 @@ def forget_count(n: int, fraction: float) -> int:
 
 
 def sample_forget_ids(dataset: TrajectoryDataset, fraction: float, seed: int) -> tuple[str, ...]:
-    """A seeded uniform sample of ``forget_count(n, fraction)`` trajectory IDs of ``dataset``, in dataset order."""
-    n = dataset.num_trajectories
-    k = forget_count(n, fraction)
-    rng = np.random.default_rng([int(seed), round(float(fraction) * 1_000_000)])
-    chosen = np.sort(rng.choice(n, size=k, replace=False))
-    ids = dataset.ids
-    return tuple(ids[int(i)] for i in chosen)
+    """A seeded stratified sample of ``forget_count(n, fraction)`` trajectory IDs of ``dataset``, in dataset order."""
+    k = forget_count(dataset.num_trajectories, fraction)
+    return stratified_choice(dataset, k, seed=int(seed), salt=f"forget:{round(float(fraction) * 1_000_000)}")
 
 
 def choose_forget_task(dataset: TrajectoryDataset, seed: int) -> int:

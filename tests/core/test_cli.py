@@ -32,13 +32,21 @@ def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_train_holds_out_the_tail_and_resumes(dataset_dir: Path, tmp_path: Path) -> None:
+def test_train_holds_out_a_stratified_draw_and_resumes(dataset_dir: Path, tmp_path: Path) -> None:
+    tail_run = tmp_path / "tail"
+    assert main(["train", "--data", str(dataset_dir), "--out", str(tail_run), "--no-progress", "--steps", "1",
+                 "--holdout-strategy", "tail", "--set", "hidden_dim=16", "--set", "batch_size=16"]) == 0
+    assert json.loads((tail_run / "run.json").read_text())["holdout_ids"] == ["hc/00009"]  # the last one
     run = tmp_path / "run"
     common = ["train", "--data", str(dataset_dir), "--out", str(run), "--no-progress", "--threads", "1",
               "--checkpoint-every", "10", "--log-every", "5", "--set", "hidden_dim=32", "--set", "batch_size=32"]
     assert main([*common, "--steps", "10"]) == 0
     info = json.loads((run / "run.json").read_text())
-    assert info["holdout_ids"] == ["hc/00009"]  # 10 % of 10 trajectories, the last one
+    # the default: 10 % of 10 trajectories drawn by the seeded stratified rule, recorded with the run
+    assert info["holdout_strategy"] == "stratified" and info["holdout_seed"] == 0
+    assert info["holdout_ids"] == list(TrajectoryDataset.load(dataset_dir).split_holdout(0.1, 0).holdout_ids)
+    assert len(info["holdout_ids"]) == 1
+    assert main([*common, "--steps", "15", "--holdout-seed", "3"]) == 2  # another held-out draw is refused
     assert info["train_transitions"] == 270
     assert info["config"]["grad_norm"] == 7.0 and info["config"]["hidden_dim"] == 32
     assert main([*common, "--steps", "15", "--set", "eta=0.5"]) == 2  # resuming with another config is refused

@@ -514,7 +514,7 @@ def numbered(rng, n, tasks=None):
 class TestHoldout:
     def test_tail_is_last_fraction(self, rng):
         d = numbered(rng, 20)
-        split = d.split_holdout(0.1)
+        split = d.split_holdout(0.1, strategy="tail")
         assert split.holdout.ids == ("h/00018", "h/00019")
         assert split.train.ids == d.ids[:18]
         assert split.holdout_ids == split.holdout.ids
@@ -524,13 +524,13 @@ class TestHoldout:
     )
     def test_counts(self, rng, n, fraction, k):
         d = numbered(rng, n)
-        for strategy in ("tail", "random"):
+        for strategy in ("stratified", "tail", "random"):
             split = d.split_holdout(fraction, strategy=strategy)
             assert len(split.holdout) == k and len(split.train) == n - k
 
     def test_disjoint_complete_ordered_reproducible(self, rng):
         d = numbered(rng, 31)
-        for strategy in ("tail", "random"):
+        for strategy in ("stratified", "tail", "random"):
             a = d.split_holdout(0.2, seed=7, strategy=strategy)
             b = d.split_holdout(0.2, seed=7, strategy=strategy)
             assert a.train.ids == b.train.ids and a.holdout.ids == b.holdout.ids
@@ -563,7 +563,7 @@ class TestHoldout:
     def test_stratified_by_task(self, rng):
         tasks = [0, 1, 2, 0, 1, 2, 0, 1, 2, 0, 1, 2, 0, 1, 2, 0, 1, 2, 0, 1]  # 7 of task 0 and 1, 6 of task 2
         d = numbered(rng, 20, tasks)
-        split = d.split_holdout(0.25, stratify_by="task")
+        split = d.split_holdout(0.25, strategy="tail", stratify_by="task")
         held = split.holdout
         # tail within each task: the last ceil(0.25 * n_task) trajectories of that task
         by_task = {t: [i for i, tt in zip(d.ids, tasks, strict=True) if tt == t] for t in (0, 1, 2)}

@@ -38,7 +38,8 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, tuple
     data_dir = _dataset().save(root / "data")
     events: list[JobProgress] = []
     out = train_job(TrainJobSpec(dataset_dir=data_dir, out_dir=root / "run", steps=6, seed=0, device="cpu",
-                                 holdout=0.2, agent_overrides=TINY_AGENT), events.append)
+                                 holdout=0.2, holdout_strategy="tail",  # known non-members for the tests below
+                                 agent_overrides=TINY_AGENT), events.append)
     assert out.gradient_steps == 6 and out.holdout_ids == ("driver-8", "driver-9")
     assert out.config["hidden_dim"] == 16
     fractions = [e.fraction for e in events]

@@ -71,7 +71,9 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
     worker = WorkerProcess(settings, tmp_path).start()
     try:
         # --- training through the worker: a prefork child runs torch and finishes (no libgomp hang)
-        train_id = add_train_job(settings, seeded, {"steps": 3, "holdout": 0.25,
+        # a held-out draw that keeps FORGET in training (the job's holdout_seed reaches the split)
+        holdout_seed = next(k for k in range(100) if not set(data.split_holdout(0.25, k).holdout_ids) & set(FORGET))
+        train_id = add_train_job(settings, seeded, {"steps": 3, "holdout": 0.25, "holdout_seed": holdout_seed,
                                                    "agent_overrides": {**TINY_AGENT, "eval_candidates": 2}})
         enqueue_job(settings, train_id)
         train = wait_finished(settings, train_id, worker, timeout=120)
@@ -82,8 +84,12 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert v1 is not None and v1.version == 1 and v1.parent_version_id is None and v1.method == "train"
             assert v1.dataset_version_id == seeded.dataset_version_id and v1.created_by_job_id == train_id
             assert v1.config["train"]["steps"] == 3 and v1.config["agent"]["hidden_dim"] == 16
-            holdout_keys = {trajectory_key(settings.secret_key, seeded.dataset_id, i) for i in IDS[-3:]}
-            assert set(v1.holdout_ids_sha) == holdout_keys
+            # the default held-out draw: stratified, seeded, recorded with the version
+            assert v1.config["train"]["holdout_strategy"] == "stratified"
+            assert v1.config["train"]["holdout_seed"] == holdout_seed
+            held = data.split_holdout(0.25, holdout_seed).holdout_ids
+            assert len(held) == 3
+            assert set(v1.holdout_ids_sha) == {trajectory_key(settings.secret_key, seeded.dataset_id, i) for i in held}
             alias = s.get(ModelAlias, (seeded.model_id, "production"))
             assert alias is not None and alias.model_version_id == v1.id
             assert [e.event_type for e in s.execute(select(AuditEvent).where(AuditEvent.job_id == train_id)
@@ -147,7 +153,9 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert s.get(ModelVersion, v1.id).bundle == {}
             live_blobs = set(dv2.bundle.values()) | set(v2.bundle.values())
             purged_blobs = (old_dataset_blobs | old_model_blobs) - live_blobs
-            assert purged_blobs and not purged_blobs & store_blobs(settings)
+            # the worker deletes them right after its commit, which the job row already shows
+            assert purged_blobs and wait_for(lambda: not purged_blobs & store_blobs(settings), timeout=30,
+                                             interval=0.05, what="the purged blobs' deletion")
             assert live_blobs <= store_blobs(settings)
             assert store_blobs(settings) - blobs_before <= live_blobs
             # evidence

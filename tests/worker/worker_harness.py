@@ -89,7 +89,8 @@ def trained_checkpoint() -> TrainedCheckpoint:
     atexit.register(shutil.rmtree, root, True)
     tiny_dataset().save(root / "dataset")
     out = train_job(TrainJobSpec(dataset_dir=root / "dataset", out_dir=root / "train", steps=4, device="cpu",
-                                 holdout=HOLDOUT, agent_overrides=TINY_AGENT, threads=1))
+                                 holdout=HOLDOUT, holdout_strategy="tail",  # the tests name the last three
+                                 agent_overrides=TINY_AGENT, threads=1))
     return TrainedCheckpoint(out.checkpoint_dir, out.holdout_ids, out.config)
 
 
