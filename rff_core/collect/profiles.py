@@ -21,9 +21,10 @@ Three profiles are named:
     update per step) runs at ≈ 94 steps/s with 2 torch threads (DESIGN) and ≈ 65 steps/s with the
     single thread we give it so that a second process can use the other core (measured on
     HalfCheetah, 2-core machine, otherwise idle), so 1M steps would take 3–4 h. We keep a fifth:
-    200k SAC steps (≈ 50 min at 65 steps/s; HalfCheetah reaches an eval return ≈ 2.6k by 40k) and
-    a medium-expert set of 100 medium + 100 expert episodes of 1000 steps = 200k transitions,
-    which is also the size a Diffusion-QL run at ~24 updates/s can usefully read. Multi-task
+    200k SAC steps (≈ 50 min at 65 steps/s; HalfCheetah reaches an eval return ≈ 2.6k by 40k). The
+    medium-expert set has D4RL's shape in trajectories: 500 medium + 500 expert episodes (up to 1M
+    transitions; rollouts are cheap next to SAC training), so that a 1 % forget set holds 10
+    trajectories and a 5 % one 50 — what an audit needs to give a rate an interval. Multi-task
     suites train one task-conditioned SAC for the same 200k steps (1000 episodes of 200 steps,
     25 per task on Cheetah-Vel) and log 25 episodes per task per source (Cheetah-Vel:
     40 × 25 × 200 = 200k transitions).
@@ -178,9 +179,9 @@ PROFILES: dict[str, CollectProfile] = {
     "bench": CollectProfile(
         # buffer_size = sac_steps: the agent keeps its whole history, as D4RL's SAC (1M buffer, 1M steps).
         name="bench", sac_steps=200_000, eval_every=10_000, eval_episodes=5, eval_episodes_per_task=1,
-        checkpoint_every=10_000, medium_episodes=100, expert_episodes=100, episodes_per_task=25,
+        checkpoint_every=10_000, medium_episodes=500, expert_episodes=500, episodes_per_task=25,
         max_episode_steps=None, learning_starts=10_000, batch_size=256, buffer_size=200_000,
-        net_arch=(256, 256), n_rollout_envs=10, **_SAC_DEFAULTS,
+        net_arch=(256, 256), n_rollout_envs=50, **_SAC_DEFAULTS,
     ),
 }
 

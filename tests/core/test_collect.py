@@ -63,8 +63,8 @@ def test_profile_rejects_bad_fraction_and_sizes() -> None:
 def test_bench_profile_budget_matches_the_documented_scale() -> None:
     bench = get_profile("bench")
     assert bench.sac_steps == 200_000
-    assert (bench.medium_episodes, bench.expert_episodes) == (100, 100)
-    assert bench.max_episode_steps is None  # the env's own 1000-step limit → 200k transitions
+    assert (bench.medium_episodes, bench.expert_episodes) == (500, 500)  # ≥ 1000 trajectories, as D4RL's files
+    assert bench.max_episode_steps is None  # the env's own 1000-step limit → up to 1M transitions
     assert bench.medium_return_fraction == pytest.approx(1 / 3)
 
 
