@@ -8,6 +8,8 @@ computation, so a worker that lost its job stops computing instead of finishing 
 The job's progress spans the whole lifecycle: materialising inputs takes the first 2 %, the computation the
 next 95 % (its own ``fraction`` scaled), writing results the rest; 1.0 is only ever written with the results.
 The recorder keeps the phase history (phase, seconds since start, progress) that ends up in the job's result.
+With ``timings`` (earlier jobs' measured phase durations, :mod:`worker.eta`) the ETA it writes is predicted from
+those; without, it is rff_core's extrapolation of the progress fraction.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from service.settings import Settings
+from worker.eta import PhaseTimings
 from worker.lease import LeaseLost, renew
 
 __all__ = ["COMPUTE_SPAN", "ProgressRecorder"]
@@ -34,13 +37,15 @@ class ProgressRecorder:
     """Callable ``(JobProgress) -> None`` for ``rff_core.jobs``; also :meth:`phase` for the worker's own phases."""
 
     def __init__(self, settings: Settings, job_ids: Sequence[str], owner: str, lost: threading.Event, *,
-                 min_interval_s: float = 0.5, clock: Callable[[], float] = time.monotonic) -> None:
+                 min_interval_s: float = 0.5, clock: Callable[[], float] = time.monotonic,
+                 timings: PhaseTimings | None = None) -> None:
         self.settings = settings
         self.job_ids = tuple(job_ids)
         self.owner = owner
         self.lost = lost
         self.min_interval_s = min_interval_s
         self.clock = clock
+        self.timings = timings
         self.t0 = clock()
         self.history: list[dict[str, Any]] = []
         self._last_write = float("-inf")
@@ -68,6 +73,8 @@ class ProgressRecorder:
         if changed:
             self.history.append({"phase": phase, "at_s": round(now - self.t0, 3), "progress": round(progress, 4)})
         self._progress = progress
+        if self.timings is not None:
+            eta_s = self.timings.remaining(phase, now - self.t0 - self.history[-1]["at_s"])
         if not (force or changed or now - self._last_write >= self.min_interval_s):
             return
         self._last_write = now

@@ -30,11 +30,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from service.db import session_scope
 from service.lineage import materialize_dataset_version, materialize_model_version
 from service.security import trajectory_key
 from service.settings import Settings
 from service.storage import ArtifactStore
 from worker.claim import TRAIN, Claim, RunPlan, claim_job
+from worker.eta import PhaseTimings, load_phase_timings
 from worker.lease import Heartbeat, LeaseLost, make_owner
 from worker.problems import problem_for_exception
 from worker.progress import ProgressRecorder
@@ -79,6 +81,13 @@ def _work_dir(store: ArtifactStore, job_id: str) -> Iterator[Path]:
         shutil.rmtree(path, ignore_errors=True)
 
 
+def _timings(settings: Settings, plan: RunPlan) -> PhaseTimings | None:
+    """Earlier jobs' phase durations for this job's ETA (see :mod:`worker.eta`)."""
+    with session_scope(settings) as session:
+        return load_phase_timings(session, kind=plan.kind, method=plan.method,
+                                  size=plan.dataset_version.num_transitions)
+
+
 def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> Outcome:
     """Run (or decline) one delivery of job ``job_id``."""
     claim: Claim = claim_job(settings, job_id, make_owner(task_id))
@@ -89,7 +98,7 @@ def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> O
     assert plan is not None
     store = ArtifactStore(settings.resolved_artifact_root)
     heartbeat = Heartbeat(settings, plan.group, plan.owner).start()
-    recorder = ProgressRecorder(settings, plan.group, plan.owner, heartbeat.lost)
+    recorder = ProgressRecorder(settings, plan.group, plan.owner, heartbeat.lost, timings=_timings(settings, plan))
     try:
         with _work_dir(store, job_id) as work:
             recorder.phase("materializing", 0.0)
