@@ -36,18 +36,10 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from service.job_phases import phase_durations
 from service.models import DatasetVersion, Job, JobStatus
 
-__all__ = ["PhaseTimings", "load_phase_timings", "phase_durations"]
-
-
-def phase_durations(phases: Sequence[Mapping[str, Any]], total_s: float) -> dict[str, float]:
-    """Seconds spent in each phase of a recorded history (phase starts ``at_s``; the last ends at ``total_s``)."""
-    out: dict[str, float] = {}
-    for k, row in enumerate(phases):
-        end = float(phases[k + 1]["at_s"]) if k + 1 < len(phases) else float(total_s)
-        out[str(row["phase"])] = out.get(str(row["phase"]), 0.0) + max(0.0, end - float(row["at_s"]))
-    return out
+__all__ = ["PhaseTimings", "load_phase_timings"]
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from service.api.schemas import (
     ProblemDetails,
 )
 from service.db import session_scope
+from service.job_phases import phase_durations
 from service.models import (
     Dataset,
     DatasetVersion,
@@ -157,6 +158,15 @@ def _seconds(a: Any, b: Any) -> float | None:
     return None if a is None or b is None else round((b - a).total_seconds(), 3)
 
 
+def _phase_seconds(job: Job) -> dict[str, float] | None:
+    """Seconds per phase of a finished job (from the phase history its result records)."""
+    phases = (job.result or {}).get("phases")
+    total = _seconds(job.started_at, job.finished_at)
+    if not phases or total is None:
+        return None
+    return {name: round(s, 3) for name, s in phase_durations(phases, total).items()}
+
+
 def job_out(job: Job, *, has_certificate: bool = False) -> JobOut:
     links = {"self": f"/v1/jobs/{job.id}"}
     if job.deletion_request_id:
@@ -176,6 +186,7 @@ def job_out(job: Job, *, has_certificate: bool = False) -> JobOut:
         "created_at": job.created_at, "enqueued_at": job.enqueued_at, "started_at": job.started_at,
         "finished_at": end, "queued_s": _seconds(job.created_at, job.started_at),
         "run_s": _seconds(job.started_at, end if end is not None else (utcnow() if job.started_at else None)),
+        "phases_s": _phase_seconds(job),
     }
     progress = float(job.progress or 0.0)
     return JobOut(id=job.id, kind=job.kind, status=job.status, phase=job.phase, progress=progress,

@@ -109,6 +109,10 @@ def test_embedded_service_end_to_end(served: httpx.Client, tmp_path: Path) -> No
     job = _poll(client, r.headers["location"])
     assert job["status"] == "succeeded", job.get("error")
     assert job["progress"] == 1.0 and any(s == "running" for s, _, _ in job["_seen"])
+    # where the job's time went, phase by phase, adding up to its run time
+    phases_s = job["timings"]["phases_s"]
+    assert {"materializing", "loading", "unlearning", "writing-results"} <= set(phases_s)
+    assert sum(phases_s.values()) == pytest.approx(job["timings"]["run_s"], abs=0.5)
 
     cert = client.get(f"/v1/deletion-requests/{accepted['request_id']}/certificate").json()
     assert cert["complete"] is True and len(cert["certificates"]) == 1

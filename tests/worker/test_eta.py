@@ -14,9 +14,10 @@ from worker_harness import add_unlearn_job, job_row, seed, worker_settings
 
 from rff_core.jobs import JobProgress
 from service.db import session_scope
+from service.job_phases import phase_durations
 from service.models import Job, JobStatus, utcnow
 from worker.claim import claim_job
-from worker.eta import PhaseTimings, load_phase_timings, phase_durations
+from worker.eta import PhaseTimings, load_phase_timings
 from worker.lease import Heartbeat
 from worker.progress import COMPUTE_SPAN, COMPUTE_START, ProgressRecorder
 
