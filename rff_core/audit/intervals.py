@@ -93,7 +93,7 @@ def auc_null_se(m: int, n: int) -> float:
 def _threshold_index(n: int, fpr: float) -> int:
     if not 0.0 <= fpr < 1.0:
         raise ValueError(f"fpr must be in [0, 1), got {fpr!r}")
-    return min(int(math.floor(fpr * n + 1e-9)), n - 1)
+    return min(math.floor(fpr * n + 1e-9), n - 1)
 
 
 def tpr_at_fpr(positives: ArrayLike, negatives: ArrayLike, fpr: float) -> float:

@@ -17,7 +17,8 @@ every trajectory in P are computed at build time and stored, so an audit runs on
 **Raw scores** of a model θ on τ = (s_i, a_i, ...)_{i<L} (the same function, the same draws, for the audited
 model and every reference — one pairing for every group: each model's own actor and its own critic):
 
-    actor    x_act(θ, τ)  = −(1 / (L·|T|·D)) Σ_{i<L, t∈T, d<D} mean_dim (ε_{τ,i,t,d} − ε_θ(√ᾱ_t a_i + √(1−ᾱ_t) ε_{τ,i,t,d}, t, s_i))²
+    actor    x_act(θ, τ)  = −(1 / (L·|T|·D)) Σ_{i<L, t∈T, d<D} mean_dim (ε − ε_θ(√ᾱ_t a_i + √(1−ᾱ_t) ε, t, s_i))²,
+                            ε = ε_{τ,i,t,d} ~ N(0, I)
                             T = low-noise steps (default {0, 1}); ε fixed per trajectory: drawn from a stream
                             seeded by (seed, τ's ID) (``PolicyMembershipAuditor.trajectory_loss``)
     critic   x_val(θ, τ)  = mean of the windowed discounted sums (``value_features``) of
@@ -225,7 +226,7 @@ def _critic_score(agent: DiffusionQL, episode: Episode, config: ScoreConfig) -> 
 
 
 def raw_scores(agent: DiffusionQL, dataset: TrajectoryDataset, config: ScoreConfig) -> dict[str, tuple[float, float]]:
-    """``{trajectory ID: (x_act, x_val)}`` of ``agent`` on every trajectory of ``dataset`` (its own actor and critic)."""
+    """``{trajectory ID: (x_act, x_val)}`` of ``agent`` on every trajectory of ``dataset`` (own actor, own critic)."""
     actor = _actor_auditor(config)
     return {episode.id: (-actor.trajectory_loss(agent, episode), _critic_score(agent, episode, config))
             for episode in dataset.episodes()}
@@ -585,7 +586,7 @@ class MembershipAuditor:
         """Raw scores and Λ of ``agent`` on every trajectory of ``dataset`` (which the set must cover)."""
         self.references.require(dataset)
         if agent.config.to_dict() != self.references.agent_config:
-            raise ReferenceMismatchError("the audited model's config differs from the one the references were built with")
+            raise ReferenceMismatchError("the audited model's config differs from the references' config")
         rows = []
         for trajectory_id, (x_act, x_val) in raw_scores(agent, dataset, self.references.config.score).items():
             fit_act, fit_val = self.references.gaussians(trajectory_id, self._global_sd)
@@ -611,7 +612,7 @@ class MembershipAuditor:
 
     def audit(self, agent: DiffusionQL, sets: Mapping[str, TrajectoryDataset],
               holdout: TrajectoryDataset) -> MembershipReport:
-        """Every set of ``sets`` (name → trajectories, e.g. ``{"forget": D_f, "members": D_r sample}``) vs ``holdout``."""
+        """Every set of ``sets`` (name → trajectories, e.g. ``{"forget": D_f, "members": a D_r sample}``) vs H."""
         if holdout.num_trajectories == 0:
             raise ValueError("the membership audit needs a non-empty held-out set")
         if "holdout" in sets:
@@ -622,7 +623,8 @@ class MembershipAuditor:
                 raise ValueError(f"set {name!r} is empty")
             shared = sorted(held & set(data.ids))
             if shared:
-                raise ValueError(f"set {name!r} shares {len(shared)} trajectories with the held-out set, e.g. {shared[:5]}")
+                raise ValueError(f"set {name!r} shares {len(shared)} trajectories with the held-out set, "
+                                 f"e.g. {shared[:5]}")
         start = time.perf_counter()
         rows = list(self.score(agent, holdout, "holdout"))
         for name, data in sets.items():

@@ -320,7 +320,8 @@ def _share_test(after: ArrayLike, before: ArrayLike, share: float, alpha: float)
     return "uncertain", contrast
 
 
-def utility_gate(before_returns: ArrayLike, after_returns: ArrayLike, config: VerdictConfig | None = None) -> UtilityGate:
+def utility_gate(before_returns: ArrayLike, after_returns: ArrayLike,
+                 config: VerdictConfig | None = None) -> UtilityGate:
     """``utility_loss`` when the return after is significantly below ``utility_share`` of the return before."""
     config = config or VerdictConfig()
     outcome, contrast = _share_test(after_returns, before_returns, config.utility_share, config.alpha)
