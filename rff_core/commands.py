@@ -150,7 +150,10 @@ def evaluate_agent(agent: DiffusionQL, dataset: TrajectoryDataset, *, episodes: 
     result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
                              seed=seed, return_range=return_range)
     return {"mean_return": result.mean_return, "std_return": result.std_return,
-            "mean_normalized": result.mean_normalized, "per_task": {str(k): v for k, v in result.per_task.items()}}
+            "mean_normalized": result.mean_normalized, "per_task": {str(k): v for k, v in result.per_task.items()},
+            "episode_returns": [e.episode_return for e in result.episodes],
+            "episode_normalized": (None if result.mean_normalized is None
+                                   else [e.normalized_score for e in result.episodes])}
 
 
 def _periodic_evaluation(dataset: TrajectoryDataset, run_dir: Path, episodes: int) -> Any:

@@ -14,14 +14,23 @@ knows about databases or queues; the worker turns the outputs into rows.
 * audits (``spec.audit``) judge the agent *before* and *after*: the policy-only membership audit (D_f against
   the held-out trajectories, calibrated on a D_r sample) and, when ``audit_overrides["trajauditor"]`` is true,
   TrajAuditor with shadows fine-tuned on D_r (cached under ``audit_overrides["shadow_dir"]`` if given);
-* optional evaluations (``spec.eval_episodes`` > 0) roll both agents out in the dataset's environment.
+* with ``audit_overrides["membership"]`` true, the calibrated membership audit (``rff_core.audit.membership``):
+  K reference agents trained from scratch on random halves of the whole dataset version (training and held-out
+  trajectories; loaded from ``audit_overrides["reference_dir"]`` when a set covering the data is there, else
+  built and saved there), the audit of D_f and a D_r sample against the held-out set before and after, and the
+  verdict (``rff_core.audit.verdict``: the power control on the agent before, the equivalence rule on D_f
+  after) in ``result["verdict"]["membership"]``;
+* optional evaluations (``spec.eval_episodes`` > 0) roll both agents out in the dataset's environment; the utility
+  gate on their per-episode (normalised where defined) returns is ``result["verdict"]["utility"]``.
 
 Audit reports name trajectories; ``spec.redact`` (e.g. a keyed hash) maps every trajectory ID appearing in the
 returned JSON, so a caller that must not keep raw IDs (the audit log) never receives them.
 
 Choices (documented config, not hidden): the audit defaults are the cheap ones a service can afford on every
 request — :data:`DEFAULT_AUDIT`: the policy audit always, TrajAuditor with 2 shadows × 250 steps (the
-reference's 5 × 5000 is an experiment budget; pass ``{"shadow_count": 5, "shadow_steps": 5000}`` to match it).
+reference's 5 × 5000 is an experiment budget; pass ``{"shadow_count": 5, "shadow_steps": 5000}`` to match it);
+the membership audit is off unless asked for (``{"membership": True}``: 8 references × 1000 steps, built once per
+model version when ``reference_dir`` is given; margin 0.1 and α 0.05 for the verdict, utility share 0.9).
 """
 
 from __future__ import annotations
@@ -61,6 +70,13 @@ DEFAULT_AUDIT: dict[str, Any] = {
     "shadow_count": 2,
     "shadow_steps": 250,
     "shadow_dir": None,
+    "membership": False,
+    "reference_count": 8,
+    "reference_steps": 1000,
+    "reference_dir": None,
+    "verdict_margin": 0.1,
+    "verdict_alpha": 0.05,
+    "utility_share": 0.9,
 }
 """Audit options of :class:`UnlearnJobSpec` (``audit_overrides`` replaces any of them)."""
 
@@ -255,6 +271,74 @@ def _fisher_layers(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     return [{"layer": "all", "stats": dict(summary)}]
 
 
+def _verdict_config(options: Mapping[str, Any]) -> Any:
+    from rff_core.audit.verdict import VerdictConfig
+
+    return VerdictConfig(margin=float(options["verdict_margin"]), alpha=float(options["verdict_alpha"]),
+                         utility_share=float(options["utility_share"]))
+
+
+def _membership(agent_before: Any, agent_after: Any, population: TrajectoryDataset, forget: TrajectoryDataset,
+                retain: TrajectoryDataset, holdout: TrajectoryDataset, options: Mapping[str, Any],
+                report: _Progress) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The calibrated membership audit before and after, and the membership verdict (see the module docstring)."""
+    from rff_core.audit.membership import MembershipAuditor, ReferenceConfig, ReferenceSet
+    from rff_core.audit.verdict import verdict_from_reports
+
+    config = ReferenceConfig(count=int(options["reference_count"]), steps=int(options["reference_steps"]))
+    total = config.count * config.steps
+
+    def progress(k: int, step: int) -> None:
+        if step % max(1, config.steps // 10) == 0:
+            report("auditing", 0.2 + 0.5 * (k * config.steps + step) / total, f"reference {k + 1}/{config.count}")
+
+    start = time.perf_counter()
+    built = True
+    if options.get("reference_dir"):
+        path = Path(options["reference_dir"])
+        built = not path.exists()
+        references = ReferenceSet.load_or_build(path, agent_before, population, config, progress=progress)
+    else:
+        references = ReferenceSet.build(agent_before, population, config, progress=progress)
+    references_s = time.perf_counter() - start
+    auditor = MembershipAuditor(references)
+    sets = {"forget": forget, "members": auditor.member_sample(retain)}
+    start = time.perf_counter()
+    reports = {subject: auditor.audit(agent, sets, holdout)
+               for subject, agent in (("before", agent_before), ("after", agent_after))}
+    audit_s = time.perf_counter() - start
+    verdict_config = _verdict_config(options)
+    verdict = verdict_from_reports(reports["before"], reports["after"], verdict_config)
+    out = []
+    for subject, r in reports.items():
+        forget_metrics = r.metrics("forget", verdict_config.score)
+        out.append({"auditor": "membership", "subject": subject, "positive_rate": forget_metrics.tpr["0.05"],
+                    "auc": forget_metrics.auc, "report": r.to_dict()})
+    summary = {
+        "membership": verdict.to_dict(),
+        "reference_set": {"fingerprint": references.fingerprint, "count": config.count, "steps": config.steps,
+                          "built_in_this_job": built, "train_seconds": references.train_seconds,
+                          "score_seconds": references.score_seconds},
+        "timings_s": {"references_s": references_s, "audit_s": audit_s},
+    }
+    return out, summary
+
+
+def _utility(evaluations: list[dict[str, Any]], options: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The utility gate on the before/after evaluations (normalised returns where the suite has them)."""
+    from rff_core.audit.verdict import utility_gate
+
+    by_subject = {e["subject"]: e["metrics"] for e in evaluations}
+    if "before" not in by_subject or "after" not in by_subject:
+        return None
+    key = "episode_normalized" if by_subject["before"].get("episode_normalized") is not None else "episode_returns"
+    before, after = by_subject["before"].get(key), by_subject["after"].get(key)
+    if not before or not after:
+        return None
+    gate = utility_gate(before, after, _verdict_config(options))
+    return {"scale": "normalized" if key == "episode_normalized" else "raw", **gate.to_dict()}
+
+
 def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, retain: TrajectoryDataset,
             holdout: TrajectoryDataset, options: Mapping[str, Any], device: torch.device,
             report: _Progress) -> list[dict[str, Any]]:
@@ -341,11 +425,22 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
         retain_set = trained.without(forget_trained)
         holdout_set = dataset.subset(tuple(i for i in holdout_ids if i not in set(forget_all)))
         audits = _audits(agent_before, agent_after, forget_set, retain_set, holdout_set, options, device, report)
+        if options["membership"]:
+            if holdout_set.num_trajectories < 2 or retain_set.num_trajectories < 2:
+                verdict = {"membership": {"verdict": "inconclusive", "label": "inconclusive (no audit power)",
+                                          "reason": "the membership audit needs at least 2 held-out and 2 retained "
+                                                    "trajectories"}}
+            else:
+                membership, verdict = _membership(agent_before, agent_after, dataset, forget_set, retain_set,
+                                                  holdout_set, options, report)
+                audits.extend(membership)
+            result["verdict"] = verdict
     evaluations: list[dict[str, Any]] = []
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
         for subject, agent in (("before", agent_before), ("after", agent_after)):
             evaluations.append({"subject": subject, "metrics": _evaluate(agent, dataset, spec.eval_episodes, 100)})
+        result.setdefault("verdict", {})["utility"] = _utility(evaluations, options)
 
     report("writing")
     checkpoint = save_agent(agent_after, out / "checkpoint")
