@@ -55,6 +55,7 @@ from rff_core.envs import get_suite
 
 __all__ = [
     "DEFAULT_AUDIT",
+    "REFERENCE_DIR",
     "JobProgress",
     "TrainJobOutput",
     "TrainJobSpec",
@@ -79,6 +80,9 @@ DEFAULT_AUDIT: dict[str, Any] = {
     "utility_share": 0.9,
 }
 """Audit options of :class:`UnlearnJobSpec` (``audit_overrides`` replaces any of them)."""
+
+REFERENCE_DIR = "references"
+"""Where :func:`train_job` saves the model version's reference set under its ``out_dir``."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,10 @@ class TrainJobSpec:
     """``DiffusionQLConfig`` fields to change (e.g. ``{"hidden_dim": 64}``)."""
     eval_episodes: int = 0
     threads: int = 0
+    references: Mapping[str, Any] | None = None
+    """When given, build the membership audit's reference set for the new model version (``ReferenceConfig``
+    fields, e.g. ``{"count": 8, "steps": 1000}``) on the whole dataset, under ``out_dir/references``; unlearning
+    jobs reuse it through ``audit_overrides["reference_dir"]``."""
 
 
 @dataclass(frozen=True)
@@ -162,6 +170,10 @@ class TrainJobOutput:
     evaluation: dict[str, Any] | None
     gradient_steps: int
     wall_time_s: float
+    reference_dir: Path | None = None
+    """The saved reference set (``spec.references``), else None."""
+    reference_seconds: float = 0.0
+    """Wall time of building it."""
 
 
 def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJobOutput:
@@ -172,8 +184,14 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
     if spec.steps < 1:
         raise ValueError(f"steps must be >= 1, got {spec.steps}")
     start = time.perf_counter()
-    report = _Progress(progress, {"loading": 1, "training": 97, "evaluating": 2 if spec.eval_episodes else 0})
+    report = _Progress(progress, {"loading": 1, "training": 97, "references": 40 if spec.references else 0,
+                                  "evaluating": 2 if spec.eval_episodes else 0})
     report("loading")
+    reference_config = None
+    if spec.references is not None:
+        from rff_core.audit.membership import reference_config as make_reference_config
+
+        reference_config = make_reference_config(**dict(spec.references))  # validates before any work
     dataset = TrajectoryDataset.load(spec.dataset_dir)
     split = dataset.split_holdout(spec.holdout)
     overrides = tuple(sorted(dict(spec.agent_overrides).items()))
@@ -189,6 +207,18 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
                           checkpoint_every=max(every, min(5000, spec.steps)), log_every=max(every, 100),
                           progress=False,
                           periodic=((every, lambda a: report("training", a.step / spec.steps, f"step {a.step}")),))
+    reference_dir, reference_seconds = None, 0.0
+    if reference_config is not None:
+        from rff_core.audit.membership import ReferenceSet
+
+        total = reference_config.count * reference_config.steps
+        began = time.perf_counter()
+        reference_dir = ReferenceSet.build(
+            agent, dataset, reference_config,
+            progress=lambda k, step: report("references", (k * reference_config.steps + step) / total,
+                                            f"reference {k + 1}/{reference_config.count}"),
+        ).save(run_dir / REFERENCE_DIR, overwrite=True)
+        reference_seconds = time.perf_counter() - began
     evaluation = None
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
@@ -197,7 +227,8 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
     report("evaluating", 1.0, "done")
     return TrainJobOutput(checkpoint_dir=checkpoint, config=agent.config.to_dict(),
                           holdout_ids=tuple(split.holdout.ids), evaluation=evaluation, gradient_steps=result.steps,
-                          wall_time_s=time.perf_counter() - start)
+                          wall_time_s=time.perf_counter() - start, reference_dir=reference_dir,
+                          reference_seconds=reference_seconds)
 
 
 # -------------------------------------------------------------------------------------------------- unlearning
@@ -271,6 +302,12 @@ def _fisher_layers(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     return [{"layer": "all", "stats": dict(summary)}]
 
 
+def _reference_config(options: Mapping[str, Any]) -> Any:
+    from rff_core.audit.membership import ReferenceConfig
+
+    return ReferenceConfig(count=int(options["reference_count"]), steps=int(options["reference_steps"]))
+
+
 def _verdict_config(options: Mapping[str, Any]) -> Any:
     from rff_core.audit.verdict import VerdictConfig
 
@@ -282,10 +319,10 @@ def _membership(agent_before: Any, agent_after: Any, population: TrajectoryDatas
                 retain: TrajectoryDataset, holdout: TrajectoryDataset, options: Mapping[str, Any],
                 report: _Progress) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """The calibrated membership audit before and after, and the membership verdict (see the module docstring)."""
-    from rff_core.audit.membership import MembershipAuditor, ReferenceConfig, ReferenceSet
+    from rff_core.audit.membership import MembershipAuditor, ReferenceSet
     from rff_core.audit.verdict import verdict_from_reports
 
-    config = ReferenceConfig(count=int(options["reference_count"]), steps=int(options["reference_steps"]))
+    config = _reference_config(options)
     total = config.count * config.steps
 
     def progress(k: int, step: int) -> None:
@@ -380,6 +417,9 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
     if unknown:
         raise ValueError(f"unknown audit option(s): {', '.join(unknown)}; valid: {', '.join(sorted(DEFAULT_AUDIT))}")
     resolved = build_config(get_method(spec.method), dict(spec.method_config))  # validates before any work
+    if options["membership"]:
+        _reference_config(options)
+        _verdict_config(options)
     report = _Progress(progress, {"loading": 2, "unlearning": 60, "auditing": 30 if spec.audit else 0,
                                   "evaluating": 6 if spec.eval_episodes else 0, "writing": 2})
     report("loading")

@@ -227,12 +227,16 @@ def _job_dataset() -> TrajectoryDataset:
 def test_unlearn_job_reports_membership_audits_and_a_verdict(tmp_path: Path) -> None:
     data_dir = _job_dataset().save(tmp_path / "data")
     trained = train_job(TrainJobSpec(dataset_dir=data_dir, out_dir=tmp_path / "run", steps=4, device="cpu",
-                                     holdout=0.25, agent_overrides={"hidden_dim": 16, "batch_size": 16}))
-    options = {"policy_audit": False, "trajauditor": False, "membership": True, "reference_count": 4,
-               "reference_steps": 3, "reference_dir": str(tmp_path / "refs")}
+                                     holdout=0.25, agent_overrides={"hidden_dim": 16, "batch_size": 16},
+                                     references={"count": 4, "steps": 3}))
+    assert trained.reference_dir is not None and trained.reference_seconds > 0
+    assert set(ReferenceSet.load(trained.reference_dir, agents=False).population_ids) == set(
+        TrajectoryDataset.load(data_dir).ids)  # training and held-out trajectories
     forget = tuple(i for i in TrajectoryDataset.load(data_dir).ids if i not in trained.holdout_ids)[:2]
     outputs = []
-    for attempt in range(2):
+    for attempt, reference_dir in enumerate((trained.reference_dir, tmp_path / "refs")):
+        options = {"policy_audit": False, "trajauditor": False, "membership": True, "reference_count": 4,
+                   "reference_steps": 3, "reference_dir": str(reference_dir)}
         spec = UnlearnJobSpec(checkpoint_dir=trained.checkpoint_dir, dataset_dir=data_dir, forget_ids=forget,
                               holdout_ids=trained.holdout_ids, method="finetune", method_config={"steps": 2},
                               out_dir=tmp_path / f"u{attempt}", device="cpu", audit_overrides=options,
@@ -243,9 +247,16 @@ def test_unlearn_job_reports_membership_audits_and_a_verdict(tmp_path: Path) -> 
     verdict = out.result["verdict"]
     assert verdict["membership"]["verdict"] == "inconclusive"  # 3 held-out trajectories: no audit power
     assert verdict["membership"]["label"] == "inconclusive (no audit power)"
-    assert verdict["reference_set"]["built_in_this_job"] is True and verdict["reference_set"]["count"] == 4
-    again = outputs[1].result["verdict"]
-    assert again["reference_set"]["built_in_this_job"] is False
-    assert again["reference_set"]["fingerprint"] == verdict["reference_set"]["fingerprint"]
+    assert verdict["membership"]["power"]["passed"] is False
+    assert verdict["reference_set"]["built_in_this_job"] is False and verdict["reference_set"]["count"] == 4
+    built = outputs[1].result["verdict"]["reference_set"]
+    assert built["built_in_this_job"] is True and (tmp_path / "refs").is_dir()
+    assert built["fingerprint"] == verdict["reference_set"]["fingerprint"]  # the same set, made at training time
     blob = json.dumps({"r": out.result, "a": out.audits}, allow_nan=False)
     assert forget[0] not in blob.replace("h:" + forget[0], "")
+    with pytest.raises(ValueError, match="margin"):
+        unlearn_job(UnlearnJobSpec(checkpoint_dir=trained.checkpoint_dir, dataset_dir=data_dir, forget_ids=forget,
+                                   holdout_ids=trained.holdout_ids, method="finetune", method_config={"steps": 2},
+                                   out_dir=tmp_path / "bad", device="cpu",
+                                   audit_overrides={"membership": True, "verdict_margin": 0.7}))
+    assert not (tmp_path / "bad").exists()
