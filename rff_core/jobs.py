@@ -14,14 +14,23 @@ knows about databases or queues; the worker turns the outputs into rows.
 * audits (``spec.audit``) judge the agent *before* and *after*: the policy-only membership audit (D_f against
   the held-out trajectories, calibrated on a D_r sample) and, when ``audit_overrides["trajauditor"]`` is true,
   TrajAuditor with shadows fine-tuned on D_r (cached under ``audit_overrides["shadow_dir"]`` if given);
-* optional evaluations (``spec.eval_episodes`` > 0) roll both agents out in the dataset's environment.
+* with ``audit_overrides["membership"]`` true, the calibrated membership audit (``rff_core.audit.membership``):
+  K reference agents trained from scratch on random halves of the whole dataset version (training and held-out
+  trajectories; loaded from ``audit_overrides["reference_dir"]`` when a set covering the data is there, else
+  built and saved there), the audit of D_f and a D_r sample against the held-out set before and after, and the
+  verdict (``rff_core.audit.verdict``: the power control on the agent before, the equivalence rule on D_f
+  after) in ``result["verdict"]["membership"]``;
+* optional evaluations (``spec.eval_episodes`` > 0) roll both agents out in the dataset's environment; the utility
+  gate on their per-episode (normalised where defined) returns is ``result["verdict"]["utility"]``.
 
 Audit reports name trajectories; ``spec.redact`` (e.g. a keyed hash) maps every trajectory ID appearing in the
 returned JSON, so a caller that must not keep raw IDs (the audit log) never receives them.
 
 Choices (documented config, not hidden): the audit defaults are the cheap ones a service can afford on every
 request — :data:`DEFAULT_AUDIT`: the policy audit always, TrajAuditor with 2 shadows × 250 steps (the
-reference's 5 × 5000 is an experiment budget; pass ``{"shadow_count": 5, "shadow_steps": 5000}`` to match it).
+reference's 5 × 5000 is an experiment budget; pass ``{"shadow_count": 5, "shadow_steps": 5000}`` to match it);
+the membership audit is off unless asked for (``{"membership": True}``: 8 references × 1000 steps, built once per
+model version when ``reference_dir`` is given; margin 0.1 and α 0.05 for the verdict, utility share 0.9).
 """
 
 from __future__ import annotations
@@ -46,6 +55,7 @@ from rff_core.envs import get_suite
 
 __all__ = [
     "DEFAULT_AUDIT",
+    "REFERENCE_DIR",
     "JobProgress",
     "TrainJobOutput",
     "TrainJobSpec",
@@ -61,8 +71,18 @@ DEFAULT_AUDIT: dict[str, Any] = {
     "shadow_count": 2,
     "shadow_steps": 250,
     "shadow_dir": None,
+    "membership": False,
+    "reference_count": 8,
+    "reference_steps": 1000,
+    "reference_dir": None,
+    "verdict_margin": 0.1,
+    "verdict_alpha": 0.05,
+    "utility_share": 0.9,
 }
 """Audit options of :class:`UnlearnJobSpec` (``audit_overrides`` replaces any of them)."""
+
+REFERENCE_DIR = "references"
+"""Where :func:`train_job` saves the model version's reference set under its ``out_dir``."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +159,10 @@ class TrainJobSpec:
     """``DiffusionQLConfig`` fields to change (e.g. ``{"hidden_dim": 64}``)."""
     eval_episodes: int = 0
     threads: int = 0
+    references: Mapping[str, Any] | None = None
+    """When given, build the membership audit's reference set for the new model version (``ReferenceConfig``
+    fields, e.g. ``{"count": 8, "steps": 1000}``) on the whole dataset, under ``out_dir/references``; unlearning
+    jobs reuse it through ``audit_overrides["reference_dir"]``."""
 
 
 @dataclass(frozen=True)
@@ -149,6 +173,10 @@ class TrainJobOutput:
     evaluation: dict[str, Any] | None
     gradient_steps: int
     wall_time_s: float
+    reference_dir: Path | None = None
+    """The saved reference set (``spec.references``), else None."""
+    reference_seconds: float = 0.0
+    """Wall time of building it."""
 
 
 def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJobOutput:
@@ -159,8 +187,14 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
     if spec.steps < 1:
         raise ValueError(f"steps must be >= 1, got {spec.steps}")
     start = time.perf_counter()
-    report = _Progress(progress, {"loading": 1, "training": 97, "evaluating": 2 if spec.eval_episodes else 0})
+    report = _Progress(progress, {"loading": 1, "training": 97, "references": 40 if spec.references else 0,
+                                  "evaluating": 2 if spec.eval_episodes else 0})
     report("loading")
+    reference_config = None
+    if spec.references is not None:
+        from rff_core.audit.membership import reference_config as make_reference_config
+
+        reference_config = make_reference_config(**dict(spec.references))  # validates before any work
     dataset = TrajectoryDataset.load(spec.dataset_dir)
     split = dataset.split_holdout(spec.holdout, spec.holdout_seed, strategy=spec.holdout_strategy)
     overrides = tuple(sorted(dict(spec.agent_overrides).items()))
@@ -177,6 +211,18 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
                           checkpoint_every=max(every, min(5000, spec.steps)), log_every=max(every, 100),
                           progress=False,
                           periodic=((every, lambda a: report("training", a.step / spec.steps, f"step {a.step}")),))
+    reference_dir, reference_seconds = None, 0.0
+    if reference_config is not None:
+        from rff_core.audit.membership import ReferenceSet
+
+        total = reference_config.count * reference_config.steps
+        began = time.perf_counter()
+        reference_dir = ReferenceSet.build(
+            agent, dataset, reference_config,
+            progress=lambda k, step: report("references", (k * reference_config.steps + step) / total,
+                                            f"reference {k + 1}/{reference_config.count}"),
+        ).save(run_dir / REFERENCE_DIR, overwrite=True)
+        reference_seconds = time.perf_counter() - began
     evaluation = None
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
@@ -185,7 +231,8 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
     report("evaluating", 1.0, "done")
     return TrainJobOutput(checkpoint_dir=checkpoint, config=agent.config.to_dict(),
                           holdout_ids=tuple(split.holdout.ids), evaluation=evaluation, gradient_steps=result.steps,
-                          wall_time_s=time.perf_counter() - start)
+                          wall_time_s=time.perf_counter() - start, reference_dir=reference_dir,
+                          reference_seconds=reference_seconds)
 
 
 # -------------------------------------------------------------------------------------------------- unlearning
@@ -259,6 +306,80 @@ def _fisher_layers(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     return [{"layer": "all", "stats": dict(summary)}]
 
 
+def _reference_config(options: Mapping[str, Any]) -> Any:
+    from rff_core.audit.membership import ReferenceConfig
+
+    return ReferenceConfig(count=int(options["reference_count"]), steps=int(options["reference_steps"]))
+
+
+def _verdict_config(options: Mapping[str, Any]) -> Any:
+    from rff_core.audit.verdict import VerdictConfig
+
+    return VerdictConfig(margin=float(options["verdict_margin"]), alpha=float(options["verdict_alpha"]),
+                         utility_share=float(options["utility_share"]))
+
+
+def _membership(agent_before: Any, agent_after: Any, population: TrajectoryDataset, forget: TrajectoryDataset,
+                retain: TrajectoryDataset, holdout: TrajectoryDataset, options: Mapping[str, Any],
+                report: _Progress) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The calibrated membership audit before and after, and the membership verdict (see the module docstring)."""
+    from rff_core.audit.membership import MembershipAuditor, ReferenceSet
+    from rff_core.audit.verdict import verdict_from_reports
+
+    config = _reference_config(options)
+    total = config.count * config.steps
+
+    def progress(k: int, step: int) -> None:
+        if step % max(1, config.steps // 10) == 0:
+            report("auditing", 0.2 + 0.5 * (k * config.steps + step) / total, f"reference {k + 1}/{config.count}")
+
+    start = time.perf_counter()
+    built = True
+    if options.get("reference_dir"):
+        path = Path(options["reference_dir"])
+        built = not path.exists()
+        references = ReferenceSet.load_or_build(path, agent_before, population, config, progress=progress)
+    else:
+        references = ReferenceSet.build(agent_before, population, config, progress=progress)
+    references_s = time.perf_counter() - start
+    auditor = MembershipAuditor(references)
+    sets = {"forget": forget, "members": auditor.member_sample(retain)}
+    start = time.perf_counter()
+    reports = {subject: auditor.audit(agent, sets, holdout)
+               for subject, agent in (("before", agent_before), ("after", agent_after))}
+    audit_s = time.perf_counter() - start
+    verdict_config = _verdict_config(options)
+    verdict = verdict_from_reports(reports["before"], reports["after"], verdict_config)
+    out = []
+    for subject, r in reports.items():
+        forget_metrics = r.metrics("forget", verdict_config.score)
+        out.append({"auditor": "membership", "subject": subject, "positive_rate": forget_metrics.tpr["0.05"],
+                    "auc": forget_metrics.auc, "report": r.to_dict()})
+    summary = {
+        "membership": verdict.to_dict(),
+        "reference_set": {"fingerprint": references.fingerprint, "count": config.count, "steps": config.steps,
+                          "built_in_this_job": built, "train_seconds": references.train_seconds,
+                          "score_seconds": references.score_seconds},
+        "timings_s": {"references_s": references_s, "audit_s": audit_s},
+    }
+    return out, summary
+
+
+def _utility(evaluations: list[dict[str, Any]], options: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The utility gate on the before/after evaluations (normalised returns where the suite has them)."""
+    from rff_core.audit.verdict import utility_gate
+
+    by_subject = {e["subject"]: e["metrics"] for e in evaluations}
+    if "before" not in by_subject or "after" not in by_subject:
+        return None
+    key = "episode_normalized" if by_subject["before"].get("episode_normalized") is not None else "episode_returns"
+    before, after = by_subject["before"].get(key), by_subject["after"].get(key)
+    if not before or not after:
+        return None
+    gate = utility_gate(before, after, _verdict_config(options))
+    return {"scale": "normalized" if key == "episode_normalized" else "raw", **gate.to_dict()}
+
+
 def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, retain: TrajectoryDataset,
             holdout: TrajectoryDataset, options: Mapping[str, Any], device: torch.device,
             report: _Progress) -> list[dict[str, Any]]:
@@ -300,6 +421,9 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
     if unknown:
         raise ValueError(f"unknown audit option(s): {', '.join(unknown)}; valid: {', '.join(sorted(DEFAULT_AUDIT))}")
     resolved = build_config(get_method(spec.method), dict(spec.method_config))  # validates before any work
+    if options["membership"]:
+        _reference_config(options)
+        _verdict_config(options)
     report = _Progress(progress, {"loading": 2, "unlearning": 60, "auditing": 30 if spec.audit else 0,
                                   "evaluating": 6 if spec.eval_episodes else 0, "writing": 2})
     report("loading")
@@ -345,11 +469,22 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
         retain_set = trained.without(forget_trained)
         holdout_set = dataset.subset(tuple(i for i in holdout_ids if i not in set(forget_all)))
         audits = _audits(agent_before, agent_after, forget_set, retain_set, holdout_set, options, device, report)
+        if options["membership"]:
+            if holdout_set.num_trajectories < 2 or retain_set.num_trajectories < 2:
+                verdict = {"membership": {"verdict": "inconclusive", "label": "inconclusive (no audit power)",
+                                          "reason": "the membership audit needs at least 2 held-out and 2 retained "
+                                                    "trajectories"}}
+            else:
+                membership, verdict = _membership(agent_before, agent_after, dataset, forget_set, retain_set,
+                                                  holdout_set, options, report)
+                audits.extend(membership)
+            result["verdict"] = verdict
     evaluations: list[dict[str, Any]] = []
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
         for subject, agent in (("before", agent_before), ("after", agent_after)):
             evaluations.append({"subject": subject, "metrics": _evaluate(agent, dataset, spec.eval_episodes, 100)})
+        result.setdefault("verdict", {})["utility"] = _utility(evaluations, options)
 
     report("writing")
     checkpoint = save_agent(agent_after, out / "checkpoint")
