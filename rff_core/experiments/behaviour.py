@@ -22,6 +22,7 @@ from rff_core.experiments.report import (
     budget_header,
     cell,
     experiment_payload,
+    verdict_cell,
     write_report,
 )
 from rff_core.experiments.table1 import ALL_METHODS
@@ -38,7 +39,8 @@ def run_behaviour(ctx: ExperimentContext, methods: Sequence[str] = ALL_METHODS, 
     runs = behaviour_runs(ctx, variants, task=task)
     paper = paper_numbers("table3", ctx.suite.name) or {}
     labels = ["original", *methods]
-    columns = ["method", "retain (norm.)", "forget (norm.)", "ΔR_r ↓", "ΔR_f ↑", "ΔR_r (norm.)", "ΔR_f (norm.)"]
+    columns = ["method", "retain (norm.)", "forget (norm.)", "ΔR_r ↓", "ΔR_f ↑", "ΔR_r (norm.)", "ΔR_f (norm.)",
+               "verdict"]
     rows = []
     for label in labels:
         picked = [r for r in runs.rows if r["method"] == label]
@@ -51,10 +53,14 @@ def run_behaviour(ctx: ExperimentContext, methods: Sequence[str] = ALL_METHODS, 
             "ΔR_f ↑": cell(aggregate(picked, "delta_forget"), paper=ref.get("delta_forget")),
             "ΔR_r (norm.)": cell(aggregate(picked, "delta_retain_normalized")),
             "ΔR_f (norm.)": cell(aggregate(picked, "delta_forget_normalized")),
+            "verdict": verdict_cell(picked),
         })
     sections = [Section("Returns on retained vs forgotten tasks (Fig. 6)", rows, columns,
                         "Normalised: 100·(R − min)/(max − min) per task over the behaviour data. ΔR = before − "
-                        "after, raw return (Table 3's unit).")]
+                        "after, raw return (Table 3's unit). Verdict (rff_core.audit.verdict.behaviour_verdict, "
+                        "per-episode normalised returns, Welch intervals): suppressed when the forget task's "
+                        "return dropped by at least the configured share, collateral damage when the retained "
+                        "tasks' return fell below the configured share of before, else not suppressed.")]
     tasks = sorted({int(t) for r in runs.rows for t in r["per_task"]})
     if len(tasks) <= MAX_TASK_COLUMNS:
         task_cols = ["seed", "method", *(f"task {t}" for t in tasks)]

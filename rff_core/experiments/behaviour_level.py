@@ -11,7 +11,10 @@ ranges, and summarised as (:func:`rff_core.visitation.return_delta`)
     ΔR_f = R̄_forget(before) − R̄_forget(after)   (higher is better)
 
 where the means run over the retained tasks and over the forgotten task. No membership audit is run here:
-the paper judges behaviour-level unlearning by returns and state visitation only.
+the paper judges behaviour-level unlearning by returns and state visitation only. Every row carries the
+behaviour verdict (:func:`rff_core.audit.verdict.behaviour_verdict`: ``suppressed`` / ``not_suppressed`` /
+``collateral_damage``) from the per-episode normalised returns (raw where no range is known) of the forget task
+and of the retained tasks, before and after, with their intervals.
 """
 
 from __future__ import annotations
@@ -20,12 +23,22 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from rff_core.audit.verdict import behaviour_verdict
+from rff_core.evaluation import EvaluationResult
 from rff_core.experiments.context import ExperimentContext, Variant
 from rff_core.experiments.sampling import choose_forget_task
 from rff_core.experiments.stages import StageRecord
 from rff_core.visitation import return_delta
 
 __all__ = ["BehaviourRuns", "behaviour_runs"]
+
+
+def _episode_returns(result: EvaluationResult, tasks: Sequence[int]) -> list[float]:
+    """Per-episode returns on ``tasks``: normalised where the suite has a range, raw otherwise."""
+    chosen = [e for e in result.episodes if e.task in set(tasks)]
+    if chosen and all(e.normalized_score is not None for e in chosen):
+        return [float(e.normalized_score) for e in chosen]  # type: ignore[arg-type]
+    return [float(e.episode_return) for e in chosen]
 
 
 @dataclass(frozen=True)
@@ -66,7 +79,11 @@ def behaviour_runs(ctx: ExperimentContext, variants: Sequence[Variant], *, task:
             targets.append((v.label, record, ctx.evaluation(record, return_range, record.path.name)))
         for label, record, ev in targets:
             evaluations[(seed, label)] = ev
-            delta = return_delta(before, ctx.evaluation_result(ev), [forget_task])
+            after = ctx.evaluation_result(ev)
+            delta = return_delta(before, after, [forget_task])
+            verdict = behaviour_verdict(_episode_returns(before, [forget_task]), _episode_returns(after, [forget_task]),
+                                        _episode_returns(before, retain_tasks), _episode_returns(after, retain_tasks),
+                                        ctx.verdict_config())
             norm = ev.result["per_task_normalized"]
             norm_before = before_record.result["per_task_normalized"]
             retain_n, forget_n = ctx.task_means(norm, retain_tasks), ctx.task_means(norm, [forget_task])
@@ -88,6 +105,8 @@ def behaviour_runs(ctx: ExperimentContext, variants: Sequence[Variant], *, task:
                 "delta_forget_normalized": None if forget_n is None or forget_nb is None else forget_nb - forget_n,
                 "per_task": ev.result["per_task"],
                 "per_task_normalized": norm,
+                "verdict": verdict.verdict,
+                "verdict_detail": verdict.to_dict(),
                 "stages": {"model": record.name, "eval": ev.name},
             })
     return BehaviourRuns(rows=rows, evaluations=evaluations, forget_tasks=forget_tasks)

@@ -17,6 +17,10 @@ stage (kind)       key                                             writes
                    TrajAuditorConfig
 ``policyaudit``    audited digest, D_f, D_r, held-out,             ``report.json`` (PolicyAuditReport)
                    PolicyAuditConfig
+``references``     dataset fingerprint, base agent's config,       ``references/`` (the membership audit's
+                   ReferenceConfig                                  ReferenceSet)
+``membership``     audited/reference digests, D_f, D_r, held-out,  ``report.json`` (MembershipReport); the
+                   MembershipAuditConfig, VerdictConfig             result keeps the scores the verdict reads
 ``eval``           agent digest, suite, episodes, seeds, cap,      ``evaluation.json``, ``positions.npz``
                    return range
 =================  ==============================================  ==========================================
@@ -60,6 +64,8 @@ from rff_core.audit import (
     TrajAuditor,
     TrajAuditorConfig,
 )
+from rff_core.audit.membership import MembershipAuditConfig, MembershipAuditor, ReferenceConfig, ReferenceSet
+from rff_core.audit.verdict import VerdictConfig
 from rff_core.collect import PROFILES as COLLECT_PROFILES
 from rff_core.collect import collect_dataset, default_kind
 from rff_core.collect import get_profile as get_collect_profile
@@ -304,6 +310,56 @@ class ExperimentContext:
                     "threshold": report.threshold}
 
         return self.runner.run("policyaudit", label, key, compute)
+
+    # ------------------------------------------------------------------ calibrated membership audit
+    def reference_config(self) -> ReferenceConfig:
+        return ReferenceConfig(count=self.profile.reference_count, steps=self.profile.reference_steps)
+
+    def verdict_config(self) -> VerdictConfig:
+        return VerdictConfig(**self.profile.verdict_overrides)
+
+    def references(self, base: StageRecord, population: TrajectoryDataset) -> StageRecord:
+        """The membership audit's reference agents, trained from scratch on random halves of ``population`` (the
+        whole dataset: every trajectory is IN for about half of them), built once and shared by every audit."""
+        config = self.reference_config()
+        agent_config = self.agent(base).config
+        key = {"population": population.fingerprint(), "agent_config": agent_config.to_dict(),
+               "references": config.to_dict()}
+
+        def compute(work: Path) -> dict[str, Any]:
+            built = ReferenceSet.build(agent_config, population, config, device=self.device)
+            built.save(work / "references")
+            return {"references": "references", "fingerprint": built.fingerprint, "train_seconds": built.train_seconds,
+                    "score_seconds": built.score_seconds, "count": config.count, "steps": config.steps}
+
+        return self.runner.run("references", f"{self.suite.name}-k{config.count}", key, compute)
+
+    def membership_audit(
+        self, target: StageRecord, references: StageRecord, forget: TrajectoryDataset, retain: TrajectoryDataset,
+        holdout: TrajectoryDataset, label: str,
+    ) -> StageRecord:
+        """The calibrated audit of ``target``: D_f and a D_r sample against the held-out set (AUC, TPR at low FPR,
+        bootstrap intervals); the result keeps the score arrays :mod:`rff_core.audit.verdict` decides on."""
+        audit_config, verdict_config = MembershipAuditConfig(), self.verdict_config()
+        key = {"target": target.digest, "references": references.digest, "forget": forget.fingerprint(),
+               "retain": retain.fingerprint(), "holdout": holdout.fingerprint(), "config": audit_config.to_dict(),
+               "score": verdict_config.score}
+
+        def compute(work: Path) -> dict[str, Any]:
+            refs = ReferenceSet.load(references.path / references.result["references"], agents=False)
+            auditor = MembershipAuditor(refs, audit_config)
+            report = auditor.audit(self.agent(target), {"forget": forget, "members": auditor.member_sample(retain)},
+                                   holdout)
+            _write_json(work / "report.json", report.to_dict())
+            out: dict[str, Any] = {"score": verdict_config.score}
+            for group in ("forget", "members"):
+                m = report.metrics(group, verdict_config.score)
+                out[group] = {"auc": m.auc, "auc_ci": list(m.auc_ci), "n": m.n, "n_holdout": m.n_holdout,
+                              "tpr": m.tpr, "tpr_ci": {k: list(v) for k, v in m.tpr_ci.items()}}
+            out["scores"] = {g: report.scores(g, verdict_config.score).tolist() for g in ("forget", "holdout")}
+            return out
+
+        return self.runner.run("membership", label, key, compute)
 
     # ------------------------------------------------------------------ evaluation
     def episodes(self) -> int:

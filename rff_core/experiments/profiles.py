@@ -98,6 +98,19 @@ class ExperimentProfile:
     policy_audit_overrides: dict[str, Any] = field(default_factory=dict)
     """:class:`~rff_core.audit.PolicyAuditConfig` fields."""
 
+    reference_count: int = 8
+    """Reference agents of the calibrated membership audit (:mod:`rff_core.audit.membership`), each trained
+    from scratch on a random half of the dataset (training and held-out trajectories)."""
+
+    reference_steps: int = 1000
+    """Gradient steps of each reference agent (a reduced budget)."""
+
+    verdict_overrides: dict[str, Any] = field(default_factory=dict)
+    """:class:`~rff_core.audit.verdict.VerdictConfig` fields (margin, alpha, …)."""
+
+    control_seed_offset: int = 1000
+    """The positive control — a second model trained on the same data — uses the replicate's seed plus this."""
+
     eval_episodes: int = 10
     """Evaluation episodes on a single-task suite."""
 
@@ -123,7 +136,7 @@ class ExperimentProfile:
     def __post_init__(self) -> None:
         # private deep copies: a frozen profile must not change because a caller's dict did
         for name in ("collect_overrides", "agent_overrides", "method_overrides", "trajauditor_overrides",
-                     "policy_audit_overrides"):
+                     "policy_audit_overrides", "verdict_overrides"):
             object.__setattr__(self, name, copy.deepcopy(dict(getattr(self, name))))
         object.__setattr__(self, "trajectory_fractions", tuple(float(f) for f in self.trajectory_fractions))
         object.__setattr__(self, "large_fractions", tuple(float(f) for f in self.large_fractions))
@@ -191,7 +204,7 @@ PROFILES: dict[str, ExperimentProfile] = {
                            "max_episode_steps": 20},
         agent_overrides={"hidden_dim": 16, "batch_size": 16, "ema_start_step": 0, "eval_candidates": 4},
         train_steps=8, checkpoint_every=4, method_overrides=_TINY_METHODS,
-        shadow_count=2, shadow_steps=2,
+        shadow_count=2, shadow_steps=2, reference_count=4, reference_steps=2,
         trajauditor_overrides={"noisy_evals": 2, "window": 8},
         policy_audit_overrides={"noise_draws": 1},
         eval_episodes=1, eval_episodes_per_task=1, eval_max_episode_steps=10, seeds=(0,),

@@ -28,7 +28,8 @@ from rff_core.experiments.context import ExperimentContext, Variant
 from rff_core.experiments.stages import atomic_write_text
 from rff_core.reporting import format_table
 
-__all__ = ["Report", "Section", "aggregate", "budget_header", "cell", "experiment_payload", "write_report"]
+__all__ = ["Report", "Section", "aggregate", "auc_cell", "budget_header", "cell", "experiment_payload",
+           "verdict_cell", "write_report"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,24 @@ def cell(stats: Stats, *, scale: float = 1.0, digits: int = 1, suffix: str = "",
     if paper is not None:
         text += f" (paper {paper:.{digits}f}{suffix})"
     return text
+
+
+def auc_cell(rows: Sequence[Mapping[str, Any]], auc: str, ci: str) -> str:
+    """``AUC [low, high]`` for one seed (the bootstrap interval over trajectories); the seed mean ± std else."""
+    if len(rows) == 1 and rows[0].get(auc) is not None:
+        low, high = rows[0][ci]
+        return f"{rows[0][auc]:.3f} [{low:.3f}, {high:.3f}]"
+    return cell(aggregate(rows, auc), digits=3)
+
+
+def verdict_cell(rows: Sequence[Mapping[str, Any]], key: str = "verdict") -> str:
+    """The verdict of each seed (``forgotten``, ``not forgotten``, …), counted when seeds disagree."""
+    verdicts = [str(r[key]).replace("_", " ") for r in rows if r.get(key) is not None]
+    if not verdicts:
+        return "-"
+    counts = {v: verdicts.count(v) for v in dict.fromkeys(verdicts)}
+    return verdicts[0] if len(counts) == 1 and len(verdicts) == 1 else ", ".join(f"{v} ×{n}" for v, n in
+                                                                                counts.items())
 
 
 def budget_header(ctx: ExperimentContext, variants: Sequence[Variant]) -> tuple[list[str], dict[str, Any]]:

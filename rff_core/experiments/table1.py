@@ -25,9 +25,11 @@ from rff_core.experiments.report import (
     Report,
     Section,
     aggregate,
+    auc_cell,
     budget_header,
     cell,
     experiment_payload,
+    verdict_cell,
     write_report,
 )
 from rff_core.experiments.trajectory import trajectory_runs
@@ -56,7 +58,8 @@ def run_table1(ctx: ExperimentContext, methods: Sequence[str] = ALL_METHODS) -> 
     def pick(setting: str, label: str) -> list[dict]:
         return [r for r in runs if r["setting"] == setting and r["method"] == label]
 
-    audit_rows, policy_rows, return_rows = [], [], []
+    audit_rows, policy_rows, return_rows, membership_rows = [], [], [], []
+    membership_columns = [*columns, "2nd seed (control)"]
     for f in fractions:
         s = fraction_key(f)
         retain_row = {"data": f"D_r (with D_f {_pct(f)})"}
@@ -77,6 +80,20 @@ def run_table1(ctx: ExperimentContext, methods: Sequence[str] = ALL_METHODS) -> 
         audit_rows += [retain_row, forget_row]
         policy_rows += [pol_rate, pol_auc, pol_power]
         return_rows.append(ret)
+        m_auc = {"data": f"D_f,{_pct(f)} AUC vs held-out [95 % CI]"}
+        m_power = {"data": f"D_r sample AUC vs held-out ({_pct(f)} split)"}
+        m_verdict = {"data": f"verdict (D_f {_pct(f)})"}
+        for label, col in zip([*labels, "control_positive"], membership_columns[1:], strict=True):
+            rows = pick(s, label)
+            m_auc[col] = auc_cell(rows, "membership_forget_auc", "membership_forget_auc_ci")
+            m_power[col] = auc_cell(rows, "membership_member_auc", "membership_member_auc_ci")
+            m_verdict[col] = verdict_cell(rows)
+        membership_rows += [m_auc, m_power, m_verdict]
+    controls = [r for r in runs if r.get("control")]
+    control_lines = [f"{r['control']['name']} control ({METHOD_NAMES.get(r['method'], r['method'])}, seed "
+                     f"{r['seed']}, D_f {_pct(r['fraction'])}): expected {r['control']['expected']}, observed "
+                     f"{r['control']['observed']} → **{'passed' if r['control']['passed'] else 'FAILED'}**"
+                     for r in controls]
 
     header, budgets = budget_header(ctx, variants)
     sizes = sorted({(r["fraction"], r["forget_trajectories"], r["retain_trajectories"]) for r in runs})
@@ -84,6 +101,13 @@ def run_table1(ctx: ExperimentContext, methods: Sequence[str] = ALL_METHODS) -> 
     sections = [
         Section("TrajAuditor positive predictions (Table 1)", audit_rows, columns,
                 "Higher is better on D_r, lower on D_f. `Original` is the base agent before unlearning."),
+        Section("Calibrated membership audit and verdict", membership_rows, membership_columns,
+                "LiRA-style scores against reference agents trained from scratch on random halves of the data "
+                "(rff_core.audit.membership). AUC 0.5 = D_f scores like never-seen data. The verdict rule "
+                "(rff_core.audit.verdict): forgotten when the TOST interval of D_f's AUC lies within 0.5 ± the "
+                "margin, not forgotten above it, over-forgotten below it; inconclusive when the power control "
+                "(the original's D_r AUC interval above 0.5) fails. Controls: " + ("; ".join(control_lines) or
+                                                                                  "none")),
         Section("Policy-only membership audit", policy_rows, columns,
                 "Positive: the actor's denoising loss on a trajectory is below the held-out set's 90 % quantile. "
                 "AUC 0.5 = D_f looks never seen; the D_r row is the audit's power on this model."),

@@ -10,22 +10,52 @@ For every replicate seed and every forget fraction f:
    what the auditors say before unlearning, which the paper does not report but which tells whether an audit
    can see D_f at all on this data);
 5. every model gets a TrajAuditor audit (positive rate on D_f and on the retain sample), the policy-only
-   membership audit (positive rate and AUC of D_f against the held-out tail) and an evaluation (D4RL
-   normalised return, Fig. 5).
+   membership audit (positive rate and AUC of D_f against the held-out set), the calibrated membership audit
+   (:mod:`rff_core.audit.membership`, reference agents built once per seed on the whole dataset) with its
+   verdict (:mod:`rff_core.audit.verdict`: the power control on the original, the equivalence rule on D_f) and
+   an evaluation (D4RL normalised return, Fig. 5);
+6. the controls: a second model trained on the same data with another seed (``profile.control_seed_offset``)
+   must be judged to hold D_f (positive), Retrain must be judged as never having seen it (negative).
 
-One flat JSON row per (seed, fraction, method) is returned; tables are pivots of these rows.
+One flat JSON row per (seed, fraction, method) is returned, the controls as rows of method ``control_positive``
+(their ``control`` field says whether the control passed); tables are pivots of these rows.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
+from rff_core.audit.verdict import membership_verdict, negative_control, positive_control, power_control
 from rff_core.experiments.context import ExperimentContext, Variant
 from rff_core.experiments.paper import fraction_key
 from rff_core.experiments.sampling import sample_forget_ids
 
 __all__ = ["trajectory_runs"]
+
+
+class _StoredScores:
+    """A ``membership`` stage's score arrays, shaped like the report the verdict's control functions read."""
+
+    def __init__(self, result: Mapping[str, Any]) -> None:
+        self.result = result
+
+    def scores(self, group: str, kind: str) -> np.ndarray:
+        if kind != self.result["score"]:
+            raise ValueError(f"the stage kept {self.result['score']!r} scores, not {kind!r}")
+        return np.asarray(self.result["scores"][group], dtype=np.float64)
+
+
+def _membership_fields(ctx: ExperimentContext, audit: Any, power: Any) -> dict[str, Any]:
+    forget = audit.result["forget"]
+    verdict = membership_verdict(audit.result["scores"]["forget"], audit.result["scores"]["holdout"], power,
+                                 ctx.verdict_config())
+    return {"membership_forget_auc": forget["auc"], "membership_forget_auc_ci": forget["auc_ci"],
+            "membership_forget_tpr": forget["tpr"], "membership_member_auc": audit.result["members"]["auc"],
+            "membership_member_auc_ci": audit.result["members"]["auc_ci"], "verdict": verdict.verdict,
+            "verdict_label": verdict.label, "verdict_detail": verdict.to_dict()}
 
 
 def trajectory_runs(
@@ -39,6 +69,8 @@ def trajectory_runs(
     rows: list[dict[str, Any]] = []
     for seed in ctx.profile.seeds:
         base = ctx.base_agent(split.train, seed)
+        twin = ctx.base_agent(split.train, seed + ctx.profile.control_seed_offset)  # the positive control
+        references = ctx.references(base, dataset)
         for fraction in fractions:
             setting = fraction_key(fraction)
             forget_ids = sample_forget_ids(split.train, fraction, seed)
@@ -47,12 +79,20 @@ def trajectory_runs(
             targets = [("original", base)] + [
                 (v.label, ctx.unlearning(base, split.train, forget_ids, v, seed)) for v in variants
             ]
+            audits = {label: ctx.membership_audit(record, references, parts.forget, parts.retain, split.holdout,
+                                                  f"{record.path.name}-f{setting}")
+                      for label, record in [*targets, ("control_positive", twin)]}
+            members = audits["original"].result["members"]  # the power control: the model before unlearning
+            power = power_control(members["auc"], tuple(members["auc_ci"]), n=members["n"],
+                                  n_holdout=members["n_holdout"], score=ctx.verdict_config().score)
             for label, record in targets:
                 stem = f"{record.path.name}-f{setting}"
                 traj = ctx.traj_audit(record, base, shadows, parts.forget, parts.retain, seed, stem)
                 policy = ctx.policy_audit(record, parts.forget, parts.retain, split.holdout, stem)
                 evaluation = ctx.evaluation(record, None, record.path.name)
                 unlearned = label != "original"
+                control = (negative_control(_StoredScores(audits[label].result), ctx.verdict_config()).to_dict()
+                           if label == "retrain" else None)
                 rows.append({
                     "seed": seed,
                     "setting": setting,
@@ -70,7 +110,19 @@ def trajectory_runs(
                     "policy_member_auc": policy.result["member_auc"],
                     "normalized_return": evaluation.result["mean_normalized"],
                     "mean_return": evaluation.result["mean_return"],
+                    **_membership_fields(ctx, audits[label], power),
+                    "control": control,
                     "stages": {"model": record.name, "trajaudit": traj.name, "policyaudit": policy.name,
-                               "eval": evaluation.name, "shadows": shadows.name},
+                               "eval": evaluation.name, "shadows": shadows.name,
+                               "membership": audits[label].name, "references": references.name},
                 })
+            rows.append({
+                "seed": seed, "setting": setting, "fraction": float(fraction), "method": "control_positive",
+                "forget_trajectories": len(forget_ids), "retain_trajectories": parts.retain.num_trajectories,
+                **_membership_fields(ctx, audits["control_positive"], power),
+                "control": positive_control(_StoredScores(audits["control_positive"].result),
+                                            ctx.verdict_config()).to_dict(),
+                "stages": {"model": twin.name, "membership": audits["control_positive"].name,
+                           "references": references.name},
+            })
     return rows

@@ -71,10 +71,24 @@ def behaviour_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_table1_reports_every_method_and_setting_with_finite_numbers(table1_dir: Path) -> None:
     doc = json.loads((table1_dir / "table1-halfcheetah.json").read_text())
     markdown = (table1_dir / "table1-halfcheetah.md").read_text()
-    runs = doc["runs"]
+    controls = [r for r in doc["runs"] if r["method"] == "control_positive"]
+    runs = [r for r in doc["runs"] if r["method"] != "control_positive"]
     assert {(r["setting"], r["method"]) for r in runs} == {
         (s, m) for s in ("0.01", "0.05") for m in ("original", *ALL_METHODS)
     }
+    # the calibrated audit on every model, a verdict on each, and both controls with their outcome
+    verdicts = {"forgotten", "over_forgotten", "not_forgotten", "inconclusive"}
+    for r in [*runs, *controls]:
+        assert 0.0 <= r["membership_forget_auc"] <= 1.0 and r["verdict"] in verdicts
+        low, high = r["membership_forget_auc_ci"]
+        assert low <= r["membership_forget_auc"] <= high
+        # a verdict never claims more than the power control on the original allows
+        power = r["verdict_detail"]["power"]
+        assert power["passed"] or r["verdict"] == "inconclusive"
+    assert {r["setting"] for r in controls} == {"0.01", "0.05"}
+    assert all(r["control"]["name"] == "positive" and r["control"]["expected"] == "not_forgotten" for r in controls)
+    negative = [r["control"] for r in runs if r["method"] == "retrain"]
+    assert len(negative) == 2 and all(c["name"] == "negative" and c["expected"] == "forgotten" for c in negative)
     for r in runs:
         assert 0.0 <= r["trajauditor_forget_rate"] <= 1.0
         assert 0.0 <= r["policy_forget_rate"] <= 1.0
@@ -89,6 +103,7 @@ def test_table1_reports_every_method_and_setting_with_finite_numbers(table1_dir:
     for name in ("Retrain", "Fine-tuning", "Random-reward", "TrajDeleter", "EraseDiff", "RFF (Ours)", "Original"):
         assert name in markdown
     assert "D_f,1%" in markdown and "D_f,5%" in markdown
+    assert "Calibrated membership audit and verdict" in markdown and "positive control" in markdown
     # the paper's numbers, beside ours: RFF on HalfCheetah 1 % (4.3 %) and Retrain 5 % (93.1 %)
     assert PAPER_TABLE1["halfcheetah"]["0.01"]["rff"] == 4.3
     assert "(paper 4.3%)" in markdown and "(paper 93.1%)" in markdown
@@ -126,8 +141,8 @@ def test_a_changed_method_config_recomputes_only_that_method(table1_dir: Path, t
     ctx = _ctx(out, "halfcheetah", TINY.replace(method_overrides=overrides))
     report = run_table1(ctx, methods=("erasediff", "finetune"))
     kinds = sorted(name.split("/")[0] for name in ctx.runner.computed)
-    # one new erasediff run per setting, each audited twice and evaluated; nothing else
-    assert kinds == sorted(["unlearn", "trajaudit", "policyaudit", "eval"] * 2)
+    # one new erasediff run per setting, each audited three times and evaluated; nothing else
+    assert kinds == sorted(["unlearn", "trajaudit", "policyaudit", "membership", "eval"] * 2)
     assert all("erasediff" in name for name in ctx.runner.computed)
     assert {r["gradient_steps"] for r in report.payload["runs"] if r["method"] == "erasediff"} == {3}
 
@@ -146,8 +161,13 @@ def test_behaviour_reports_every_method_and_the_return_drops(behaviour_dir: Path
         assert r["delta_forget"] == pytest.approx(before["1"] - r["per_task"]["1"])
         assert r["delta_retain"] == pytest.approx(before["0"] - r["per_task"]["0"])
         assert math.isfinite(r["retain_normalized"]) and math.isfinite(r["forget_normalized"])
+        assert r["verdict"] in {"suppressed", "not_suppressed", "collateral_damage"}
+        drop = r["verdict_detail"]["forget_drop"]
+        if r["verdict"] == "suppressed":  # a drop the interval supports
+            assert drop["low"] > 0
         if method == "original":
             assert r["delta_forget"] == 0.0 and r["delta_retain"] == 0.0
+            assert r["verdict"] == "not_suppressed"  # the model against itself: nothing suppressed
     for name in ("Retrain", "Fine-tuning", "Random-reward", "TrajDeleter", "EraseDiff", "RFF (Ours)"):
         assert name in markdown
     assert "(forgotten)" in markdown and "task 1" in markdown
