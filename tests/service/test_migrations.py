@@ -26,6 +26,14 @@ def empty_pg(pg_template: str) -> Iterator[str]:  # pg_template: fail early if P
         _admin_execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
+def _head() -> str:
+    from alembic.config import Config
+    from alembic.script import ScriptDirectory
+    from service_support import ROOT
+
+    return str(ScriptDirectory.from_config(Config(str(ROOT / "alembic.ini"))).get_current_head())
+
+
 def _tables(url: str) -> set[str]:
     engine = create_engine(url)
     try:
@@ -64,8 +72,8 @@ def test_postgresql_upgrade_downgrade_upgrade(empty_pg: str) -> None:
                                             "'audit_outbox'::regclass AND NOT tgisinternal")).scalars().all()
     engine.dispose()
     assert head == [("main", 0, "0" * 64)]  # the seeded genesis head
-    assert triggers == ["audit_events_append_only"]
-    assert outbox_triggers == ["audit_outbox_no_update"]
+    assert sorted(triggers) == ["audit_events_append_only", "audit_events_no_truncate"]
+    assert sorted(outbox_triggers) == ["audit_outbox_no_truncate", "audit_outbox_no_update"]
 
 
 def test_sqlite_upgrade_downgrade_upgrade(tmp_path: Path) -> None:
@@ -89,5 +97,5 @@ def test_downgrade_refuses_to_drop_unchained_outbox_events(empty_pg: str) -> Non
         migrate(empty_pg, "0001", downgrade=True)
     with engine.connect() as conn:  # nothing was dropped: the outbox and its row are still there
         assert conn.execute(text("SELECT id FROM audit_outbox")).scalars().all() == ["e1"]
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0002"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == _head()
     engine.dispose()
