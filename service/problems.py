@@ -9,14 +9,28 @@ with the status phrase as title, as RFC 9457 §4.2.1 says.
 
 Route code raises :class:`ProblemError`; the handlers installed by :func:`install_problem_handlers` turn it,
 Starlette's ``HTTPException``, FastAPI's validation errors and any unhandled exception into problems.
+
+No problem shows a server path: messages from readers and the file system name the files they failed on
+(``/tmp/tmpab12/x/ds/manifest.json: manifest missing``), so every ``detail`` (and each listed error's
+``message``) passes through a :class:`PathRedactor` that keeps only the last component
+(``…/manifest.json: manifest missing``). It redacts paths under the service's own directories (data dir,
+artifact root, temporary dir, code, interpreter, home, working dir) and any absolute path under a usual top-level
+directory (``/tmp``, ``/var``, ``/home``, ...), also inside URLs such as ``sqlite:////srv/rff.sqlite3``. A
+trajectory ID that looks like such a path is shortened in messages too; the ``unknown_ids``-style members,
+which list the caller's own input, are left as they are.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import re
+import sys
+import tempfile
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from http import HTTPStatus
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -29,6 +43,7 @@ __all__ = [
     "PROBLEM_JSON",
     "PROBLEM_TYPES",
     "ContentTooLarge",
+    "PathRedactor",
     "ProblemError",
     "install_problem_handlers",
     "problem_response",
@@ -100,6 +115,55 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
                              "unlearned; retrain it on the current dataset version."),
     "unknown-job-kind": ("Unknown job kind", "The job row names a kind the worker does not run."),
 }
+
+
+_SYSTEM_DIRS = ("app", "data", "dev", "etc", "home", "lib", "media", "mnt", "nix", "opt", "private", "proc", "root",
+                "run", "sys", "srv", "tmp", "Users", "usr", "var", "Volumes", "work")
+"""Top-level directories whose absolute paths are redacted wherever they appear (besides the service's own)."""
+_PATH_TAIL = r"(?:/[^\s'\"`,;:()\[\]{}<>]*)?"
+
+
+class PathRedactor:
+    """Replaces server paths in a message by ``…/<last component>`` (see the module docstring)."""
+
+    def __init__(self, roots: Iterable[str | os.PathLike[str]] = ()) -> None:
+        found: set[str] = set()
+        for root in roots:
+            for form in (os.fspath(root), os.path.realpath(root)):
+                form = form.rstrip("/")
+                if form.startswith("/") and len(form) > 1:
+                    found.add(form)
+        alternatives = [re.escape(r) for r in sorted(found, key=len, reverse=True)]
+        alternatives.append("/(?:" + "|".join(_SYSTEM_DIRS) + ")(?=/|\\b)")
+        # Not inside a relative path or a word ("ds/tmp/x", "a.tmp"); a URL's "sqlite:///" before one is fine.
+        self._pattern = re.compile(r"(?<![\w.\-~])(?:" + "|".join(alternatives) + r")(?![\w.\-])" + _PATH_TAIL)
+
+    @classmethod
+    def for_service(cls, *extra: str | os.PathLike[str]) -> PathRedactor:
+        """The service's own directories (plus ``extra``, e.g. the settings' data dir and artifact root)."""
+        roots: list[str | os.PathLike[str]] = [tempfile.gettempdir(), Path(__file__).resolve().parents[1],
+                                                sys.prefix, sys.base_prefix, sys.exec_prefix, Path.home(),
+                                                Path.cwd(), *extra]
+        return cls(roots)
+
+    @staticmethod
+    def _shorten(match: re.Match[str]) -> str:
+        name = match.group(0).rstrip("/").rsplit("/", 1)[-1]
+        return f"…/{name}" if name else "…"
+
+    def __call__(self, text: str) -> str:
+        return self._pattern.sub(self._shorten, text)
+
+    def body(self, body: dict[str, Any]) -> dict[str, Any]:
+        """A problem body with its ``detail`` and its listed errors' ``message`` redacted."""
+        out = dict(body)
+        if isinstance(out.get("detail"), str):
+            out["detail"] = self(out["detail"])
+        errors = out.get("errors")
+        if isinstance(errors, list):
+            out["errors"] = [{**e, "message": self(e["message"])} if isinstance(e, dict)
+                             and isinstance(e.get("message"), str) else e for e in errors]
+        return out
 
 
 def problem_type_uri(slug: str) -> str:
@@ -185,14 +249,34 @@ def _instance(request: Request) -> str:
     return request.url.path
 
 
+def _redacted(request: Request, response: JSONResponse) -> JSONResponse:
+    """``response`` with server paths redacted from its problem body (the app's :class:`PathRedactor`)."""
+    import json
+
+    redactor: PathRedactor = getattr(request.app.state, "problem_redactor", None) or _DEFAULT_REDACTOR
+    body = json.loads(response.body)
+    clean = redactor.body(body)
+    if clean == body:
+        return response
+    headers = {k: v for k, v in response.headers.items() if k.lower() not in ("content-length", "content-type")}
+    return JSONResponse(clean, status_code=response.status_code, media_type=PROBLEM_JSON, headers=headers)
+
+
+_DEFAULT_REDACTOR = PathRedactor.for_service()
+
+
 async def _problem_error_handler(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ProblemError)
-    return JSONResponse(exc.body(_instance(request)), status_code=exc.status, media_type=PROBLEM_JSON,
-                        headers=exc.headers)
+    return _redacted(request, JSONResponse(exc.body(_instance(request)), status_code=exc.status,
+                                           media_type=PROBLEM_JSON, headers=exc.headers))
 
 
 async def _http_exception_handler(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
+    return _redacted(request, _http_problem(request, exc))
+
+
+def _http_problem(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     if isinstance(exc, ContentTooLarge):
         return problem_response(413, type_=problem_type_uri("content-too-large"),
                                 title=PROBLEM_TYPES["content-too-large"][0], detail=str(exc.detail),
@@ -213,7 +297,7 @@ async def _http_exception_handler(request: Request, exc: Exception) -> JSONRespo
 
 async def _validation_handler(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
-    return validation_problem(exc.errors(), _instance(request))
+    return _redacted(request, validation_problem(exc.errors(), _instance(request)))
 
 
 async def _database_unavailable_handler(request: Request, exc: Exception) -> JSONResponse:
@@ -234,8 +318,10 @@ async def _unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
                             instance=_instance(request), request_id=request_id)
 
 
-def install_problem_handlers(app: FastAPI) -> None:
-    """Route every error class through problem+json (the ``Exception`` handler also covers Starlette's 500)."""
+def install_problem_handlers(app: FastAPI, private_dirs: Iterable[str | os.PathLike[str]] = ()) -> None:
+    """Route every error class through problem+json (the ``Exception`` handler also covers Starlette's 500), with
+    server paths redacted (``private_dirs``: the app's directories, beside :meth:`PathRedactor.for_service`'s)."""
+    app.state.problem_redactor = PathRedactor.for_service(*private_dirs)
     app.add_exception_handler(ProblemError, _problem_error_handler)
     app.add_exception_handler(StarletteHTTPException, _http_exception_handler)
     app.add_exception_handler(RequestValidationError, _validation_handler)

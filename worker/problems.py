@@ -2,16 +2,20 @@
 
 The API serves them as they are under ``GET /v1/jobs/{id}``; the types use the API's ``/problems/<slug>`` scheme.
 Titles are fixed per type; the detail says precisely what went wrong (rff_core's messages name the bad field or
-the unknown IDs), and ``exception`` names the Python class for operators.
+the unknown IDs), and ``exception`` names the Python class for operators. Server paths in a detail (a missing
+artifact's file, a temporary directory) are redacted as in the API's problems (:class:`service.problems.PathRedactor`):
+the row is served to the tenant as it is; the worker's log keeps the full traceback.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from celery.exceptions import SoftTimeLimitExceeded
 
-from service.problems import PROBLEM_TYPES
+from service.problems import PROBLEM_TYPES, PathRedactor
+from service.settings import get_settings
 from worker.specs import JobConfigError
 
 __all__ = ["JOB_PROBLEMS", "JOB_PROBLEM_SLUGS", "poison_problem", "problem", "problem_for_exception"]
@@ -23,8 +27,14 @@ JOB_PROBLEMS: dict[str, str] = {slug: PROBLEM_TYPES[slug][0] for slug in JOB_PRO
 the API serves at ``/problems/<slug>``)."""
 
 
+@functools.cache
+def _redactor() -> PathRedactor:
+    settings = get_settings()
+    return PathRedactor.for_service(settings.data_dir, settings.resolved_artifact_root)
+
+
 def problem(slug: str, detail: str, **extensions: Any) -> dict[str, Any]:
-    return {"type": f"/problems/{slug}", "title": JOB_PROBLEMS[slug], "detail": detail, **extensions}
+    return {"type": f"/problems/{slug}", "title": JOB_PROBLEMS[slug], "detail": _redactor()(detail), **extensions}
 
 
 def poison_problem(attempts: int, limit: int, last_owner: str | None) -> dict[str, Any]:

@@ -188,7 +188,7 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
     state = app.state.rff = AppState(settings=settings, enqueue=send, metrics=metrics,
                                      codec=PageTokenCodec(settings.secret_key), intake=intake,
                                      auth_cache=AuthCache(settings.auth_cache_s))
-    install_problem_handlers(app)
+    install_problem_handlers(app, (settings.data_dir, settings.resolved_artifact_root))
 
     for router in _ROUTERS:
         app.include_router(router)
