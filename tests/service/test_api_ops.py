@@ -62,18 +62,28 @@ def test_readyz_fails_when_the_database_is_unreachable(pg_settings) -> None:  # 
     client, _ = make_client(settings)
     assert client.get("/healthz").status_code == 200  # alive, just not ready
     body = _assert_problem(client.get("/readyz"), 503)
-    assert body["checks"]["broker"] == "ok" and body["checks"]["database"].startswith("error: OperationalError")
+    assert body["checks"] == {"broker": "ok", "database": "down"}  # anonymous: up or down, no address
     assert body["detail"] == "Not ready: database unreachable."
+    assert "127.0.0.1" not in json.dumps(body)
+    # a key cannot be checked while the database is down: the same anonymous answer, not an error
+    body = _assert_problem(client.get("/readyz", headers={"X-API-Key": "rff_0123456789ab_" + "x" * 30}), 503)
+    assert body["checks"] == {"broker": "ok", "database": "down"}
     # a request needing the database is a 503 problem too, not a 500
     body = _assert_problem(client.get("/v1/jobs", headers={"X-API-Key": "rff_0123456789ab_" + "x" * 30}), 503)
     assert body["type"] == "/problems/service-unavailable"
 
 
 def test_readyz_fails_when_the_broker_is_unreachable(pg_settings) -> None:  # type: ignore[no-untyped-def]
-    client, _ = make_client(pg_settings.model_copy(update={"broker_url": "redis://127.0.0.1:1/0"}))
-    body = _assert_problem(client.get("/readyz"), 503)
-    assert body["checks"]["database"] == "ok" and body["checks"]["broker"].startswith("error:")
-    assert "broker" in body["detail"]
+    client, _ = make_client(pg_settings.model_copy(update={"broker_url": "redis://rff:hunter2@127.0.0.1:1/0"}))
+    tenant = make_tenant(pg_settings)
+    for headers in ({}, tenant.headers("requester"), tenant.headers("auditor"), {"X-API-Key": "rff_bad"}):
+        body = _assert_problem(client.get("/readyz", headers=headers), 503)
+        assert body["checks"] == {"database": "ok", "broker": "down"} and "broker" in body["detail"]
+        assert "127.0.0.1" not in json.dumps(body) and "hunter2" not in json.dumps(body)  # no address to anyone
+    for scope in ("operator", "admin"):  # why it failed, without the URL's credentials
+        body = _assert_problem(client.get("/readyz", headers=tenant.headers(scope)), 503)
+        assert body["checks"]["database"] == "ok" and body["checks"]["broker"].startswith("error: ")
+        assert "hunter2" not in json.dumps(body)
 
 
 def test_every_error_class_is_problem_json(pg_settings) -> None:  # type: ignore[no-untyped-def]
