@@ -49,7 +49,7 @@ from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcn
 from service.security import canonical_json
 
 __all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "ChainVerification", "any_pending", "append_event", "chain_pending",
-           "event_hash", "on_queued", "pending_count", "take_deferred", "verify_chain"]
+           "event_hash", "for_tenant", "on_queued", "pending_count", "take_deferred", "verify_chain"]
 
 CHAIN = "main"
 GENESIS = "0" * 64
@@ -242,6 +242,8 @@ class ChainVerification:
     reason: str | None = None
     pending: int = 0
     """Events committed to the outbox but not yet chained when the check ran (not covered by it)."""
+    scope: str = "global"
+    """``global``: the whole chain's figures; ``tenant``: one tenant's share of them (:func:`for_tenant`)."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -295,6 +297,32 @@ def verify_chain(session: Session, *, batch: int = 1000) -> ChainVerification:
                                  f"rows {head_seq + 1}…{beyond} lie beyond the chain head: they were inserted "
                                  "without the head being moved", pending)
     return ChainVerification(True, checked, head_seq, head_hash, pending=pending)
+
+
+TENANT_BREAK_REASON = ("the chain is broken outside this tenant's events; the deployment's operator can locate the "
+                       "break ('rff-service verify-audit')")
+
+
+def for_tenant(session: Session, result: ChainVerification, tenant_id: str) -> ChainVerification:
+    """What one tenant may see of a verification of the (deployment-wide) chain: whether it verified, how many of
+    *its* events the check covered, its newest covered event as the head, its own pending events, and the bad row
+    only when that row is its own event. Other tenants' activity (the global head, event counts, where their rows
+    broke) stays hidden; the chain's integrity, one bit, is everyone's business."""
+    covered = result.head_seq if result.ok else (result.first_bad_seq or 1) - 1
+    count, newest = session.execute(select(func.count(), func.max(AuditEvent.seq))
+                                    .where(AuditEvent.tenant_id == tenant_id, AuditEvent.seq <= covered)).one()
+    head_hash = GENESIS if newest is None else session.execute(
+        select(AuditEvent.hash).where(AuditEvent.seq == newest)).scalar_one()
+    first_bad, reason = None, None
+    if not result.ok:
+        owner = session.execute(select(AuditEvent.tenant_id).where(AuditEvent.seq == result.first_bad_seq)).scalar()
+        if owner == tenant_id:
+            first_bad, reason = result.first_bad_seq, result.reason
+        else:
+            reason = TENANT_BREAK_REASON
+    pending = int(session.execute(select(func.count()).select_from(AuditOutbox)
+                                  .where(AuditOutbox.tenant_id == tenant_id)).scalar_one())
+    return ChainVerification(result.ok, int(count), newest or 0, head_hash, first_bad, reason, pending, "tenant")
 
 
 def _head_now(session: Session) -> tuple[int, str]:

@@ -179,6 +179,24 @@ def _cmd_chain_audit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_verify_audit(args: argparse.Namespace) -> int:
+    """The whole chain's verification (global head and counts, which the API shows no tenant), as JSON; exit 1
+    when it fails."""
+    import json
+
+    from service.audit_chainer import chain_all
+    from service.audit_log import verify_chain
+    from service.db import session_scope
+
+    settings = get_settings()
+    wait_for_database(settings)
+    chain_all(settings)
+    with session_scope(settings) as session:
+        result = verify_chain(session)
+    print(json.dumps(result.to_dict(), indent=2))
+    return 0 if result.ok else 1
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from service.demo import run_service_demo
 
@@ -186,8 +204,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit`` and
-    ``service-demo``."""
+    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit``,
+    ``verify-audit`` and ``service-demo``."""
     p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
                                      "server)")
     p.add_argument("--host", default="127.0.0.1")
@@ -211,6 +229,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("chain-audit", help="move the audit events waiting in the outbox into the hash chain (API "
                                            "processes and the sweeper do this on their own)")
     p.set_defaults(func=_cmd_chain_audit)
+    p = sub.add_parser("verify-audit", help="verify the whole audit hash chain (every tenant's events) and print the "
+                                            "global head; exit 1 if it is broken")
+    p.set_defaults(func=_cmd_verify_audit)
     p = sub.add_parser("service-demo", help="the whole story through the embedded service (what `make demo` runs)")
     p.add_argument("--out", default="runs/service-demo")
     p.add_argument("--port", type=int, default=8765)
@@ -220,7 +241,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, api, migrate, "
-                                     "create-key, chain-audit, service-demo)")
+                                     "create-key, chain-audit, verify-audit, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))

@@ -432,11 +432,16 @@ class AuditEventOut(_Out):
 
 
 class ChainVerificationOut(BaseModel):
-    ok: bool
-    checked: int
-    head_seq: int
-    head_hash: str
-    first_bad_seq: int | None
+    """A verification of the deployment's one hash chain, as the caller's tenant sees it."""
+
+    ok: bool = Field(description="Whether the whole chain (every tenant's events) verified.")
+    checked: int = Field(description="How many of the tenant's events the check covered.")
+    head_seq: int = Field(description="The seq of the tenant's newest covered event (0: none).")
+    head_hash: str = Field(description="That event's hash (the genesis hash when there is none).")
+    first_bad_seq: int | None = Field(description="The first bad row, when it is one of the tenant's events.")
     reason: str | None
-    pending: int = Field(description="Events committed but not yet chained when the check ran (not covered by it; "
-                                     "the check chains what is pending first, so this is only what arrived since).")
+    scope: Literal["tenant"] = Field(description="The figures are the tenant's share ('rff-service verify-audit' "
+                                                 "gives the deployment's operator the global ones).")
+    pending: int = Field(description="The tenant's events committed but not yet chained when the check ran (not "
+                                     "covered by it; the check chains what is pending first, so this is only what "
+                                     "arrived since).")

@@ -2,8 +2,11 @@
 
 Filtering by ``trajectory_id`` never stores or compares the raw ID: it is turned into its keyed hash under each
 of the tenant's datasets, and events whose ``trajectory_keys`` hold any of those hashes match (a JSONB
-``?|`` on PostgreSQL, ``json_each`` on SQLite). The chain is one for the whole deployment, so verification
-reports its global head; the events themselves are filtered to the caller's tenant. Both first chain what is
+``?|`` on PostgreSQL, ``json_each`` on SQLite). The chain is one for the whole deployment; verification checks all
+of it but reports to a tenant only its share (:func:`service.audit_log.for_tenant`: whether the chain verified,
+its own events covered, its newest one as the head), never the global head or other tenants' counts, whatever the
+key's scope (``admin`` is a tenant's admin). The global figures are for the deployment's operator:
+``rff-service verify-audit``. The events themselves are filtered to the caller's tenant. Both first chain what is
 waiting in the outbox (:mod:`service.audit_log`), so every committed event is listed and checked.
 """
 
@@ -21,7 +24,7 @@ from service.api.deps import Auditor, PageDep, SessionDep, StateDep
 from service.api.pagination import paginate
 from service.api.schemas import AuditEventOut, ChainVerificationOut, PageOf
 from service.audit_chainer import chain_all
-from service.audit_log import verify_chain
+from service.audit_log import for_tenant, verify_chain
 from service.models import AuditEvent, Dataset
 from service.security import trajectory_key
 
@@ -75,9 +78,9 @@ def list_audit_events(
 
 
 @router.get("/audit/verify", response_model=ChainVerificationOut, operation_id="verifyAuditChain",
-            summary="Recompute the hash chain; report the first bad row (auditor scope)",
+            summary="Recompute the hash chain; report the tenant's share and its first bad row (auditor scope)",
             responses=problems(401, 403))
 def verify(principal: Auditor, session: SessionDep, state: StateDep) -> ChainVerificationOut:
     chain_all(state.settings)
-    result = verify_chain(session)
+    result = for_tenant(session, verify_chain(session), principal.tenant_id)
     return ChainVerificationOut(**result.to_dict())
