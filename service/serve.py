@@ -27,7 +27,8 @@ from pathlib import Path
 from service import api_server
 from service.settings import Settings, get_settings
 
-__all__ = ["migrate", "prestart", "register", "serve", "stop_process_groups", "wait_for_database", "wait_ready"]
+__all__ = ["migrate", "prestart", "register", "serve", "stop_process_groups", "unmigrated_reason", "wait_for_database",
+           "wait_ready"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -160,12 +161,51 @@ def _cmd_migrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def unmigrated_reason(settings: Settings) -> str | None:
+    """Why the settings' database is not one ``rff serve`` / ``rff-service migrate`` prepared (None when it is at
+    the newest migration). Never creates anything: an SQLite file that does not exist is reported, not made."""
+    from alembic.config import Config
+    from alembic.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    from service.db import make_engine
+
+    url = settings.resolved_database_url
+    where = url.split("@")[-1]
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).is_file():
+        return f"there is no database at {where}"
+    wait_for_database(settings)
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            current = MigrationContext.configure(conn).get_current_revision()
+    finally:
+        engine.dispose()
+    head = ScriptDirectory.from_config(Config(str(ROOT / "alembic.ini"))).get_current_head()
+    if current is None:
+        return f"the database at {where} has no RFF schema"
+    if current != head:
+        return f"the database at {where} is at migration {current}, not the newest ({head})"
+    return None
+
+
 def _cmd_create_key(args: argparse.Namespace) -> int:
     from service.auth import bootstrap
 
     settings = get_settings()
-    prestart(settings)
+    if args.data_dir is not None:
+        settings = settings.model_copy(update={"data_dir": Path(args.data_dir)})
+    # Absolute, as `rff serve` hands it to its children: a relative default is the current directory's.
+    settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
+    reason = unmigrated_reason(settings)
+    if reason is not None:
+        print(f"rff create-key: {reason}. A key must go into the database the service uses: run `rff-service "
+              "migrate` (or `rff serve`) first, or point at the service's data with --data-dir / RFF_DATA_DIR "
+              f"(now {settings.data_dir}) or RFF_DATABASE_URL.", file=sys.stderr)
+        return 2
     key = bootstrap(settings, args.tenant, scopes=tuple(args.scopes.split(",")))
+    print(f"rff create-key: key for tenant {args.tenant!r} stored in {settings.resolved_database_url.split('@')[-1]}",
+          file=sys.stderr)
     print(key)
     return 0
 
@@ -222,9 +262,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("migrate", help="wait for the database and apply the Alembic migrations")
     p.add_argument("--revision", default="head")
     p.set_defaults(func=_cmd_migrate)
-    p = sub.add_parser("create-key", help="create a tenant (if new) and an API key; prints the key once")
+    p = sub.add_parser("create-key", help="create a tenant (if new) and an API key in the service's (migrated) "
+                                          "database; prints the key once")
     p.add_argument("--tenant", default="default")
     p.add_argument("--scopes", default="admin", help="comma-separated: requester,operator,auditor,admin")
+    p.add_argument("--data-dir", default=None, help="the service's data directory (default: RFF_DATA_DIR, else "
+                                                    "runs/service under the current directory); the database must "
+                                                    "exist (rff-service migrate)")
     p.set_defaults(func=_cmd_create_key)
     p = sub.add_parser("chain-audit", help="move the audit events waiting in the outbox into the hash chain (API "
                                            "processes and the sweeper do this on their own)")
