@@ -42,6 +42,7 @@ __all__ = [
     "one_by_one",
     "producer",
     "redis_message",
+    "redis_task_sent_event",
     "warm_up",
 ]
 
@@ -108,6 +109,8 @@ def celery_config(settings: Settings) -> dict[str, Any]:
         "task_soft_time_limit": int(settings.job_time_limit_s * 0.95),
         "enable_utc": True,
         "timezone": "UTC",
+        # Flower / `celery events`: a "task-sent" event per job (the lean Redis path sends it itself).
+        "task_send_sent_event": settings.task_events,
     }
     if _is_redis(url):
         # Celery's Redis docs: set all three, or the shortest one wins.
@@ -196,7 +199,13 @@ def enqueue_jobs(settings: Settings, job_ids: Sequence[str]) -> dict[str, Except
     lean = url.startswith(("redis://", "rediss://"))  # what redis-py's from_url takes
     if lean:
         try:
-            _redis_client(url).lpush(queue.name, *(redis_message(app, queue.name, job_id) for job_id in job_ids))
+            messages = [_task_message(app, job_id) for job_id in job_ids]
+            pipe = _redis_client(url).pipeline(transaction=False)
+            pipe.lpush(queue.name, *(_redis_envelope(m, queue.name) for m in messages))
+            if app.conf.task_send_sent_event:
+                for message in messages:
+                    pipe.publish(*redis_task_sent_event(app, url, queue.name, message))
+            pipe.execute()
             log.info("enqueued %d job(s) on %s", len(job_ids), queue.name)
             return {}
         except Exception as exc:
@@ -227,7 +236,7 @@ def enqueue_jobs(settings: Settings, job_ids: Sequence[str]) -> dict[str, Except
 
 def _task_message(app: Celery, job_id: str) -> Any:
     return app.amqp.as_task_v2(str(uuid.uuid4()), RUN_JOB_TASK, args=[job_id], argsrepr=f"['{job_id}']",
-                               kwargsrepr="{}")
+                               kwargsrepr="{}", create_sent_event=bool(app.conf.task_send_sent_event))
 
 
 def redis_message(app: Celery, queue_name: str, job_id: str) -> str:
@@ -235,13 +244,50 @@ def redis_message(app: Celery, queue_name: str, job_id: str) -> str:
     ``queue_name`` through the anonymous exchange (``Producer.publish`` → ``Channel.prepare_message`` →
     ``basic_publish`` → ``_put``): the JSON body base64-encoded, the task's headers, its properties with the
     delivery info, priority 0 (the queue's own key) and a fresh delivery tag."""
-    message = _task_message(app, job_id)
+    return _redis_envelope(_task_message(app, job_id), queue_name)
+
+
+def _redis_envelope(message: Any, queue_name: str) -> str:
     properties = {**message.properties, "delivery_mode": 2,
                   "delivery_info": {"exchange": "", "routing_key": queue_name}, "priority": 0,
                   "body_encoding": "base64", "delivery_tag": str(uuid.uuid4())}
     body = base64.b64encode(json.dumps(message.body).encode()).decode()
     return json.dumps({"body": body, "content-encoding": "utf-8", "content-type": "application/json",
                        "headers": message.headers, "properties": properties})
+
+
+_EVENT_EXCHANGE = "celeryev"
+
+
+def redis_task_sent_event(app: Celery, url: str, queue_name: str, message: Any) -> tuple[str, str]:
+    """``(channel, payload)`` of the PUBLISH by which Celery's event dispatcher announces ``message`` (a task
+    message of :func:`_task_message`) on a Redis broker: the event exchange is a fanout there, published to the
+    topic ``/<db>.celeryev/task.sent`` (kombu's ``fanout_prefix`` and ``fanout_patterns``, both on by default),
+    as a transient message with the dispatcher's ``hostname`` header and fields (``hostname``, ``utcoffset``,
+    ``pid``, Lamport ``clock``, ``timestamp``, ``type``) and ``send_task``'s (``queue``, ``exchange``,
+    ``routing_key``)."""
+    from celery.events.event import Event
+    from celery.utils.nodenames import anon_nodename
+    from celery.utils.time import utcoffset
+
+    hostname = anon_nodename()
+    fields = {**message.sent_event, "queue": queue_name, "exchange": "", "routing_key": queue_name}
+    event = Event("task-sent", hostname=hostname, utcoffset=utcoffset(), pid=os.getpid(),
+                  clock=app.clock.forward(), **fields)
+    body = base64.b64encode(json.dumps(event).encode()).decode()
+    payload = json.dumps({"body": body, "content-encoding": "utf-8", "content-type": "application/json",
+                          "headers": {"hostname": hostname},
+                          "properties": {"delivery_mode": 1, "delivery_info": {"exchange": _EVENT_EXCHANGE,
+                                                                               "routing_key": "task.sent"},
+                                         "priority": 0, "body_encoding": "base64",
+                                         "delivery_tag": str(uuid.uuid4())}})
+    return f"/{_redis_db(url)}.{_EVENT_EXCHANGE}/task.sent", payload
+
+
+def _redis_db(url: str) -> int:
+    import redis
+
+    return int(redis.connection.parse_url(url).get("db", 0))
 
 
 _SEND_TIMEOUT_S = 5.0

@@ -99,6 +99,10 @@ class Settings(BaseSettings):
     """After a job message could not be sent, a process does not try the broker again for this long: its sends
     fail at once (the jobs stay pending, and the sweeper re-sends them) instead of each waiting out a reconnect."""
 
+    task_events: bool = True
+    """Celery task events (the producer's ``task-sent``, the worker's received/started/succeeded/failed), what
+    Flower and ``celery events`` show; they cost about 0.07 ms of API CPU per job sent on Redis."""
+
     auth_cache_s: float = Field(default=2.0, ge=0)
     """How long an API process remembers an authenticated key (0: never). A key revoked through another API
     process keeps working here for at most this long (see service.api.auth_cache)."""

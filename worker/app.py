@@ -15,6 +15,8 @@ plus the consumer's reliability settings, each chosen on purpose (docs/userguide
   which then fails with a ``job-timeout`` problem; the hard limit kills the child (lease → sweeper).
 * ``worker_proc_alive_timeout = 60``: ``worker_process_init`` imports torch, which takes longer than Celery's 4 s
   default on a loaded machine.
+* ``worker_send_task_events`` (and the producer's ``task_send_sent_event``), on unless ``RFF_TASK_EVENTS=false``:
+  Flower and ``celery events`` show every job without being switched on by hand.
 
 Torch never runs in the parent (a multi-threaded op before ``fork`` makes the child hang in libgomp): this module
 and :mod:`worker.tasks` import no torch; the job modules are imported inside the task, in the child, and
@@ -63,8 +65,9 @@ def consumer_config(settings: Settings) -> dict[str, Any]:
                           for name in (settings.long_queue, settings.short_queue)),
         task_routes={RUN_JOB_TASK: {"queue": settings.long_queue}, SWEEP_TASK: {"queue": settings.short_queue}},
         worker_proc_alive_timeout=_PROC_ALIVE_TIMEOUT_S,
-        # Task events and remote gossip cost broker round trips; Flower can switch events on at runtime.
-        worker_send_task_events=False,
+        # Flower and `celery events` see every job (received, started, succeeded/failed) without being switched on
+        # by hand: a few events per job, next to jobs that run for seconds to hours.
+        worker_send_task_events=settings.task_events,
         beat_schedule={
             "rff-sweep": {"task": SWEEP_TASK, "schedule": float(settings.sweep_interval_s),
                           "options": {"queue": settings.short_queue,
