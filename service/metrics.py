@@ -10,7 +10,20 @@
 * ``rff_jobs_enqueued_total{kind}`` / ``rff_job_enqueue_failures_total{kind}``: messages sent to the broker.
 * ``rff_jobs{status, kind}``: jobs by status, computed from the database at scrape time (the database is the
   system of record, so the gauge is right even across API restarts and with several API processes);
-  ``rff_database_up`` is 0 when that query failed.
+  ``rff_database_up`` is 0 when the queries of the scrape failed.
+* From the database at scrape time too, with cheap indexed queries: ``rff_job_queue_depth{kind}`` (jobs waiting
+  for a worker: pending, the same count as ``rff_jobs{status="pending"}`` under the name dashboards look for),
+  ``rff_job_oldest_pending_age_seconds{kind}`` (0 when none waits: the alert that workers are missing or stuck),
+  ``rff_audit_outbox_backlog`` and ``rff_audit_outbox_oldest_age_seconds`` (events committed but not yet in the
+  hash chain: a growing backlog means no chainer runs).
+* ``rff_job_duration_seconds{kind, status}``: a histogram of finished jobs' run time (``started_at`` →
+  ``finished_at``, succeeded and failed). The workers have no metrics endpoint (Celery prefork children, on any
+  machine), so it is computed from the job rows as well, in one aggregate query: the counts only grow (job rows
+  are never deleted), so ``rate()`` and ``histogram_quantile()`` work as on a process's own histogram, and every
+  API process reports the same. The query reads every finished job: with 10 000 of them on PostgreSQL it took
+  34 ms and the scrape's database part 53 ms (20 scrapes, a 2-core machine at load average 12, so an upper
+  bound). Jobs take seconds to hours, so their number grows slowly; if it ever makes scrapes slow, the cure is a
+  duration column with an index, not a smaller window (a histogram's counts must never fall).
 
 Each app has its own registry (tests build many apps in one process). With several uvicorn worker processes
 each serves its own counters; the jobs gauge is the same from all of them.
@@ -21,60 +34,125 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
-from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
-from sqlalchemy import func, select
+from sqlalchemy import Float, case, cast, extract, func, select
+from sqlalchemy.orm import Session
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.db import get_sessionmaker
-from service.models import Job, JobStatus
+from service.models import AuditOutbox, Job, JobStatus, utcnow
 from service.settings import Settings
 
-__all__ = ["UNMATCHED_ROUTE", "Metrics", "MetricsMiddleware"]
+__all__ = ["JOB_DURATION_BUCKETS", "UNMATCHED_ROUTE", "Metrics", "MetricsMiddleware"]
 
 UNMATCHED_ROUTE = "<unmatched>"
 _JOB_STATUSES = (JobStatus.PENDING, JobStatus.RUNNING, JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
+_KINDS = ("unlearn", "train")
+JOB_DURATION_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0, 21600.0)
+"""Upper bounds (seconds) of ``rff_job_duration_seconds``: a tiny test job to the 6 h default time limit."""
 log = logging.getLogger(__name__)
+
+_FAMILIES = (
+    (GaugeMetricFamily, "rff_jobs", "Jobs by status and kind (from the database).", ["status", "kind"]),
+    (GaugeMetricFamily, "rff_job_queue_depth", "Jobs waiting for a worker (pending), by kind.", ["kind"]),
+    (GaugeMetricFamily, "rff_job_oldest_pending_age_seconds",
+     "Age of the oldest pending job, by kind (0 when none waits).", ["kind"]),
+    (GaugeMetricFamily, "rff_audit_outbox_backlog", "Audit events committed but not yet chained.", []),
+    (GaugeMetricFamily, "rff_audit_outbox_oldest_age_seconds",
+     "Age of the oldest audit event waiting to be chained (0 when none waits).", []),
+    (HistogramMetricFamily, "rff_job_duration_seconds",
+     "Run time of finished jobs (started to finished), by kind and final status (from the database).",
+     ["kind", "status"]),
+)
+
+
+def _duration_s(session: Session) -> Any:
+    """SQL for a job's run time in seconds, on PostgreSQL and SQLite."""
+    if session.get_bind().dialect.name == "sqlite":
+        return (func.julianday(Job.finished_at) - func.julianday(Job.started_at)) * 86400.0
+    return cast(extract("epoch", Job.finished_at - Job.started_at), Float)
+
+
+def _age_s(now: datetime, then: datetime | str | None) -> float:
+    if then is None:
+        return 0.0
+    if isinstance(then, str):  # the outbox keeps its queue time as ISO text
+        then = datetime.fromisoformat(then)
+    if then.tzinfo is None:
+        then = then.replace(tzinfo=UTC)
+    return max(0.0, (now - then).total_seconds())
 
 
 class _JobsCollector(Collector):
-    """Counts jobs by (status, kind) with one GROUP BY per scrape."""
+    """The database's figures (see the module docstring), a few indexed queries and one aggregate per scrape."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
 
     def describe(self) -> Iterator[Metric]:
         # Names only: without this, registering would run collect() and query the database at app creation.
-        yield GaugeMetricFamily("rff_jobs", "Jobs by status and kind (from the database).", labels=["status", "kind"])
-        yield GaugeMetricFamily("rff_database_up", "1 if the jobs query of this scrape succeeded.")
+        for family, name, doc, labels in _FAMILIES:
+            yield family(name, doc, labels=labels)
+        yield GaugeMetricFamily("rff_database_up", "1 if the database queries of this scrape succeeded.")
 
     def collect(self) -> Iterator[Metric]:
-        jobs = GaugeMetricFamily("rff_jobs", "Jobs by status and kind (from the database).",
-                                 labels=["status", "kind"])
-        up = GaugeMetricFamily("rff_database_up", "1 if the jobs query of this scrape succeeded.")
+        up = GaugeMetricFamily("rff_database_up", "1 if the database queries of this scrape succeeded.")
         try:
             session = get_sessionmaker(self.settings)()
             try:
-                rows = session.execute(select(Job.status, Job.kind, func.count()).group_by(Job.status,
-                                                                                        Job.kind)).all()
+                families = self._families(session)
             finally:
                 session.close()
         except Exception as exc:  # a scrape must not fail because the database is down; report it instead
-            log.warning("metrics: jobs query failed: %s", exc)
+            log.warning("metrics: database queries failed: %s", exc)
             up.add_metric([], 0.0)
             yield up
             return
+        yield from families
+        up.add_metric([], 1.0)
+        yield up
+
+    def _families(self, session: Session) -> list[Metric]:
+        made = {name: family(name, doc, labels=labels) for family, name, doc, labels in _FAMILIES}
+        now = utcnow()
+        rows = session.execute(select(Job.status, Job.kind, func.count()).group_by(Job.status, Job.kind)).all()
         counts: dict[tuple[str, str], int] = {(status, kind): n for status, kind, n in rows}
-        kinds = sorted({kind for _, kind in counts} | {"unlearn", "train"})
+        kinds = sorted({kind for _, kind in counts} | set(_KINDS))
         for kind in kinds:
             for status in _JOB_STATUSES:
-                jobs.add_metric([status, kind], float(counts.get((status, kind), 0)))
-        up.add_metric([], 1.0)
-        yield jobs
-        yield up
+                made["rff_jobs"].add_metric([status, kind], float(counts.get((status, kind), 0)))
+            made["rff_job_queue_depth"].add_metric([kind], float(counts.get((JobStatus.PENDING, kind), 0)))
+        # ix_jobs_status_model: only the pending jobs are read.
+        oldest = dict(session.execute(select(Job.kind, func.min(Job.created_at))
+                                      .where(Job.status == JobStatus.PENDING).group_by(Job.kind)).all())
+        for kind in kinds:
+            made["rff_job_oldest_pending_age_seconds"].add_metric([kind], _age_s(now, oldest.get(kind)))
+        # The outbox's primary key is its queue order: the oldest row is the first of the index.
+        backlog = int(session.execute(select(func.count()).select_from(AuditOutbox)).scalar_one())
+        first = session.execute(select(AuditOutbox.created_at).order_by(AuditOutbox.position).limit(1)).scalar()
+        made["rff_audit_outbox_backlog"].add_metric([], float(backlog))
+        made["rff_audit_outbox_oldest_age_seconds"].add_metric([], _age_s(now, first))
+        self._durations(session, made["rff_job_duration_seconds"])
+        return list(made.values())
+
+    @staticmethod
+    def _durations(session: Session, histogram: HistogramMetricFamily) -> None:
+        # Each run time computed once per row (the subquery's OFFSET 0 keeps PostgreSQL from inlining it into
+        # every bucket's CASE: 3× faster), then one pass counts the buckets.
+        runs = (select(Job.kind, Job.status, _duration_s(session).label("s"))
+                .where(Job.status.in_((JobStatus.SUCCEEDED, JobStatus.FAILED)), Job.started_at.is_not(None),
+                       Job.finished_at.is_not(None)).offset(0).subquery())
+        columns = [func.count(), func.coalesce(func.sum(runs.c.s), 0.0),
+                   *(func.sum(case((runs.c.s <= bound, 1), else_=0)) for bound in JOB_DURATION_BUCKETS)]
+        for kind, status, total, seconds, *under in session.execute(
+                select(runs.c.kind, runs.c.status, *columns).group_by(runs.c.kind, runs.c.status)).all():
+            buckets = [(f"{bound:g}", float(n or 0)) for bound, n in zip(JOB_DURATION_BUCKETS, under, strict=True)]
+            histogram.add_metric([kind, status], [*buckets, ("+Inf", float(total))], sum_value=float(seconds))
 
 
 class Metrics:
