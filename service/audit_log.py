@@ -48,8 +48,8 @@ from service.bulk import insert_rows
 from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcnow
 from service.security import canonical_json
 
-__all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "ChainVerification", "any_pending", "append_event", "chain_pending",
-           "event_hash", "for_tenant", "on_queued", "pending_count", "take_deferred", "verify_chain"]
+__all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "TENANT_BREAK_REASON", "ChainVerification", "any_pending", "append_event",
+           "chain_pending", "event_hash", "for_tenant", "on_queued", "pending_count", "take_deferred", "verify_chain"]
 
 CHAIN = "main"
 GENESIS = "0" * 64
