@@ -27,7 +27,8 @@ from pathlib import Path
 from service import api_server
 from service.settings import Settings, get_settings
 
-__all__ = ["migrate", "prestart", "register", "serve", "stop_process_groups", "wait_for_database", "wait_ready"]
+__all__ = ["migrate", "prestart", "register", "serve", "stop_process_groups", "unmigrated_reason", "wait_for_database",
+           "wait_ready"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -160,12 +161,51 @@ def _cmd_migrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def unmigrated_reason(settings: Settings) -> str | None:
+    """Why the settings' database is not one ``rff serve`` / ``rff-service migrate`` prepared (None when it is at
+    the newest migration). Never creates anything: an SQLite file that does not exist is reported, not made."""
+    from alembic.config import Config
+    from alembic.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    from service.db import make_engine
+
+    url = settings.resolved_database_url
+    where = url.split("@")[-1]
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).is_file():
+        return f"there is no database at {where}"
+    wait_for_database(settings)
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            current = MigrationContext.configure(conn).get_current_revision()
+    finally:
+        engine.dispose()
+    head = ScriptDirectory.from_config(Config(str(ROOT / "alembic.ini"))).get_current_head()
+    if current is None:
+        return f"the database at {where} has no RFF schema"
+    if current != head:
+        return f"the database at {where} is at migration {current}, not the newest ({head})"
+    return None
+
+
 def _cmd_create_key(args: argparse.Namespace) -> int:
     from service.auth import bootstrap
 
     settings = get_settings()
-    prestart(settings)
+    if args.data_dir is not None:
+        settings = settings.model_copy(update={"data_dir": Path(args.data_dir)})
+    # Absolute, as `rff serve` hands it to its children: a relative default is the current directory's.
+    settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
+    reason = unmigrated_reason(settings)
+    if reason is not None:
+        print(f"rff create-key: {reason}. A key must go into the database the service uses: run `rff-service "
+              "migrate` (or `rff serve`) first, or point at the service's data with --data-dir / RFF_DATA_DIR "
+              f"(now {settings.data_dir}) or RFF_DATABASE_URL.", file=sys.stderr)
+        return 2
     key = bootstrap(settings, args.tenant, scopes=tuple(args.scopes.split(",")))
+    print(f"rff create-key: key for tenant {args.tenant!r} stored in {settings.resolved_database_url.split('@')[-1]}",
+          file=sys.stderr)
     print(key)
     return 0
 
@@ -179,6 +219,24 @@ def _cmd_chain_audit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_verify_audit(args: argparse.Namespace) -> int:
+    """The whole chain's verification (global head and counts, which the API shows no tenant), as JSON; exit 1
+    when it fails."""
+    import json
+
+    from service.audit_chainer import chain_all
+    from service.audit_log import verify_chain
+    from service.db import session_scope
+
+    settings = get_settings()
+    wait_for_database(settings)
+    chain_all(settings)
+    with session_scope(settings) as session:
+        result = verify_chain(session)
+    print(json.dumps(result.to_dict(), indent=2))
+    return 0 if result.ok else 1
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from service.demo import run_service_demo
 
@@ -186,8 +244,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit`` and
-    ``service-demo``."""
+    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit``,
+    ``verify-audit`` and ``service-demo``."""
     p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
                                      "server)")
     p.add_argument("--host", default="127.0.0.1")
@@ -204,13 +262,20 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("migrate", help="wait for the database and apply the Alembic migrations")
     p.add_argument("--revision", default="head")
     p.set_defaults(func=_cmd_migrate)
-    p = sub.add_parser("create-key", help="create a tenant (if new) and an API key; prints the key once")
+    p = sub.add_parser("create-key", help="create a tenant (if new) and an API key in the service's (migrated) "
+                                          "database; prints the key once")
     p.add_argument("--tenant", default="default")
     p.add_argument("--scopes", default="admin", help="comma-separated: requester,operator,auditor,admin")
+    p.add_argument("--data-dir", default=None, help="the service's data directory (default: RFF_DATA_DIR, else "
+                                                    "runs/service under the current directory); the database must "
+                                                    "exist (rff-service migrate)")
     p.set_defaults(func=_cmd_create_key)
     p = sub.add_parser("chain-audit", help="move the audit events waiting in the outbox into the hash chain (API "
                                            "processes and the sweeper do this on their own)")
     p.set_defaults(func=_cmd_chain_audit)
+    p = sub.add_parser("verify-audit", help="verify the whole audit hash chain (every tenant's events) and print the "
+                                            "global head; exit 1 if it is broken")
+    p.set_defaults(func=_cmd_verify_audit)
     p = sub.add_parser("service-demo", help="the whole story through the embedded service (what `make demo` runs)")
     p.add_argument("--out", default="runs/service-demo")
     p.add_argument("--port", type=int, default=8765)
@@ -220,7 +285,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, api, migrate, "
-                                     "create-key, chain-audit, service-demo)")
+                                     "create-key, chain-audit, verify-audit, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))
