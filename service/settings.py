@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -50,7 +50,29 @@ class Settings(BaseSettings):
     """Polling interval of the serverless broker (kombu's default of 1 s would add a second to every job)."""
 
     artifact_root: Path | None = None
-    """Content-addressed store of weights and datasets. None: ``data_dir / "artifacts"``."""
+    """Content-addressed store of weights and datasets as a local directory (one machine, or a shared volume).
+    None: ``data_dir / "artifacts"``. Ignored when ``artifact_url`` names an object store."""
+
+    artifact_url: str | None = None
+    """The artifact store as an fsspec URL: ``s3://bucket/prefix`` (any S3-compatible server, through s3fs) lets
+    the API and workers on different machines share it. None, a path or ``file://…``: the local ``artifact_root``
+    (a path or ``file://`` URL given here wins over it)."""
+
+    artifact_s3_endpoint_url: str | None = None
+    """Endpoint of an S3-compatible server (MinIO, Ceph, …), e.g. ``http://minio:9000``. None: AWS S3."""
+
+    artifact_s3_access_key_id: str | None = None
+    """S3 access key. None: botocore's usual chain (``AWS_*`` environment, config files, instance role)."""
+
+    artifact_s3_secret_access_key: str | None = None
+    """S3 secret key (with ``artifact_s3_access_key_id``)."""
+
+    artifact_s3_region: str | None = None
+    """S3 region name, if the server needs one."""
+
+    scratch_dir: Path | None = None
+    """This machine's local scratch directory: upload staging, job work directories and materialised bundles
+    when the artifact store is remote (a local store uses its own ``tmp/``). None: ``data_dir / "scratch"``."""
 
     secret_key: str = _DEV_SECRET
     """Key of the HMAC that turns trajectory IDs into the keyed hashes stored in the audit log, and peppers API-key
@@ -164,6 +186,9 @@ class Settings(BaseSettings):
             )
         if self.env == "production" and self.bootstrap_admin_key and PLACEHOLDER_SECRET in self.bootstrap_admin_key:
             raise ValueError("RFF_BOOTSTRAP_ADMIN_KEY is a placeholder; set a real key in production")
+        if self.env == "production" and self.artifact_s3_secret_access_key and \
+                PLACEHOLDER_SECRET in self.artifact_s3_secret_access_key:
+            raise ValueError("RFF_ARTIFACT_S3_SECRET_ACCESS_KEY is a placeholder; set a real secret in production")
         if self.page_size_default > self.page_size_max:
             raise ValueError("RFF_PAGE_SIZE_DEFAULT must not exceed RFF_PAGE_SIZE_MAX")
         return self
@@ -182,7 +207,31 @@ class Settings(BaseSettings):
 
     @property
     def resolved_artifact_root(self) -> Path:
+        """The local artifact directory (``artifact_url`` when it is a path or ``file://`` URL)."""
+        url = self.artifact_url
+        if url and "://" not in url:
+            return Path(url).resolve()
+        if url and url.startswith("file://"):
+            return Path(url.removeprefix("file://")).resolve()
         return (self.artifact_root or self.data_dir / "artifacts").resolve()
+
+    @property
+    def resolved_scratch_dir(self) -> Path:
+        return (self.scratch_dir or self.data_dir / "scratch").resolve()
+
+    @property
+    def artifact_storage_options(self) -> dict[str, Any]:
+        """fsspec options of a remote ``artifact_url`` (s3fs's names for the S3 settings)."""
+        options: dict[str, Any] = {}
+        if self.artifact_s3_endpoint_url:
+            options["endpoint_url"] = self.artifact_s3_endpoint_url
+        if self.artifact_s3_access_key_id:
+            options["key"] = self.artifact_s3_access_key_id
+        if self.artifact_s3_secret_access_key:
+            options["secret"] = self.artifact_s3_secret_access_key
+        if self.artifact_s3_region:
+            options["client_kwargs"] = {"region_name": self.artifact_s3_region}
+        return options
 
     @property
     def embedded_broker(self) -> bool:

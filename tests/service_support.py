@@ -9,10 +9,12 @@ database 15, flushed before and after.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import socket
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pytest
@@ -116,3 +118,67 @@ def sqlite_settings(tmp_path: Path):  # type: ignore[no-untyped-def]
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     migrate(settings.resolved_database_url)
     return settings
+
+
+S3_KEY, S3_SECRET, S3_REGION = "rff-test-key", "rff-test-secret-0123456789abcdef", "eu-west-1"
+
+
+@contextlib.contextmanager
+def moto_s3_server(host: str = "127.0.0.1", port: int | None = None, *, wrap: Sequence[str] = (),
+                   log_path: Path | None = None, timeout_s: float = 60.0) -> Iterator[str]:
+    """A real S3 API server (``moto`` in server mode) as a subprocess on ``host:port``; yields its endpoint URL.
+    ``wrap`` prefixes the command (e.g. ``ip netns exec NS`` to run it inside a network namespace); readiness is
+    probed from inside the same wrapper. Stopped (its process group) on exit."""
+    import subprocess
+    import sys
+    import time
+
+    port = port or free_port()
+    endpoint = f"http://{host}:{port}"
+    log = open(log_path, "ab") if log_path else subprocess.DEVNULL  # noqa: SIM115 - the child keeps writing
+    proc = subprocess.Popen([*wrap, sys.executable, "-m", "moto.server", "-H", host, "-p", str(port)],
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    probe = [*wrap, sys.executable, "-c", f"import urllib.request; urllib.request.urlopen({endpoint + '/'!r}, "
+             "timeout=2)"]
+    try:
+        deadline = time.monotonic() + timeout_s
+        while subprocess.run(probe, capture_output=True).returncode != 0:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"moto's S3 server did not start on {endpoint} (exit {proc.poll()})")
+            time.sleep(0.3)
+        yield endpoint
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        if log_path:
+            log.close()  # type: ignore[union-attr]
+
+
+def create_bucket(endpoint: str, bucket: str) -> None:
+    import s3fs
+
+    s3fs.S3FileSystem(endpoint_url=endpoint, key=S3_KEY, secret=S3_SECRET,
+                      client_kwargs={"region_name": S3_REGION}).mkdir(bucket)
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint() -> Iterator[str]:
+    """One moto S3 server on 127.0.0.1 for the test session."""
+    with moto_s3_server() as endpoint:
+        yield endpoint
+
+
+@pytest.fixture
+def s3_settings(pg_settings, s3_endpoint: str, tmp_path: Path):  # type: ignore[no-untyped-def]
+    """:func:`pg_settings` with the artifact store in a fresh bucket of the moto server."""
+    bucket = f"rff-{uuid.uuid4().hex[:12]}"
+    create_bucket(s3_endpoint, bucket)
+    return pg_settings.model_copy(update={
+        "artifact_url": f"s3://{bucket}/artifacts", "artifact_s3_endpoint_url": s3_endpoint,
+        "artifact_s3_access_key_id": S3_KEY, "artifact_s3_secret_access_key": S3_SECRET,
+        "artifact_s3_region": S3_REGION, "scratch_dir": tmp_path / "scratch"})

@@ -13,7 +13,8 @@
 
 A crash (the child or the whole worker killed) writes nothing either: the lease expires and the sweeper
 re-enqueues the job or, after ``max_attempts``, fails it. Temporary directories live under the artifact store's
-``tmp/`` and are removed on every path that returns.
+local scratch directory (its ``tmp/``, or this machine's ``RFF_SCRATCH_DIR`` when the store is remote) and are
+removed on every path that returns.
 
 Torch is imported here only through ``rff_core.jobs``, inside :func:`_compute_unlearn` / :func:`_compute_train`,
 i.e. in the child that runs the job.
@@ -87,7 +88,7 @@ def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> O
         return Outcome(claim.action, job_id, claim.reason, retry_in_s=claim.retry_in_s, merged=claim.merged)
     plan = claim.plan
     assert plan is not None
-    store = ArtifactStore(settings.resolved_artifact_root)
+    store = ArtifactStore.from_settings(settings)
     heartbeat = Heartbeat(settings, plan.group, plan.owner).start()
     recorder = ProgressRecorder(settings, plan.group, plan.owner, heartbeat.lost)
     try:

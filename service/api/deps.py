@@ -69,7 +69,7 @@ class AppState:
     def store(self) -> ArtifactStore:
         # Built on first use so an app whose artifact root is not writable still answers /healthz.
         if self._store is None:
-            self._store = ArtifactStore(self.settings.resolved_artifact_root)
+            self._store = ArtifactStore.from_settings(self.settings)
         return self._store
 
 

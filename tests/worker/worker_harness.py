@@ -116,7 +116,7 @@ def worker_settings(base: Settings, **overrides: Any) -> Settings:
 def seed(settings: Settings, *, with_model_version: bool = True, data: TrajectoryDataset | None = None) -> Seeded:
     """Tenant, API key, dataset (version 1: :func:`tiny_dataset`), model and — unless told otherwise — its
     version 1 from :func:`trained_checkpoint`, registered through ``service.lineage`` as the API would."""
-    store = ArtifactStore(settings.resolved_artifact_root)
+    store = ArtifactStore.from_settings(settings)
     trained = trained_checkpoint() if with_model_version else None
     with session_scope(settings) as s:
         tenant = Tenant(name=f"acme-{uuid.uuid4().hex[:6]}")
