@@ -1,6 +1,8 @@
-# The production shape: PostgreSQL + Redis, a one-shot migration, the API, long-job workers (scale them with
-# `docker compose up --scale worker=4`, on any number of machines pointing at the same database, broker and
-# artifact volume), a short-queue worker that also runs the sweeper's beat, and Flower (profile "monitoring").
+# The production shape: PostgreSQL + Redis + an S3-compatible object store (MinIO) for the artifacts, a one-shot
+# migration and bucket creation, the API, long-job workers (scale them with `docker compose up --scale worker=4`,
+# on any number of machines pointing at the same database, broker and object store: nothing is shared through a
+# volume; each container materialises bundles into its own scratch directory), a short-queue worker that also
+# runs the sweeper's beat, and Flower (profile "monitoring").
 # Secrets come from the environment (.env): the settings refuse placeholder values when RFF_ENV=production.
 x-rff: &rff
   build: .
@@ -9,14 +11,19 @@ x-rff: &rff
     RFF_ENV: production
     RFF_DATABASE_URL: postgresql+psycopg://rff:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/rff
     RFF_BROKER_URL: redis://redis:6379/0
-    RFF_ARTIFACT_ROOT: /artifacts
+    RFF_ARTIFACT_URL: s3://rff-artifacts/artifacts
+    RFF_ARTIFACT_S3_ENDPOINT_URL: http://minio:9000
+    RFF_ARTIFACT_S3_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-rff}
+    RFF_ARTIFACT_S3_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8+ characters)}
+    RFF_ARTIFACT_S3_REGION: us-east-1
+    RFF_SCRATCH_DIR: /data/scratch
     RFF_SECRET_KEY: ${RFF_SECRET_KEY:?set RFF_SECRET_KEY (32+ characters)}
     RFF_BOOTSTRAP_ADMIN_KEY: ${RFF_BOOTSTRAP_ADMIN_KEY:-}
     RFF_WORKER_THREADS: ${RFF_WORKER_THREADS:-2}
-  volumes:
-    - artifacts:/artifacts
   depends_on:
     migrate:
+      condition: service_completed_successfully
+    minio-init:
       condition: service_completed_successfully
     redis:
       condition: service_healthy
@@ -43,6 +50,32 @@ services:
       test: ["CMD", "redis-cli", "ping"]
       interval: 2s
       retries: 30
+
+  minio:
+    image: minio/minio:latest
+    command: ["server", "/data", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-rff}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8+ characters)}
+    volumes:
+      - objects:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 2s
+      retries: 30
+
+  # One-shot: the artifact bucket (idempotent).
+  minio-init:
+    image: minio/mc:latest
+    entrypoint: ["sh", "-c", "mc alias set rff http://minio:9000 \"$$MINIO_ROOT_USER\" \"$$MINIO_ROOT_PASSWORD\"
+      && mc mb --ignore-existing rff/rff-artifacts"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-rff}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8+ characters)}
+    depends_on:
+      minio:
+        condition: service_healthy
+    restart: "no"
 
   migrate:
     <<: *rff
@@ -85,4 +118,4 @@ services:
 
 volumes:
   pgdata:
-  artifacts:
+  objects:

@@ -48,6 +48,25 @@ def test_compose_has_the_production_services_wired_to_real_code() -> None:
         assert services[name]["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
 
 
+def test_compose_shares_artifacts_through_the_object_store_not_a_volume() -> None:
+    services = _compose()["services"]
+    assert "minio" in services and services["minio"]["command"][0] == "server"
+    assert "mc mb --ignore-existing rff/rff-artifacts" in " ".join(services["minio-init"]["entrypoint"])
+    for name in ("api", "worker", "worker-short"):
+        svc = services[name]
+        assert svc["depends_on"]["minio-init"]["condition"] == "service_completed_successfully"
+        assert not svc.get("volumes"), f"{name} must not share artifacts through a volume"
+        env = {k: v.replace("${MINIO_ROOT_USER:-rff}", "rff").replace(
+            "${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8+ characters)}", "minio-secret")
+            for k, v in svc["environment"].items() if k.startswith("RFF_ARTIFACT") or k == "RFF_SCRATCH_DIR"}
+        settings = Settings(_env_file=None, **{k.removeprefix("RFF_").lower(): v for k, v in env.items()})
+        assert settings.artifact_url == "s3://rff-artifacts/artifacts"
+        assert settings.artifact_storage_options == {"endpoint_url": "http://minio:9000", "key": "rff",
+                                                     "secret": "minio-secret",
+                                                     "client_kwargs": {"region_name": "us-east-1"}}
+        assert str(settings.resolved_scratch_dir) == "/data/scratch"
+
+
 def test_dockerfile_pins_torch_before_the_project() -> None:
     text = (ROOT / "Dockerfile").read_text()
     assert text.index("torch==2.13.0") < text.index('pip install ".[')
