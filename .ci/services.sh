@@ -22,3 +22,9 @@ if ! redis_up; then
 fi
 redis_up || { echo "services: Redis does not answer on 127.0.0.1:6379" >&2; exit 1; }
 echo "services: PostgreSQL and Redis are up"
+
+# tests/e2e/test_two_hosts.py builds network namespaces (iproute2) and mount/UTS namespaces (util-linux's unshare)
+if ! command -v ip >/dev/null || ! command -v unshare >/dev/null; then
+  echo "services: installing iproute2 and util-linux for the two-host test"
+  apt-get update -qq && apt-get install -y -qq iproute2 util-linux >/dev/null
+fi
