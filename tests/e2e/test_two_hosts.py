@@ -230,13 +230,17 @@ def _start_storage(lab: Lab, logs: Path) -> dict[str, str]:
     import psycopg
     import redis
 
-    _wait(lambda: psycopg.connect(f"host={addr} port={PG_PORT} user=postgres dbname=postgres",
-                                  autocommit=True, connect_timeout=2).execute("CREATE DATABASE rff"),
-          "PostgreSQL in the storage namespace", 60, [logs / "postgres.log"])
+    def create_database() -> bool:
+        with psycopg.connect(f"host={addr} port={PG_PORT} user=postgres dbname=postgres", autocommit=True,
+                             connect_timeout=2) as conn:
+            if conn.execute("SELECT 1 FROM pg_database WHERE datname = 'rff'").fetchone() is None:
+                conn.execute("CREATE DATABASE rff")
+        return True
+
+    _wait(create_database, "PostgreSQL in the storage namespace", 60, [logs / "postgres.log"])
     _wait(lambda: redis.Redis(host=addr, port=REDIS_PORT, socket_timeout=2).ping(), "Redis", 30,
           [logs / "redis.log"])
-    return {"db": f"postgresql+psycopg://postgres@{addr}:{PG_PORT}/rff", "redis": f"redis://{addr}:{REDIS_PORT}/0",
-            "pgdata": str(pgdata)}
+    return {"db": f"postgresql+psycopg://postgres@{addr}:{PG_PORT}/rff", "redis": f"redis://{addr}:{REDIS_PORT}/0"}
 
 
 def _dataset(prefix: str, seed: int) -> TrajectoryDataset:
@@ -420,6 +424,7 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
         leftovers = [p for p in lab.real_scratch(host).rglob("*") if p.is_file()]
         assert leftovers == [], (host, leftovers)
         assert not (lab.real_scratch(host) / "sha256").exists()
+        assert (lab.real_scratch(host) / "tmp").is_dir()  # the store's scratch was this host's own directory
     figures = {"jobs": {k: dict(v) for k, v in by_kind.items()}, "deletion_requests": len(requests),
                "blobs_in_store": len(in_store), "referenced_blobs": len(referenced),
                "train_phase_s": round(trained_at - started, 1), "deletion_phase_s": round(deleted_at - trained_at, 1),
