@@ -145,7 +145,7 @@ class Lab:
         """``argv`` run as ``host``: its network namespace, its own hostname, and a mount namespace in which
         :attr:`scratch` is its own directory and the others' are hidden."""
         script = ('set -e; mount --bind "$1" "$2"; mount -t tmpfs -o size=1m,mode=0755 rff-hidden "$3"; '
-                  'hostname "$4"; shift 4; exec "$@"')
+                  'echo "$4" > /proc/sys/kernel/hostname; shift 4; exec "$@"')
         return ["ip", "netns", "exec", self.ns(host), "unshare", "--mount", "--uts", "--propagation", "private",
                 "--", "sh", "-c", script, "sh", str(self.real_scratch(host)), str(self.scratch), str(self.hidden),
                 f"rff-{host}-{self.pid}", *argv]
@@ -322,7 +322,7 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
 
     # each host sees its own scratch and nothing of the others'
     for host in HOSTS:
-        out = subprocess.run(lab.host_argv(host, ["sh", "-c", f'hostname; ls -A "{lab.hidden}"; '
+        out = subprocess.run(lab.host_argv(host, ["sh", "-c", f'cat /proc/sys/kernel/hostname; ls -A "{lab.hidden}"; '
                                                               f'echo {host} > "{lab.scratch}/whoami"']),
                              check=True, capture_output=True, text=True).stdout.split()
         assert out == [f"rff-{host}-{lab.pid}"], out  # the hostname, and an empty listing of the hidden dirs
