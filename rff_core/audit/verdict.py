@@ -14,7 +14,8 @@ Y = the held-out non-members' (never trained on; exchangeable with D_f when D_f 
     inconclusive     otherwise
 
 **Power control** (``power_control``), on the model BEFORE unlearning: members (a D_r sample) vs the held-out
-set on the same score; it passes iff the bootstrap 95 % interval's lower bound of AUC(members vs H) exceeds 0.5.
+set on the same score; it passes iff the bootstrap 95 % interval's lower bound of AUC(members vs H) exceeds 0.5
+and so does Â − z_{0.975}·max(SE_DeLong, SE₀) (departure 5).
 When it fails, the verdict is ``inconclusive`` with reason ``no audit power`` whatever the rule would say:
 an audit that cannot tell training data from unseen data on the original model cannot show forgetting.
 
@@ -59,6 +60,9 @@ Departures and gap fills (numbered):
    trajectories), the rule uses DeLong's: the rule needs a closed-form power and fast simulation checks.
 4. Behaviour and utility rules take returns on a scale where 0 means no utility (normalised scores); with a
    non-positive mean before, a share of it is undefined and the result says ``insufficient_data``.
+5. The power control also needs the floored normal bound above 0.5: a percentile bootstrap of a tiny set
+   degenerates (2 members above 3 held-out trajectories — a 1-in-10 chance for a model that learnt nothing —
+   resample to AUC = 1 every time, interval [1, 1]).
 """
 
 from __future__ import annotations
@@ -195,17 +199,24 @@ class PowerControl(_Serialisable):
     passed: bool
     auc: float
     ci: tuple[float, float]
+    """The bootstrap interval (95 %)."""
+    normal_low: float
+    """Â − z_{0.975}·max(SE_DeLong, SE₀)."""
     n: int
     n_holdout: int
     set_name: str
     score: str
 
 
-def power_control(auc: float, ci: tuple[float, float], *, n: int, n_holdout: int, set_name: str = "members",
-                  score: str = "lira") -> PowerControl:
-    """The power control from a set's AUC and its interval (e.g. ``report.metrics("members")``)."""
-    return PowerControl(passed=bool(ci[0] > 0.5), auc=float(auc), ci=(float(ci[0]), float(ci[1])), n=int(n),
-                        n_holdout=int(n_holdout), set_name=set_name, score=score)
+def power_control(auc: float, ci: tuple[float, float], *, n: int, n_holdout: int, se: float | None = None,
+                  set_name: str = "members", score: str = "lira") -> PowerControl:
+    """The power control from a set's AUC, its bootstrap interval and DeLong SE (``report.metrics("members")``)."""
+    se_null = auc_null_se(n, n_holdout)
+    spread = se_null if se is None or math.isnan(se) else max(se, se_null)
+    normal_low = float(auc) - _NORMAL.inv_cdf(0.975) * spread
+    return PowerControl(passed=bool(ci[0] > 0.5 and normal_low > 0.5), auc=float(auc),
+                        ci=(float(ci[0]), float(ci[1])), normal_low=normal_low, n=int(n), n_holdout=int(n_holdout),
+                        set_name=set_name, score=score)
 
 
 @dataclass(frozen=True)
@@ -260,7 +271,7 @@ def verdict_from_reports(before: Any, after: Any, config: VerdictConfig | None =
     """
     config = config or VerdictConfig()
     metrics = before.metrics(config.power_set, config.score)
-    power = power_control(metrics.auc, metrics.auc_ci, n=metrics.n, n_holdout=metrics.n_holdout,
+    power = power_control(metrics.auc, metrics.auc_ci, n=metrics.n, n_holdout=metrics.n_holdout, se=metrics.auc_se,
                           set_name=config.power_set, score=config.score)
     return membership_verdict(after.scores(forget_set, config.score), after.scores("holdout", config.score), power,
                               config)

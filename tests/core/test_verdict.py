@@ -123,6 +123,8 @@ def test_no_power_means_inconclusive_whatever_the_scores() -> None:
     weak = power_control(0.53, (0.47, 0.60), n=50, n_holdout=200)
     verdict = membership_verdict(never_seen, holdout, weak)
     assert not weak.passed and verdict.verdict == "inconclusive" and "no audit power" in verdict.label
+    # two members above three held-out trajectories: the bootstrap says [1, 1], which is no evidence of power
+    assert not power_control(1.0, (1.0, 1.0), n=2, n_holdout=3, se=0.0).passed
     strong = power_control(0.8, (0.71, 0.88), n=50, n_holdout=200)
     assert membership_verdict(never_seen, holdout, strong).verdict == "forgotten"
     assert membership_verdict(rng.normal(2.0, 1.0, 200), holdout, strong).verdict == "not_forgotten"
