@@ -74,6 +74,12 @@ Departures and gap fills (numbered):
 7. A :class:`ReferenceSet` refuses to score a trajectory it does not hold, or one whose content hash differs.
    It is a copy of the data's influence: when any of its trajectories is erased it must be purged with the
    model versions trained on it and rebuilt (``covers`` and ``population_ids`` tell which).
+
+Limitation (what the design can and cannot see): the IN/OUT split is per trajectory, so Λ measures what a model
+learns from one trajectory beyond what the rest of the data teaches. When D_f is a coherent group (a whole task
+of a behaviour-level request), every reference still sees half of the group and the group's behaviour; the
+membership verdict then speaks about individual trajectories only, and the behaviour verdict
+(``verdict.behaviour_verdict``) is the criterion for the group.
 """
 
 from __future__ import annotations
@@ -119,6 +125,7 @@ __all__ = [
     "SetMetrics",
     "TrajectoryScore",
     "raw_scores",
+    "reference_config",
 ]
 
 REFERENCE_SET_FORMAT = "rff-reference-set/1"
