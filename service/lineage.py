@@ -695,6 +695,9 @@ def purge_trajectories(
             erased.append(t.id_key)
     purged_models = []
     for mv in superseded_models:
+        if mv.reference_bundle:  # the audit's reference agents were trained on the same data
+            candidates.update(mv.reference_bundle.values())
+            mv.reference_bundle = None
         if mv.bundle:
             candidates.update(mv.bundle.values())
             mv.bundle, mv.purged_at = {}, now
@@ -715,8 +718,9 @@ def referenced_blobs(session: Session) -> set[str]:
     used: set[str] = set()
     for (bundle,) in session.execute(select(DatasetVersion.bundle).where(DatasetVersion.bundle.is_not(None))):
         used.update((bundle or {}).values())
-    for (bundle,) in session.execute(select(ModelVersion.bundle)):
+    for bundle, references in session.execute(select(ModelVersion.bundle, ModelVersion.reference_bundle)):
         used.update((bundle or {}).values())
+        used.update((references or {}).values())
     return used
 
 

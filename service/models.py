@@ -237,6 +237,9 @@ class ModelVersion(Base):
     bundle: Mapped[dict[str, Any]] = mapped_column(default=dict)
     """``{file name: sha256}`` of the checkpoint files in the artifact store."""
     weights_sha256: Mapped[str] = mapped_column(String(64))
+    reference_bundle: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    """The membership audit's reference set for this version (``service.reference_sets``: a flattened directory
+    of ``{name: sha256}``); None until built. Agents trained on the data: purged with it."""
     purged_at: Mapped[datetime | None] = mapped_column(default=None)
     """When the weights were removed from the store (an unlearned descendant superseded this version)."""
     created_by_job_id: Mapped[str | None] = mapped_column(String(36), default=None)

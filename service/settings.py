@@ -179,6 +179,17 @@ class Settings(BaseSettings):
     audit_trajauditor: bool = True
     """Run TrajAuditor (needs shadows) besides the policy-only audit on every unlearning job."""
 
+    audit_membership: bool = True
+    """Run the calibrated membership audit and compute the verdict on every unlearning job; train jobs build the
+    version's reference set for it (rff_core.audit.membership, rff_core.audit.verdict)."""
+
+    audit_reference_count: int = Field(default=8, ge=4)
+    """Reference agents of the membership audit, each trained from scratch on a random half of the data."""
+
+    audit_reference_steps: int = Field(default=1000, ge=1)
+    """Gradient steps of each reference agent (a reduced budget: they calibrate scores, they need not solve the
+    task)."""
+
     device: str = "auto"
     """Device of the worker's torch computations (``auto`` picks CUDA when present)."""
 

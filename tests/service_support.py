@@ -22,6 +22,8 @@ import pytest
 PG_ADMIN_URL = os.environ.get("RFF_TEST_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 REDIS_URL = os.environ.get("RFF_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
 ROOT = Path(__file__).resolve().parents[1]
+TINY_REFERENCES = {"audit_reference_count": 4, "audit_reference_steps": 2}
+"""The membership audit's reference set at a test's budget (the default trains 8 agents × 1000 steps)."""
 
 
 def free_port() -> int:
@@ -106,7 +108,8 @@ def pg_settings(tmp_path: Path, pg_url: str, redis_url: str):  # type: ignore[no
     from service.settings import Settings
 
     return Settings(env="test", data_dir=tmp_path / "svc", database_url=pg_url, broker_url=redis_url,
-                    artifact_root=tmp_path / "artifacts", secret_key="test-secret-key-of-sufficient-length-000")
+                    artifact_root=tmp_path / "artifacts", secret_key="test-secret-key-of-sufficient-length-000",
+                    **TINY_REFERENCES)
 
 
 @pytest.fixture
@@ -114,7 +117,8 @@ def sqlite_settings(tmp_path: Path):  # type: ignore[no-untyped-def]
     """Embedded-default settings (SQLite + serverless broker under tmp_path), migrated."""
     from service.settings import Settings
 
-    settings = Settings(env="test", data_dir=tmp_path / "svc", secret_key="test-secret-key-of-sufficient-length-000")
+    settings = Settings(env="test", data_dir=tmp_path / "svc", secret_key="test-secret-key-of-sufficient-length-000",
+                        **TINY_REFERENCES)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     migrate(settings.resolved_database_url)
     return settings

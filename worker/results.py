@@ -50,6 +50,7 @@ from service.models import (
     new_id,
     utcnow,
 )
+from service.reference_sets import put_reference_set
 from service.settings import Settings
 from service.storage import ArtifactStore
 from worker.certificate import (
@@ -283,8 +284,10 @@ def write_unlearn_results(settings: Settings, store: ArtifactStore, plan: RunPla
                       "skipped": bool(result.get("unlearning_skipped")),
                       "adjustments": result.get("adjustments", []),
                       "forget_count": len(plan.forget_ids)}
+        verdict = result.get("verdict")
         evidence = {"fisher": fisher_summary(output.fisher_layers), "auditors": auditor_summary(output.audits),
-                    "evaluations": evaluation_summary(output.evaluations)}
+                    "evaluations": evaluation_summary(output.evaluations),
+                    "verdict": verdict if verdict is not None else {"membership": None, "reason": "not audited"}}
         certificate_ids = []
         for job in jobs:
             info = per_job[job.id]
@@ -302,6 +305,7 @@ def write_unlearn_results(settings: Settings, store: ArtifactStore, plan: RunPla
                 "weights_sha256_after": output.weights_sha256_after,
                 "gradient_steps": result.get("gradient_steps"), "unlearning_skipped": unlearning["skipped"],
                 "wall_time_s": output.wall_time_s, "phases": phases, "blobs_purged": len(doomed),
+                "verdict": verdict,
             }, after.id)
         session.flush()
         written = Written(after.id, dv_after.id, tuple(certificate_ids), tuple(sorted(doomed)))
@@ -327,6 +331,8 @@ def write_train_results(settings: Settings, store: ArtifactStore, plan: RunPlan,
                                          method="train", config=normalise({"agent": output.config,
                                                                            "train": train_config}),
                                          holdout_ids=output.holdout_ids, job_id=job.id, actor=job_actor(job.id))
+        if output.reference_dir is not None:  # the membership audit's references, reused by every request on it
+            version.reference_bundle = put_reference_set(store, output.reference_dir)
         if output.evaluation is not None:
             session.add(Evaluation(tenant_id=plan.tenant_id, job_id=job.id, model_version_id=version.id,
                                    subject="after", metrics=normalise(output.evaluation)))
@@ -339,6 +345,7 @@ def write_train_results(settings: Settings, store: ArtifactStore, plan: RunPlan,
                             "dataset_version_id": dv.id, "weights_sha256": version.weights_sha256,
                             "gradient_steps": output.gradient_steps, "wall_time_s": output.wall_time_s,
                             "holdout_count": len(output.holdout_ids), "evaluation": output.evaluation,
+                            "reference_set_s": output.reference_seconds if output.reference_dir else None,
                             "phases": phases}, version.id)
         session.flush()
         written = Written(version.id, None, (), ())
@@ -364,7 +371,8 @@ def complete_unchanged(session: Session, settings: Settings, group: Sequence[Job
             unlearning={"gradient_steps": 0, "wall_time_s": 0.0, "skipped": True, "adjustments": [],
                         "forget_count": 0,
                         "reason": "the model's current dataset version holds none of the named trajectories"},
-            evidence={"fisher": [], "auditors": [], "evaluations": []},
+            evidence={"fisher": [], "auditors": [], "evaluations": [],
+                      "verdict": {"membership": None, "reason": "nothing to erase: no audit"}},
             purged={"purged_dataset_version_ids": [], "purged_model_version_ids": []})
         if job is not group[0]:
             job.merged_into_job_id = group[0].id

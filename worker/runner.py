@@ -26,13 +26,14 @@ import logging
 import shutil
 import tempfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from service.db import session_scope
 from service.lineage import materialize_dataset_version, materialize_model_version
+from service.reference_sets import materialize_reference_set
 from service.security import trajectory_key
 from service.settings import Settings
 from service.storage import ArtifactStore
@@ -50,7 +51,7 @@ from worker.results import (
     write_train_results,
     write_unlearn_results,
 )
-from worker.specs import train_options, unlearn_options
+from worker.specs import reference_options, train_options, unlearn_options
 
 __all__ = ["Outcome", "run_job"]
 
@@ -154,12 +155,20 @@ def _compute_unlearn(settings: Settings, store: ArtifactStore, plan: RunPlan, wo
         # Reports name trajectories; the database and the log keep only keyed hashes.
         return trajectory_key(secret, dataset_id, trajectory_id)
 
-    with materialize_model_version(store, plan.base_version) as checkpoint, \
-            materialize_dataset_version(store, plan.dataset_version) as data:
+    with ExitStack() as stack:
+        checkpoint = stack.enter_context(materialize_model_version(store, plan.base_version))
+        data = stack.enter_context(materialize_dataset_version(store, plan.dataset_version))
+        audit_overrides = dict(options.audit_overrides)
+        if audit_overrides.get("membership") and not audit_overrides.get("reference_dir"):
+            # the base version's stored set, else one built here for this job (the base is superseded by it)
+            bundle = plan.base_version.reference_bundle
+            audit_overrides["reference_dir"] = str(
+                stack.enter_context(materialize_reference_set(store, bundle, work)) if bundle
+                else work / "references")
         spec = UnlearnJobSpec(checkpoint_dir=checkpoint, dataset_dir=data, forget_ids=plan.forget_ids,
                               holdout_ids=plan.holdout_ids, method=plan.method, method_config=options.method_config,
                               out_dir=work / "out", seed=options.seed, device=settings.device, audit=options.audit,
-                              audit_overrides=options.audit_overrides, eval_episodes=options.eval_episodes,
+                              audit_overrides=audit_overrides, eval_episodes=options.eval_episodes,
                               threads=settings.worker_threads, redact=redact)
         return unlearn_job(spec, progress=recorder)
 
@@ -173,5 +182,5 @@ def _compute_train(settings: Settings, store: ArtifactStore, plan: RunPlan, opti
                             device=settings.device, holdout=options.holdout,
                             holdout_strategy=options.holdout_strategy, holdout_seed=options.holdout_seed,
                             agent_overrides=options.agent_overrides, eval_episodes=options.eval_episodes,
-                            threads=settings.worker_threads)
+                            threads=settings.worker_threads, references=reference_options(settings))
         return train_job(spec, progress=recorder)

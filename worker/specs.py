@@ -8,7 +8,9 @@
 
 The structured form is recognised by its ``method_config`` key (no method has a field of that name). What a job
 does not say comes from the deployment's settings: ``eval_episodes``, and the audit's ``trajauditor``,
-``shadow_count`` and ``shadow_steps`` (``RFF_AUDIT_*``), so operators size the per-request evidence in one place.
+``shadow_count``, ``shadow_steps``, ``membership``, ``reference_count`` and ``reference_steps`` (``RFF_AUDIT_*``),
+so operators size the per-request evidence in one place; train jobs build the reference set those settings
+describe (:func:`reference_options`).
 
 ``train`` jobs: ``{"steps": 1000, "seed": 0, "holdout": 0.1, "holdout_strategy": "stratified", "holdout_seed": 0,
 "agent_overrides": {...}, "eval_episodes": 0}``,
@@ -26,7 +28,8 @@ from typing import Any
 from rff_core.data.dataset import HOLDOUT_STRATEGIES
 from service.settings import Settings
 
-__all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "train_options", "unlearn_options"]
+__all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "reference_options", "train_options",
+           "unlearn_options"]
 
 _UNLEARN_KEYS = ("method_config", "seed", "audit", "audit_overrides", "eval_episodes")
 _TRAIN_KEYS = ("steps", "seed", "holdout", "holdout_strategy", "holdout_seed", "agent_overrides", "eval_episodes")
@@ -78,7 +81,15 @@ def _check_keys(config: Mapping[str, Any], valid: tuple[str, ...], kind: str) ->
 
 def _audit_defaults(settings: Settings) -> dict[str, Any]:
     return {"trajauditor": settings.audit_trajauditor, "shadow_count": settings.audit_shadow_count,
-            "shadow_steps": settings.audit_shadow_steps}
+            "shadow_steps": settings.audit_shadow_steps, "membership": settings.audit_membership,
+            "reference_count": settings.audit_reference_count, "reference_steps": settings.audit_reference_steps}
+
+
+def reference_options(settings: Settings) -> dict[str, int] | None:
+    """The reference set a train job builds for its version (None when the membership audit is off)."""
+    if not settings.audit_membership:
+        return None
+    return {"count": settings.audit_reference_count, "steps": settings.audit_reference_steps}
 
 
 def unlearn_options(config: Mapping[str, Any] | None, settings: Settings) -> UnlearnOptions:

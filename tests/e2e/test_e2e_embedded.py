@@ -58,7 +58,7 @@ def served(tmp_path: Path):  # type: ignore[no-untyped-def]
     env = {k: v for k, v in os.environ.items() if not k.startswith("RFF_")}
     env.update({"RFF_DATA_DIR": str(tmp_path / "svc"), "RFF_ENV": "development", "RFF_WORKER_THREADS": "1",
                 "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0", "RFF_AUDIT_SHADOW_COUNT": "1",
-                "RFF_AUDIT_SHADOW_STEPS": "2"})
+                "RFF_AUDIT_SHADOW_STEPS": "2", "RFF_AUDIT_REFERENCE_COUNT": "4", "RFF_AUDIT_REFERENCE_STEPS": "2"})
     proc = subprocess.Popen([sys.executable, "-m", "service.serve", "serve", "--port", str(port)], cwd=ROOT, env=env,
                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:

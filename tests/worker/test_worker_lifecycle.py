@@ -104,6 +104,9 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             dv1 = s.get(DatasetVersion, seeded.dataset_version_id)
             old_dataset_blobs = set(dv1.bundle.values())
             old_model_blobs = set(v1.bundle.values())
+            # the train job built the membership audit's reference set and stored it with the version
+            assert v1.reference_bundle and "referenceset.json" in v1.reference_bundle
+            old_model_blobs |= set(v1.reference_bundle.values())
         request_id, job_id = add_unlearn_job(settings, seeded, FORGET, config=unlearn_config(eval_episodes=1))
         enqueue_job(settings, job_id)
         observed = []
@@ -165,7 +168,16 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             reports = s.execute(select(AuditorReport).where(AuditorReport.job_id == job_id)).scalars().all()
             assert {(r.auditor, r.subject) for r in reports} == {
                 ("policy_membership", "before"), ("policy_membership", "after"),
-                ("trajauditor", "before"), ("trajauditor", "after")}
+                ("trajauditor", "before"), ("trajauditor", "after"), ("membership", "before"),
+                ("membership", "after")}
+            # the verdict, from the version's stored reference set (reused, not rebuilt), which the purge took
+            # with the weights it audited: its agents trained on the erased trajectories
+            verdict = job.result["verdict"]
+            assert verdict["reference_set"]["built_in_this_job"] is False
+            assert verdict["membership"]["verdict"] in {"forgotten", "over_forgotten", "not_forgotten",
+                                                        "inconclusive"}
+            assert verdict["membership"]["power"]["passed"] or verdict["membership"]["verdict"] == "inconclusive"
+            assert s.get(ModelVersion, v1.id).reference_bundle is None and v2.reference_bundle is None
             assert {r.model_version_id for r in reports if r.subject == "before"} == {v1.id}
             assert "traj-01" not in json.dumps([r.report for r in reports])  # reports carry keyed hashes only
             evaluations = s.execute(select(Evaluation).where(Evaluation.job_id == job_id)).scalars().all()
@@ -193,6 +205,7 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
                                                                              for r in reports}
             assert {e["subject"]: e["mean_return"] for e in body["evaluations"]} == {
                 e.subject: e.metrics["mean_return"] for e in evaluations}
+            assert body["verdict"] == verdict  # the certificate carries the verdict with its numbers
             assert "traj-01" not in json.dumps(body) and "traj-04" not in json.dumps(body)
             event = s.get(AuditEvent, cert.audit_seq)
             assert event is not None and event.hash == cert.audit_hash

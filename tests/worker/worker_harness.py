@@ -110,7 +110,8 @@ def worker_settings(base: Settings, **overrides: Any) -> Settings:
     evaluation rollouts unless a job asks."""
     values = {"lease_s": 6, "worker_threads": 1, "device": "cpu", "enqueue_grace_s": 30, "sweep_interval_s": 30,
               "max_attempts": 3, "eval_episodes": 0, "audit_shadow_count": TINY_AUDIT["shadow_count"],
-              "audit_shadow_steps": TINY_AUDIT["shadow_steps"], **overrides}
+              "audit_shadow_steps": TINY_AUDIT["shadow_steps"], "audit_reference_count": 4,
+              "audit_reference_steps": 2, **overrides}
     return base.model_copy(update=values)
 
 
