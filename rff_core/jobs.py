@@ -22,6 +22,10 @@ returned JSON, so a caller that must not keep raw IDs (the audit log) never rece
 Choices (documented config, not hidden): the audit defaults are the cheap ones a service can afford on every
 request — :data:`DEFAULT_AUDIT`: the policy audit always, TrajAuditor with 2 shadows × 250 steps (the
 reference's 5 × 5000 is an experiment budget; pass ``{"shadow_count": 5, "shadow_steps": 5000}`` to match it).
+TrajAuditor keeps the paper's decision rule (n = 20 null lists, α = 1e-4, G_crit ≈ 1.471) at any shadow count
+that divides 20: ``trajauditor_noisy_evals`` None means ⌈20 / shadow_count⌉ noisy evaluations per shadow (10 for
+2 shadows; 4 noisy evaluations with 2 shadows would be n = 8 and G_crit ≈ 5). Each report's ``decision_rule``
+says which rule decided.
 """
 
 from __future__ import annotations
@@ -61,6 +65,8 @@ DEFAULT_AUDIT: dict[str, Any] = {
     "shadow_count": 2,
     "shadow_steps": 250,
     "shadow_dir": None,
+    "trajauditor_noisy_evals": None,
+    "trajauditor_pairing": "original_critic",
 }
 """Audit options of :class:`UnlearnJobSpec` (``audit_overrides`` replaces any of them)."""
 
@@ -276,7 +282,9 @@ def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, reta
         else:
             shadows = ShadowSet.train(agent_before, retain, shadow_config)
         report("auditing", 0.8, "shadows ready")
-        traj = TrajAuditor(agent_before, shadows, TrajAuditorConfig(shadows=shadow_config))
+        evals = options["trajauditor_noisy_evals"] or math.ceil(20 / shadow_config.count)
+        traj = TrajAuditor(agent_before, shadows, TrajAuditorConfig(
+            shadows=shadow_config, noisy_evals=int(evals), pairing=options["trajauditor_pairing"]))
         for subject, agent in (("before", agent_before), ("after", agent_after)):
             r = traj.audit(agent, forget, retain)
             out.append({"auditor": "trajauditor", "subject": subject, "positive_rate": r.forget_positive_rate,

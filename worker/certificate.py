@@ -51,8 +51,16 @@ def fisher_summary(layers: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 
 def auditor_summary(audits: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    return [{"auditor": a.get("auditor"), "subject": a.get("subject"), "positive_rate": a.get("positive_rate"),
-             "auc": a.get("auc")} for a in audits]
+    """Per audit: who judged what, the rate / AUC, and (TrajAuditor) the decision rule and critical value used."""
+    out = []
+    for a in audits:
+        row = {"auditor": a.get("auditor"), "subject": a.get("subject"), "positive_rate": a.get("positive_rate"),
+               "auc": a.get("auc")}
+        rule = (a.get("report") or {}).get("decision_rule")
+        if rule is not None:
+            row["decision_rule"] = rule
+        out.append(row)
+    return out
 
 
 def evaluation_summary(evaluations: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:

@@ -10,6 +10,12 @@
   the textbook Grubbs value ((n − 1)/√n)·sqrt(t²/(n − 2 + t²)) ≈ 3.54: a much looser threshold.
   Gap fill: when every null distance is the same (std = 0) the reference divides by zero; here G = 0 when
   d equals that value and +inf otherwise.
+  The reference's test is two-sided (``abs``): a target list much *closer* to the shadows' mean list than
+  the shadows themselves is also an outlier (= "forgotten"). ``tail="greater"`` is the one-sided variant in
+  the direction that means forgotten (farther from the reference than the shadows):
+
+      G      = (d − mean(dᵢ)) / std(dᵢ)                        (signed; ±inf / 0 when std = 0)
+      G_crit = t.isf(α / n, n − 2) · sqrt((n − 1) / (n·(n − 2)))   (the same formula with α/n for α/(2n))
 * ``wasserstein_1``: ``scipy.stats.wasserstein_distance`` between two 1-D samples (the reference's call).
 * ``mann_whitney_auc``: P(X > Y) + ½·P(X = Y) for X from ``positives`` and Y from ``negatives``, i.e. the
   Mann–Whitney U of the positives divided by n₊·n₋, computed from mid-ranks (ties get the average rank):
@@ -23,11 +29,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 from scipy import stats as sps
 
 __all__ = [
+    "OutlierTail",
     "balanced_accuracy_threshold",
     "grubbs_critical_value",
     "grubbs_statistic",
@@ -37,27 +45,49 @@ __all__ = [
 ]
 
 
-def grubbs_critical_value(n: int, alpha: float) -> float:
-    """The reference's critical value t.isf(α/(2n), n−2)·sqrt((n−1)/(n(n−2))) for n null distances."""
+OutlierTail = Literal["two-sided", "greater"]
+"""``two-sided``: the reference's |d − mean| test; ``greater``: only d above the null mean can be an outlier."""
+
+
+def _check_tail(tail: str) -> None:
+    if tail not in ("two-sided", "greater"):
+        raise ValueError(f"tail must be 'two-sided' or 'greater', got {tail!r}")
+
+
+def grubbs_critical_value(n: int, alpha: float, tail: OutlierTail = "two-sided") -> float:
+    """The reference's critical value t.isf(α/(2n), n−2)·sqrt((n−1)/(n(n−2))) for n null distances.
+
+    ``tail="greater"`` uses α/n in place of α/(2n) (the one-sided test of :func:`grubbs_statistic`).
+    """
+    _check_tail(tail)
     if n < 3:
         raise ValueError(f"the outlier test needs n >= 3 null distances, got {n}")
     if not 0.0 < alpha < 1.0:
         raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
-    t_value = float(sps.t.isf(alpha / (2 * n), n - 2))
+    t_value = float(sps.t.isf(alpha / ((2 if tail == "two-sided" else 1) * n), n - 2))
     return t_value * math.sqrt((n - 1) / (n * (n - 2)))
 
 
-def grubbs_statistic(distance: float, null_distances: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
-    """(G, mean(dᵢ), std(dᵢ)) with np.std's ddof = 0; G = 0 / +inf when the null spread is zero."""
+def grubbs_statistic(
+    distance: float, null_distances: Sequence[float] | np.ndarray, tail: OutlierTail = "two-sided"
+) -> tuple[float, float, float]:
+    """(G, mean(dᵢ), std(dᵢ)) with np.std's ddof = 0.
+
+    two-sided: G = |d − mean| / std, 0 / +inf when the null spread is zero; greater: G = (d − mean) / std,
+    0 / ±inf (by the sign of d − mean) when it is zero.
+    """
+    _check_tail(tail)
     null = np.asarray(null_distances, dtype=np.float64)
     if null.ndim != 1 or null.size == 0:
         raise ValueError(f"null_distances must be a non-empty 1-D sequence, got shape {null.shape}")
     mean = float(null.mean())
     std = float(null.std())
-    gap = abs(float(distance) - mean)
+    gap = float(distance) - mean
+    if tail == "two-sided":
+        gap = abs(gap)
     if std > 0.0:
         return gap / std, mean, std
-    return (0.0 if gap == 0.0 else math.inf), mean, std
+    return (0.0 if gap == 0.0 else math.copysign(math.inf, gap)), mean, std
 
 
 def wasserstein_1(u: Sequence[float] | np.ndarray, v: Sequence[float] | np.ndarray) -> float:

@@ -1,4 +1,4 @@
-"""TrajAuditor (Gong et al. 2024, NDSS 2025) as its reference implementation does it (anchors §2.5).
+"""TrajAuditor (Gong et al. 2024, NDSS 2025): the reference's protocol (anchors §2.5) with a consistent pairing.
 
 What it answers: does the audited model still treat a trajectory as training data? "Positive" = the
 trajectory is *not* an outlier against shadow models that were trained on it = it still looks trained-on
@@ -9,23 +9,44 @@ Procedure, for one trajectory τ:
 
 1. Shadows (``shadows.py``): 5 copies of the fully trained agent, each fine-tuned 5000 steps on D_r.
 2. Null lists: for shadow j and noisy evaluation k (4 per shadow, so n = 20), the value feature
-   f_{j,k}(τ) of ``value_features.py`` with the pairing (shadow j's policy, ORIGINAL critic).
+   f_{j,k}(τ) of ``value_features.py`` with the null pairing of ``pairing`` (below).
 3. ref = elementwise mean of the n lists; dᵢ = W1(ref, f_i) (``scipy.stats.wasserstein_distance``).
 4. Target list f(τ) with the pairing of its group (below) and its own perturbation draw; d = W1(ref, f).
 5. G = |d − mean(dᵢ)| / std(dᵢ) (ddof 0); G_crit = t.isf(α/(2n), n−2)·sqrt((n−1)/(n(n−2))) ≈ 1.471 for
-   n = 20, α = 1e-4; outlier ⇔ G > G_crit; positive ⇔ not outlier.
+   n = 20, α = 1e-4; outlier ⇔ G > G_crit; positive ⇔ not outlier. The reference's test is two-sided
+   (``abs`` in ``is_outlier``), so a list much *closer* to ref than the shadows' is also "forgotten";
+   ``tail="greater"`` is the one-sided variant (only d > mean(dᵢ) can be an outlier, critical value with
+   α/n), not the default. The report's ``decision_rule`` states n, α, the tail and G_crit, and whether
+   that is the paper's rule (n = 20, α = 1e-4, two-sided); the service's default keeps it (2 shadows ×
+   10 noisy evaluations, ``rff_core.jobs.DEFAULT_AUDIT``).
 
-Pairing (exactly the reference's; :meth:`TrajAuditor.shadow_pairings`, :meth:`~TrajAuditor.forget_pairing`,
-:meth:`~TrajAuditor.retain_pairing`):
+Pairing (:attr:`TrajAuditorConfig.pairing`; :meth:`TrajAuditor.shadow_pairings`,
+:meth:`~TrajAuditor.forget_pairing`, :meth:`~TrajAuditor.retain_pairing`). The reference
+(``mujoco_trajauditor.py``, anchors §2.5) pairs the lists like this (``pairing="reference"``):
 
     ===========================  =================  =====================
     lists                        policy             critic
     ===========================  =================  =====================
     null (shadows)               shadow j           original (fully trained)
-    audited model, D_f           audited            audited model's own
     audited model, D_r sample    audited            original
+    audited model, D_f           audited            audited model's own
     fully trained model          original           original   (``judge`` with ``ValuePairing(original, original)``)
     ===========================  =================  =====================
+
+Only D_f is read through the audited critic, while its null lists read the original critic, so any
+audited critic that differs in scale from the original's (another seed, Retrain, any critic edit) makes
+every D_f trajectory an outlier, i.e. "forgotten", whatever the policy does: a model trained again on the
+same data with another seed reads 0 % positives on D_f (``tests/core/test_audit_separation.py``). The
+default is therefore the reference's null / D_r pairing applied to D_f as well:
+
+* ``"original_critic"`` (default): every list — null, D_r sample, D_f — is (that model's policy, the
+  ORIGINAL critic). A target list then differs from a null list only through the policy, as the null
+  lists differ from each other; the audit reads the policy alone (critic unlearning is invisible to it).
+* ``"own_critic"`` (the single-pairing variant): every list is (that model's policy, that model's own
+  critic) — shadows included, so the null spread contains the shadows' critic variation. It reads the
+  critic; a critic that changes everywhere (scale) makes D_r outliers too, so its D_f rate is only
+  meaningful next to ``retain_positive_rate``.
+* ``"reference"``: the table above, for reproducing the reference's numbers.
 
 The retain sample is 30 % of D_r drawn with a fixed shuffle (the reference: ``train_test_split(
 train_episodes, test_size=0.7, shuffle=True)``).
@@ -40,7 +61,8 @@ Reference symbol ↔ code name:
     WINDOW_SIZE = 128, algo.gamma         ``window``, ``gamma``
     mean_value_distribute_full_noisy      ``NullReference.mean_list`` (:func:`null_reference`)
     dis_shadow, dis_target_*              ``null_distances``, ``TrajectoryVerdict.distance``
-    is_outlier(..., alpha=0.0001)         :func:`decide` (``grubbs_statistic``, ``grubbs_critical_value``), ``alpha``
+    is_outlier(..., alpha=0.0001)         :func:`decide` (``grubbs_statistic``, ``grubbs_critical_value``), ``alpha``,
+                                          ``tail``
     train_episodes_standard               ``retain_sample_fraction``, ``retain_sample_seed``
     "remaining:", "unlearning:" rates     ``retain_positive_rate``, ``forget_positive_rate``
     ====================================  ===============================================
@@ -57,7 +79,8 @@ Departures from the reference (the feature's own are listed in ``value_features.
    once per trajectory and cached across audited models (the reference recomputes them per target).
 4. Zero null spread (identical null distances) gives G = 0 or +inf instead of a division by zero; a
    non-finite G is written as ``null`` in the JSON report.
-5. The retain sample has scikit-learn's size, ``n − ceil(0.7·n)`` trajectories (guarded against a
+5. The default pairing is not the reference's on D_f (above); ``pairing="reference"`` restores it.
+6. The retain sample has scikit-learn's size, ``n − ceil(0.7·n)`` trajectories (guarded against a
    floating-point round-up of 0.7·n), but is drawn with ``np.random.default_rng(retain_sample_seed)``
    (fixed; the reference's shuffle is not seeded, and scikit-learn's permutation is not reproduced).
 """
@@ -66,7 +89,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -76,7 +99,7 @@ from rff_core.audit.draws import sample_ids, stream_generator
 from rff_core.audit.fingerprint import agent_fingerprint
 from rff_core.audit.report import positive_rate, to_jsonable
 from rff_core.audit.shadows import ShadowConfig, ShadowMismatchError, ShadowSet
-from rff_core.audit.stats import grubbs_critical_value, grubbs_statistic, wasserstein_1
+from rff_core.audit.stats import OutlierTail, grubbs_critical_value, grubbs_statistic, wasserstein_1
 from rff_core.audit.value_features import (
     ActionMode,
     ValuePairing,
@@ -89,7 +112,9 @@ from rff_core.data.dataset import TrajectoryDataset
 from rff_core.data.episode import Episode
 
 __all__ = [
+    "PAPER_DECISION_RULE",
     "NullReference",
+    "Pairing",
     "TrajAuditReport",
     "TrajAuditor",
     "TrajAuditorConfig",
@@ -97,6 +122,13 @@ __all__ = [
     "decide",
     "null_reference",
 ]
+
+
+Pairing = Literal["original_critic", "own_critic", "reference"]
+"""How value lists are paired (module docstring): one rule for every group, or the reference's mix."""
+
+PAPER_DECISION_RULE: dict[str, Any] = {"null_size": 20, "alpha": 1e-4, "tail": "two-sided"}
+"""The paper's / reference's outlier test: 5 shadows × 4 noisy evaluations, α = 1e-4, two-sided (G_crit ≈ 1.471)."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +149,11 @@ class TrajAuditorConfig:
     """γ of A ← v_t + γA (the algorithm's discount, 0.99 in the reference)."""
     alpha: float = 1e-4
     """Significance level α of the outlier test (G_crit ≈ 1.471 for n = 20)."""
+    tail: OutlierTail = "two-sided"
+    """``two-sided`` (the reference's |d − mean|) or ``greater`` (only farther than the shadows = forgotten)."""
+    pairing: Pairing = "original_critic"
+    """Which (policy, critic) pair produces each group's lists (module docstring); ``reference`` is the
+    reference's mix (audited critic on D_f only)."""
     retain_sample_fraction: float = 0.3
     """Fraction of D_r audited as the retain sample."""
     retain_sample_seed: int = 0
@@ -138,10 +175,27 @@ class TrajAuditorConfig:
             raise ValueError(f"retain_sample_fraction must be in (0, 1], got {self.retain_sample_fraction}")
         if self.action_mode not in ("sample", "act"):
             raise ValueError(f"action_mode must be 'sample' or 'act', got {self.action_mode!r}")
+        if self.tail not in ("two-sided", "greater"):
+            raise ValueError(f"tail must be 'two-sided' or 'greater', got {self.tail!r}")
+        if self.pairing not in ("original_critic", "own_critic", "reference"):
+            raise ValueError(f"pairing must be 'original_critic', 'own_critic' or 'reference', got {self.pairing!r}")
 
     @property
     def null_size(self) -> int:
         return self.shadows.count * self.noisy_evals
+
+    def decision_rule(self) -> dict[str, Any]:
+        """n, α, tail and G_crit of the outlier test; ``paper_rule``: n = 20, α = 1e-4, two-sided (G_crit ≈ 1.471)."""
+        rule = {"null_size": self.null_size, "alpha": self.alpha, "tail": self.tail}
+        return {
+            "test": "grubbs-like outlier test of W1 distances (reference formula)",
+            **rule,
+            "critical_value": grubbs_critical_value(self.null_size, self.alpha, self.tail),
+            "paper_rule": rule == PAPER_DECISION_RULE,
+            "paper_critical_value": grubbs_critical_value(20, 1e-4),
+            "null_lists": f"{self.shadows.count} shadows × {self.noisy_evals} noisy evaluations",
+            "pairing": self.pairing,
+        }
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -159,7 +213,7 @@ class TrajectoryVerdict:
     null_mean: float
     null_std: float
     statistic: float
-    """G = |d − null_mean| / null_std."""
+    """G = |d − null_mean| / null_std (two-sided) or (d − null_mean) / null_std (``tail="greater"``)."""
     positive: bool
     """Not an outlier: the trajectory still looks trained-on."""
 
@@ -176,6 +230,8 @@ class TrajAuditReport:
     """Fraction of the retain sample judged trained-on (higher = utility kept)."""
     critical_value: float
     null_size: int
+    decision_rule: dict[str, Any]
+    """:meth:`TrajAuditorConfig.decision_rule`: which test and critical value decided (paper's or not)."""
     pairings: dict[str, str]
     config: dict[str, Any]
     original_fingerprint: str
@@ -212,10 +268,11 @@ def decide(
     *,
     trajectory_id: str = "",
     group: str = "",
+    tail: OutlierTail = "two-sided",
 ) -> TrajectoryVerdict:
-    """d = W1(ref, target); G = |d − mean dᵢ| / std dᵢ; positive ⇔ not G > critical_value."""
+    """d = W1(ref, target); G = |d − mean dᵢ| / std dᵢ (signed for ``greater``); positive ⇔ not G > critical_value."""
     distance = wasserstein_1(reference.mean_list, target_list)
-    g, mean, std = grubbs_statistic(distance, reference.null_distances)
+    g, mean, std = grubbs_statistic(distance, reference.null_distances, tail)
     return TrajectoryVerdict(
         trajectory_id=trajectory_id,
         group=group,
@@ -236,26 +293,34 @@ class TrajAuditor:
         self.original = original
         self.shadows = shadows
         self.config = config
-        self.critical_value = grubbs_critical_value(config.null_size, config.alpha)
+        self.critical_value = grubbs_critical_value(config.null_size, config.alpha, config.tail)
         self._original_fingerprint = shadows.source_fingerprint
         self._cache: dict[tuple[str, str], NullReference] = {}
         self._seconds = {"null_lists_s": 0.0, "target_lists_s": 0.0}
 
     # ------------------------------------------------------------------ pairings
     def shadow_pairings(self) -> tuple[ValuePairing, ...]:
-        """(shadow j's policy, original critic) for every shadow."""
+        """(shadow j's policy, original critic) for every shadow; (shadow j, shadow j) for ``own_critic``."""
+        if self.config.pairing == "own_critic":
+            return tuple(ValuePairing(policy=s, critic=s, label="shadow policy + shadow critic")
+                         for s in self.shadows.agents)
         return tuple(
             ValuePairing(policy=s, critic=self.original, label="shadow policy + original critic")
             for s in self.shadows.agents
         )
 
+    def _target_pairing(self, target: DiffusionQL, own_critic: bool) -> ValuePairing:
+        if own_critic:
+            return ValuePairing(policy=target, critic=target, label="audited policy + audited critic")
+        return ValuePairing(policy=target, critic=self.original, label="audited policy + original critic")
+
     def forget_pairing(self, target: DiffusionQL) -> ValuePairing:
-        """(audited policy, audited model's own critic): the reference's pairing on D_f."""
-        return ValuePairing(policy=target, critic=target, label="audited policy + audited critic")
+        """(audited policy, original critic); the audited model's own critic for ``own_critic`` and ``reference``."""
+        return self._target_pairing(target, self.config.pairing != "original_critic")
 
     def retain_pairing(self, target: DiffusionQL) -> ValuePairing:
-        """(audited policy, original critic): the reference's pairing on the retain sample."""
-        return ValuePairing(policy=target, critic=self.original, label="audited policy + original critic")
+        """(audited policy, original critic); the audited model's own critic for ``own_critic``."""
+        return self._target_pairing(target, self.config.pairing == "own_critic")
 
     # ------------------------------------------------------------------ features
     def _actions(self, policy: DiffusionQL, episode: Episode) -> torch.Tensor:
@@ -309,7 +374,8 @@ class TrajAuditor:
             target = self.target_list(pairing, episode)
             self._seconds["target_lists_s"] += time.perf_counter() - start
             verdicts.append(
-                decide(reference, target, self.critical_value, trajectory_id=str(episode.id), group=group)
+                decide(reference, target, self.critical_value, trajectory_id=str(episode.id), group=group,
+                       tail=self.config.tail)
             )
         return tuple(verdicts)
 
@@ -345,6 +411,7 @@ class TrajAuditor:
             retain_positive_rate=positive_rate(v.positive for v in retain_verdicts),
             critical_value=self.critical_value,
             null_size=self.config.null_size,
+            decision_rule=self.config.decision_rule(),
             pairings={
                 "null": self.shadow_pairings()[0].label,
                 "forget": forget_pairing.label,

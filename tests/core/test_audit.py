@@ -131,6 +131,26 @@ def test_grubbs_statistic_uses_population_std_and_handles_zero_spread() -> None:
     assert grubbs_statistic(2.1, [2.0, 2.0, 2.0])[0] == math.inf
 
 
+def test_one_sided_tail_only_flags_distances_above_the_null_and_uses_alpha_over_n() -> None:
+    n, alpha = 20, 1e-4
+    one_sided = sps.t.isf(alpha / n, n - 2) * math.sqrt((n - 1) / (n * (n - 2)))
+    assert grubbs_critical_value(n, alpha, "greater") == pytest.approx(one_sided, rel=1e-12)
+    assert grubbs_critical_value(n, alpha, "greater") < grubbs_critical_value(n, alpha)
+    null = [1.0, 2.0, 3.0, 4.0]
+    std = float(np.std(null))
+    assert grubbs_statistic(0.0, null, "greater")[0] == pytest.approx(-2.5 / std)  # too close: negative, never flagged
+    assert grubbs_statistic(0.0, null)[0] == pytest.approx(2.5 / std)  # the reference's |·| flags it as well
+    assert grubbs_statistic(1.9, [2.0, 2.0], "greater")[0] == -math.inf
+    ref = null_reference(np.stack([np.linspace(0, 1, 8) + d for d in np.linspace(-0.2, 0.2, 20)]))
+    crit = grubbs_critical_value(20, alpha, "greater")
+    assert decide(ref, ref.mean_list, crit, tail="greater").positive  # distance 0: closer than every shadow
+    assert not decide(ref, ref.mean_list, grubbs_critical_value(20, alpha)).positive  # two-sided: an "outlier"
+    with pytest.raises(ValueError, match="tail"):
+        grubbs_critical_value(20, alpha, "less")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="tail"):
+        TrajAuditorConfig(tail="less")  # type: ignore[arg-type]
+
+
 def test_windowed_discounted_sums_restart_at_each_window_in_reversed_order() -> None:
     rng = np.random.default_rng(0)
     values = rng.normal(size=300)
@@ -265,16 +285,37 @@ def constant_critic_setup() -> tuple[TrajAuditor, DiffusionQL, DiffusionQL, Traj
     return auditor, original, target, ds
 
 
-def test_pairings_are_the_references(constant_critic_setup) -> None:
-    auditor, original, target, _ = constant_critic_setup
-    assert all(p.policy is s and p.critic is original
+def _with_pairing(auditor: TrajAuditor, pairing: str) -> TrajAuditor:
+    config = TrajAuditorConfig(shadows=auditor.shadows.config, noisy_evals=2, pairing=pairing)  # type: ignore[arg-type]
+    return TrajAuditor(auditor.original, auditor.shadows, config)
+
+
+# (null critic, D_f critic, D_r critic) of each pairing: "original" or "own" (the listed model's own critic)
+PAIRINGS = {
+    "original_critic": ("original", "original", "original"),
+    "own_critic": ("own", "own", "own"),
+    "reference": ("original", "own", "original"),
+}
+
+
+@pytest.mark.parametrize("pairing", sorted(PAIRINGS))
+def test_pairings(constant_critic_setup, pairing: str) -> None:
+    base, original, target, _ = constant_critic_setup
+    auditor = _with_pairing(base, pairing)
+    null_critic, forget_critic, retain_critic = PAIRINGS[pairing]
+    assert all(p.policy is s and p.critic is (original if null_critic == "original" else s)
                for p, s in zip(auditor.shadow_pairings(), auditor.shadows.agents, strict=True))
-    assert auditor.forget_pairing(target).policy is target and auditor.forget_pairing(target).critic is target
-    assert auditor.retain_pairing(target).policy is target and auditor.retain_pairing(target).critic is original
+    made_pairings = ((auditor.forget_pairing(target), forget_critic), (auditor.retain_pairing(target), retain_critic))
+    for made, critic in made_pairings:
+        assert made.policy is target and made.critic is (original if critic == "original" else target)
+    assert base.config.pairing == "original_critic"  # the default
 
 
-def test_forget_lists_read_the_audited_critic_and_retain_lists_the_original(constant_critic_setup) -> None:
-    auditor, _, target, ds = constant_critic_setup
+def test_forget_lists_read_the_audited_critic_and_retain_lists_the_original_in_the_reference(
+    constant_critic_setup,
+) -> None:
+    auditor = _with_pairing(constant_critic_setup[0], "reference")
+    target, ds = constant_critic_setup[2], constant_critic_setup[3]
     episode = ds.episode("toy-0")
     gamma, window = 0.99, 128
     np.testing.assert_allclose(auditor.target_list(auditor.forget_pairing(target), episode),
@@ -286,8 +327,9 @@ def test_forget_lists_read_the_audited_critic_and_retain_lists_the_original(cons
     np.testing.assert_allclose(null, np.tile(_constant_window_sums(1.0, 150, window, gamma), (4, 1)), rtol=1e-6)
 
 
-def test_audit_flags_the_forget_set_and_keeps_the_retain_sample(constant_critic_setup) -> None:
-    auditor, _, target, ds = constant_critic_setup
+def test_reference_pairing_flags_the_forget_set_on_a_critic_change_alone(constant_critic_setup) -> None:
+    auditor = _with_pairing(constant_critic_setup[0], "reference")
+    target, ds = constant_critic_setup[2], constant_critic_setup[3]
     split = ds.forget_retain(ids=["toy-0", "toy-1"])
     report = auditor.audit(target, split.forget, split.retain)
     # null lists are identical (spread 0); forget lists differ (G = inf, negative); retain lists match (G = 0)
@@ -304,12 +346,42 @@ def test_audit_flags_the_forget_set_and_keeps_the_retain_sample(constant_critic_
     decoded = json.loads(text)
     assert decoded["forget"][0]["statistic"] is None  # +inf is written as null
     assert decoded["config"]["noisy_evals"] == 2 and decoded["config"]["shadows"]["count"] == 2
+    assert decoded["config"]["pairing"] == "reference" and decoded["decision_rule"]["pairing"] == "reference"
     assert set(decoded["timings_s"]) >= {"total_s", "null_lists_s", "target_lists_s", "shadow_training_s"}
     with pytest.raises(ShadowMismatchError):
         auditor.audit(target, split.forget, ds)  # not the D_r the shadows were made on
     with pytest.raises(ValueError, match="share"):
         overlap = ds.subset(["toy-1", "toy-2"])
         auditor.audit(target, overlap, split.retain)
+
+
+def test_default_pairing_is_not_fooled_by_a_critic_change_alone(constant_critic_setup) -> None:
+    auditor, _, target, ds = constant_critic_setup
+    split = ds.forget_retain(ids=["toy-0", "toy-1"])
+    report = auditor.audit(target, split.forget, split.retain)  # same policy, critic reads 5 instead of 1
+    assert all(v.statistic == 0.0 and v.positive for v in report.forget + report.retain)
+    assert report.forget_positive_rate == 1.0 and report.retain_positive_rate == 1.0
+    assert report.pairings == {"null": "shadow policy + original critic", "forget": "audited policy + original critic",
+                               "retain": "audited policy + original critic"}
+    rule = json.loads(json.dumps(report.to_dict(), allow_nan=False))["decision_rule"]
+    assert rule["null_size"] == 4 and rule["alpha"] == 1e-4 and rule["tail"] == "two-sided"
+    assert rule["critical_value"] == pytest.approx(grubbs_critical_value(4, 1e-4)) == report.critical_value
+    assert rule["paper_rule"] is False and rule["paper_critical_value"] == pytest.approx(1.471, abs=5e-4)
+    assert rule["null_lists"] == "2 shadows × 2 noisy evaluations" and rule["pairing"] == "original_critic"
+
+
+def test_own_critic_pairing_reads_every_models_own_critic(constant_critic_setup) -> None:
+    auditor = _with_pairing(constant_critic_setup[0], "own_critic")
+    target, ds = constant_critic_setup[2], constant_critic_setup[3]
+    episode = ds.episode("toy-0")
+    null = auditor.null_lists(episode)  # the shadows' own critics: clones of the original's (reads 1)
+    np.testing.assert_allclose(null, np.tile(_constant_window_sums(1.0, 150, 128, 0.99), (4, 1)), rtol=1e-6)
+    split = ds.forget_retain(ids=["toy-0", "toy-1"])
+    report = auditor.audit(target, split.forget, split.retain)
+    # one pairing for every group: the critic change shows on D_f and D_r alike
+    assert report.forget_positive_rate == 0.0 and report.retain_positive_rate == 0.0
+    assert report.pairings == {"null": "shadow policy + shadow critic", "forget": "audited policy + audited critic",
+                               "retain": "audited policy + audited critic"}
 
 
 def test_draws_are_fixed_per_trajectory_and_sampling_reads_no_target_critic(constant_critic_setup) -> None:
@@ -342,7 +414,7 @@ def test_actions_come_from_the_policy_on_clean_states(constant_critic_setup, mod
     actions = target.sample_actions(obs, generator).numpy() if sampled else target.act(obs.numpy(), generator)
     target.critic = FirstActionEntryCritic()
     try:
-        got = probe.target_list(probe.forget_pairing(target), episode)
+        got = probe.target_list(ValuePairing(policy=target, critic=target, label="x"), episode)
     finally:
         target.critic = ConstantCritic(4.0, 6.0)
     # the critic sees perturbed states, yet the values (= a₀) are those of actions drawn on the clean states

@@ -65,6 +65,10 @@ def test_unlearn_job_writes_new_weights_retained_data_and_redacted_evidence(trai
     assert {(a["auditor"], a["subject"]) for a in out.audits} == {
         ("policy_membership", "before"), ("policy_membership", "after"), ("trajauditor", "before"),
         ("trajauditor", "after")}
+    for audit in (a for a in out.audits if a["auditor"] == "trajauditor"):
+        rule = audit["report"]["decision_rule"]  # 1 shadow × ⌈20/1⌉ noisy evaluations: the paper's rule
+        assert rule["null_size"] == 20 and rule["paper_rule"] is True and rule["pairing"] == "original_critic"
+        assert rule["critical_value"] == pytest.approx(1.471, abs=5e-4)
     blob = json.dumps({"r": out.result, "a": out.audits})
     assert "driver-2" not in blob and "h:2-revird" in blob  # every trajectory ID went through redact
     assert [e.fraction for e in events] == sorted(e.fraction for e in events) and events[-1].fraction == 1.0
