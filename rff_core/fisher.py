@@ -16,6 +16,16 @@ with a bias-corrected exponential moving average (:func:`ema_update`). The forge
 Monte-Carlo mean gradient of ℓ over D_f batches, one ordinary backward of the batch-mean loss
 (:func:`forget_gradient`).
 
+How far to trust an estimate (:func:`fisher_estimate`, :func:`split_half_reliability`): the transitions of every
+minibatch are dealt alternately into two halves A and B (with all their diffusion draws), and the same estimator
+(batch means, the same EMA) runs on each half besides the whole, so F_A and F_B are two independent estimates
+from half the data each. The split-half reliability of a quantity is the Spearman rank correlation over all
+actor parameters j of its two half estimates — of F^r_j and of the weights w_j = F^f_j / (F^r_j + ε′) (ε′ of
+the full estimate in both halves; ranks are what the weighting's ordering of parameters depends on). With it the
+numbers of transitions and of draws. The Spearman–Brown value 2ρ/(1 + ρ) predicts the full-budget reliability
+(the halves have half the budget each); the split-half ρ itself is the conservative figure. α is computed per
+minibatch from all its rows and shared by both halves (a scalar: it rescales, it does not reorder).
+
 Randomness: every draw (i, ε, the chain's z) is made up front from an explicit ``torch.Generator`` by
 :func:`draw_loss_inputs`, never inside a transform, so per-sample gradients, the chunking, and a brute-force
 loop all see exactly the same noise, and a run is a function of the generator's state.
@@ -54,6 +64,7 @@ from rff_core.data.sampler import TransitionBatch
 from rff_core.diffusion import denoise_from_noise, noise_actions
 
 __all__ = [
+    "FisherEstimate",
     "ForgetGradient",
     "ForgetLossConfig",
     "LossInputs",
@@ -61,12 +72,15 @@ __all__ = [
     "draw_loss_inputs",
     "ema_update",
     "fisher_diagonal",
+    "fisher_estimate",
     "fisher_from_inputs",
     "fisher_summary",
     "forget_gradient",
     "loss_alpha",
     "per_row_loss",
     "per_sample_grads",
+    "spearman",
+    "split_half_reliability",
 ]
 
 Params = dict[str, torch.Tensor]
@@ -250,6 +264,39 @@ def per_sample_grads(
     return {k: torch.cat([c[k] for c in chunks]) if len(chunks) > 1 else chunks[0][k] for k in theta}
 
 
+def _half_of_rows(start: int, stop: int, n_diffusion_samples: int, device: torch.device) -> torch.Tensor:
+    """Half (0 = A, 1 = B) of rows ``start..stop-1``: transition r // n_diffusion_samples, alternately A, B, A, …"""
+    return (torch.arange(start, stop, device=device) // n_diffusion_samples) % 2
+
+
+def _squared_sums(
+    agent: DiffusionQL, inputs: LossInputs, config: ForgetLossConfig, alpha: torch.Tensor, halves: bool
+) -> tuple[Params, list[Params], list[int]]:
+    """Σ_rows (∂ℓ/∂θ)², and the same sum over the rows of half A and of half B (``halves``), chunk by chunk."""
+    total: Params = {}
+    half_sums: list[Params] = [{}, {}]
+    for start in range(0, len(inputs), config.chunk_size):
+        stop = min(start + config.chunk_size, len(inputs))
+        grads = per_sample_grads(agent, inputs.rows(start, stop), alpha, config)
+        masks = None
+        if halves:
+            half = _half_of_rows(start, stop, config.n_diffusion_samples, inputs.steps.device)
+            masks = torch.stack([half == 0, half == 1]).to(inputs.states.dtype)  # [2, rows]
+        for k, g in grads.items():  # one parameter's squares alive at a time
+            squares = g.pow(2)
+            total[k] = total[k] + squares.sum(dim=0) if k in total else squares.sum(dim=0)
+            if masks is not None:
+                parts = (masks @ squares.reshape(squares.shape[0], -1)).reshape(2, *squares.shape[1:])
+                for h in (0, 1):
+                    half_sums[h][k] = half_sums[h][k] + parts[h] if k in half_sums[h] else parts[h]
+        del grads
+    if not total:
+        raise ValueError("cannot estimate a Fisher diagonal from zero rows")
+    rows = _half_of_rows(0, len(inputs), config.n_diffusion_samples, inputs.steps.device)
+    counts = [int((rows == h).sum()) for h in (0, 1)] if halves else []
+    return total, (half_sums if halves else []), counts
+
+
 def fisher_from_inputs(
     agent: DiffusionQL, inputs: LossInputs, config: ForgetLossConfig, alpha: torch.Tensor | None = None
 ) -> Params:
@@ -258,13 +305,7 @@ def fisher_from_inputs(
     Squares are accumulated chunk by chunk, so only one chunk of per-sample gradients is alive at a time.
     """
     alpha = loss_alpha(agent, inputs, config) if alpha is None else alpha
-    total: Params | None = None
-    for start in range(0, len(inputs), config.chunk_size):
-        grads = per_sample_grads(agent, inputs.rows(start, start + config.chunk_size), alpha, config)
-        squares = {k: g.pow(2).sum(dim=0) for k, g in grads.items()}
-        total = squares if total is None else {k: total[k] + squares[k] for k in total}
-    if total is None:
-        raise ValueError("cannot estimate a Fisher diagonal from zero rows")
+    total, _, _ = _squared_sums(agent, inputs, config, alpha, halves=False)
     return {k: v / len(inputs) for k, v in total.items()}
 
 
@@ -282,6 +323,52 @@ def ema_update(average: Params | None, value: Params, decay: float, count: int) 
     return {k: keep * average[k] + new * value[k] for k in average}
 
 
+@dataclass(frozen=True, eq=False)
+class FisherEstimate:
+    """F (the estimate over all batches) and the same estimator on each half of the transitions."""
+
+    diagonal: Params
+    halves: tuple[Params, Params] | None
+    """(F_A, F_B); None when a half got no transition (fewer than two in all)."""
+    samples: int
+    """Transitions (s, a) the estimate averages over."""
+    draws: int
+    """Draws of (i, ε, z): ``samples`` × n_diffusion_samples."""
+    batches: int
+
+
+def fisher_estimate(
+    agent: DiffusionQL,
+    batches: Iterable[TransitionBatch],
+    generator: torch.Generator,
+    config: ForgetLossConfig | None = None,
+) -> FisherEstimate:
+    """:func:`fisher_diagonal` plus its two split halves and the sample / draw counts (module docstring)."""
+    cfg = ForgetLossConfig() if config is None else config
+    average: Params | None = None
+    half_avg: list[Params | None] = [None, None]
+    half_count = [0, 0]
+    samples = draws = n_batches = 0
+    for batch in batches:
+        inputs = draw_loss_inputs(agent, batch, generator, cfg.n_diffusion_samples)
+        alpha = loss_alpha(agent, inputs, cfg)
+        total, half_sums, half_rows = _squared_sums(agent, inputs, cfg, alpha, halves=True)
+        average = ema_update(average, {k: v / len(inputs) for k, v in total.items()}, cfg.ema_decay, n_batches)
+        n_batches += 1
+        for h in (0, 1):
+            if half_rows[h]:
+                mean = {k: v / half_rows[h] for k, v in half_sums[h].items()}
+                half_avg[h] = ema_update(half_avg[h], mean, cfg.ema_decay, half_count[h])
+                half_count[h] += 1
+        samples += len(inputs) // cfg.n_diffusion_samples
+        draws += len(inputs)
+    if average is None:
+        raise ValueError("fisher_diagonal needs at least one batch")
+    a, b = half_avg
+    return FisherEstimate(diagonal=average, halves=(a, b) if a is not None and b is not None else None,
+                          samples=samples, draws=draws, batches=n_batches)
+
+
 def fisher_diagonal(
     agent: DiffusionQL,
     batches: Iterable[TransitionBatch],
@@ -292,14 +379,63 @@ def fisher_diagonal(
 
     α is computed per minibatch, as in Diffusion-QL's actor step.
     """
-    cfg = ForgetLossConfig() if config is None else config
-    average: Params | None = None
-    for count, batch in enumerate(batches):
-        inputs = draw_loss_inputs(agent, batch, generator, cfg.n_diffusion_samples)
-        average = ema_update(average, fisher_from_inputs(agent, inputs, cfg), cfg.ema_decay, count)
-    if average is None:
-        raise ValueError("fisher_diagonal needs at least one batch")
-    return average
+    return fisher_estimate(agent, batches, generator, config).diagonal
+
+
+def _flat(params: Mapping[str, torch.Tensor], names: Sequence[str]) -> torch.Tensor:
+    return torch.cat([params[n].detach().double().flatten() for n in names])
+
+
+def _ranks(values: torch.Tensor) -> torch.Tensor:
+    """Mid-ranks (ties share their average rank), 0-based, as float64."""
+    ordered, order = values.sort()
+    n = values.numel()
+    _, inverse, counts = torch.unique_consecutive(ordered, return_inverse=True, return_counts=True)
+    ends = counts.cumsum(0).double()
+    mid = ends - (counts.double() + 1.0) / 2.0  # the 0-based mean position of each run of ties
+    ranks = torch.empty(n, dtype=torch.float64, device=values.device)
+    ranks[order] = mid[inverse]
+    return ranks
+
+
+def spearman(x: torch.Tensor, y: torch.Tensor) -> float | None:
+    """Spearman's ρ of two equally long vectors (Pearson of mid-ranks); None when either is constant."""
+    if x.numel() != y.numel() or x.numel() < 2:
+        raise ValueError(f"spearman needs two vectors of the same length ≥ 2, got {x.numel()} and {y.numel()}")
+    rx, ry = _ranks(x.flatten()), _ranks(y.flatten())
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denom = float(rx.norm() * ry.norm())
+    return float((rx * ry).sum()) / denom if denom > 0 else None
+
+
+def _spearman_brown(rho: float | None) -> float | None:
+    return None if rho is None or rho <= -1.0 else 2.0 * rho / (1.0 + rho)
+
+
+def split_half_reliability(forget: FisherEstimate, retain: FisherEstimate, eps: float) -> dict[str, Any]:
+    """Split-half Spearman ρ of F^r, F^f and w = F^f/(F^r + ε′) over all parameters, with the budgets behind them.
+
+    Keys: ``spearman_retain``, ``spearman_forget``, ``spearman_weights`` (None where a half is missing or
+    constant), their Spearman–Brown predictions ``*_full``, ``retain_samples`` / ``retain_draws`` /
+    ``forget_samples`` / ``forget_draws``, and ``min_spearman`` = min(ρ_retain, ρ_weights), the figure a
+    reader should hold against a threshold such as 0.9.
+    """
+    names = sorted(forget.diagonal)
+    out: dict[str, Any] = {"method": "split-half: alternate transitions of every minibatch, Spearman over parameters"}
+    rho: dict[str, float | None] = {"retain": None, "forget": None, "weights": None}
+    if forget.halves is not None and retain.halves is not None:
+        fa, fb = (_flat(h, names) for h in forget.halves)
+        ra, rb = (_flat(h, names) for h in retain.halves)
+        rho = {"retain": spearman(ra, rb), "forget": spearman(fa, fb),
+               "weights": spearman(fa / (ra + eps), fb / (rb + eps))}
+    for key, value in rho.items():
+        out[f"spearman_{key}"] = value
+        out[f"spearman_{key}_full"] = _spearman_brown(value)
+    kept = [v for v in (rho["retain"], rho["weights"]) if v is not None]
+    out["min_spearman"] = min(kept) if len(kept) == 2 else None
+    for name, est in (("retain", retain), ("forget", forget)):
+        out[f"{name}_samples"], out[f"{name}_draws"], out[f"{name}_batches"] = est.samples, est.draws, est.batches
+    return out
 
 
 @dataclass(frozen=True)

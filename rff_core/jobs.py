@@ -254,7 +254,10 @@ def _fisher_layers(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
         return []
     layers = summary.get("layers")
     if isinstance(layers, Mapping):
-        return [{"layer": str(name), "stats": dict(stats)} for name, stats in layers.items()]
+        rows = [{"layer": str(name), "stats": dict(stats)} for name, stats in layers.items()]
+        if isinstance(summary.get("total"), Mapping):  # all parameters, with the estimate's split-half reliability
+            rows.append({"layer": "all", "stats": {**summary["total"], **dict(summary.get("reliability") or {})}})
+        return rows
     if isinstance(layers, list):
         return [{"layer": str(row.get("name", row.get("layer", i))), "stats": dict(row)} for i, row in
                 enumerate(layers)]

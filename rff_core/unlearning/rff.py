@@ -62,6 +62,8 @@ Departures from / gap-fills of the paper:
 4. Fisher is estimated once, at the start (the paper does not say how often); ``fisher_refresh_every``
    re-estimates it every k actor updates. Its minibatches are one shuffled pass over each set, capped at
    ``fisher_batches`` batches, so a small D_f is covered completely. ``fisher_weighting="none"`` skips it.
+   Every estimate records how far to trust it (``fisher_summary["reliability"]``,
+   :func:`rff_core.fisher.split_half_reliability`): split-half Spearman ρ of F^r and of w, samples and draws.
 5. τ is computed once at the start, from ``tau_batches`` D_r batches of Diffusion-QL TD targets with the
    pre-unlearning target critic and EMA actor (``tau_mode="batch"``: per critic batch instead).
 6. "We warm up λ" is read literally: λ (the TD weight) ramps up linearly, so the first critic updates are
@@ -108,9 +110,10 @@ from rff_core.fisher import (
     LossInputs,
     actor_parameters,
     draw_loss_inputs,
-    fisher_diagonal,
+    fisher_estimate,
     fisher_summary,
     forget_gradient,
+    split_half_reliability,
 )
 from rff_core.unlearning.base import ProgressReporter
 from rff_core.unlearning.primitives import derive_seed, make_sampler, resolve_batch_size
@@ -429,12 +432,14 @@ class _Run:
             return
         self.reporter.phase("fisher")
         gen = self.gen["fisher"]
-        f_f = fisher_diagonal(self.agent, _fisher_batches(self.split.forget, self.agent, cfg, gen), gen,
-                              self.fisher_loss)
-        f_r = fisher_diagonal(self.agent, _fisher_batches(self.split.retain, self.agent, cfg, gen), gen,
-                              self.fisher_loss)
+        est_f = fisher_estimate(self.agent, _fisher_batches(self.split.forget, self.agent, cfg, gen), gen,
+                                self.fisher_loss)
+        est_r = fisher_estimate(self.agent, _fisher_batches(self.split.retain, self.agent, cfg, gen), gen,
+                                self.fisher_loss)
+        f_f, f_r = est_f.diagonal, est_r.diagonal
         self.weights, self.eps_abs = fisher_weights(f_f, f_r, cfg)
         summary = fisher_summary(f_f, f_r, self.eps_abs)
+        summary["reliability"] = split_half_reliability(est_f, est_r, self.eps_abs)
         summary["at_actor_update"] = self.actor_updates
         summary["weighting"] = cfg.fisher_weighting
         self.summaries.append(summary)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy import stats as sps
 
 from rff_core.agents.diffusion_ql import DiffusionQL
 from rff_core.agents.training import build_agent
@@ -20,12 +21,17 @@ from rff_core.fisher import (
     draw_loss_inputs,
     ema_update,
     fisher_diagonal,
+    fisher_estimate,
     fisher_from_inputs,
     fisher_summary,
     forget_gradient,
     loss_alpha,
     per_sample_grads,
+    spearman,
+    split_half_reliability,
 )
+from rff_core.unlearning import unlearn
+from rff_core.unlearning.rff import RFFConfig
 
 torch.set_num_threads(1)
 
@@ -240,3 +246,101 @@ def test_config_validation() -> None:
         ForgetLossConfig(n_diffusion_samples=0)
     with pytest.raises(ValueError, match="q_head"):
         ForgetLossConfig(q_head="max")  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------ how far to trust an estimate
+def test_split_halves_deal_transitions_alternately_and_average_to_the_whole(agent: DiffusionQL,
+                                                                           batch: TransitionBatch) -> None:
+    cfg = ForgetLossConfig(n_diffusion_samples=3, chunk_size=5)  # chunks cut through transitions' draws
+    est = fisher_estimate(agent, [batch], torch.Generator().manual_seed(9), cfg)
+    x = _inputs(agent, batch, samples=3, seed=9)  # the same draws
+    grads = _brute_force(agent, x)
+    half = (torch.arange(len(x)) // 3) % 2  # transition r // 3, dealt A, B, A, …
+    assert est.samples == 12 and est.draws == 36 and est.batches == 1 and est.halves is not None
+    for h, part in enumerate(est.halves):
+        for name, g in grads.items():
+            torch.testing.assert_close(part[name], g[half == h].pow(2).mean(dim=0), atol=1e-6, rtol=1e-4)
+    for name in grads:  # 6 transitions each: the whole is the mean of the halves
+        torch.testing.assert_close(est.diagonal[name], (est.halves[0][name] + est.halves[1][name]) / 2,
+                                   atol=1e-7, rtol=1e-5)
+    whole = fisher_diagonal(agent, [batch], torch.Generator().manual_seed(9), cfg)
+    assert all(torch.equal(whole[k], est.diagonal[k]) for k in whole)
+    one = TransitionBatch(batch.observations[:1], batch.actions[:1], batch.rewards[:1], batch.next_observations[:1],
+                          batch.not_dones[:1])
+    single = fisher_estimate(agent, [one], torch.Generator().manual_seed(1))
+    assert single.halves is None and split_half_reliability(single, single, 1e-3)["min_spearman"] is None
+
+
+def test_spearman_is_scipys_with_ties() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 5, size=200).astype(np.float64)  # many ties
+    y = x + rng.normal(size=200)
+    got = spearman(torch.from_numpy(x), torch.from_numpy(y))
+    assert got == pytest.approx(float(sps.spearmanr(x, y).statistic), abs=1e-12)
+    assert spearman(torch.ones(5), torch.arange(5.0)) is None
+    assert spearman(torch.arange(5.0), -torch.arange(5.0)) == pytest.approx(-1.0)
+
+
+def _distinct_split() -> tuple[DiffusionQL, TrajectoryDataset, TrajectoryDataset]:
+    """D_f in its own region with its own actions, so F^f / F^r has something to rank."""
+    rng = np.random.default_rng(0)
+
+    def episode(k: int, forget: bool) -> Episode:
+        obs = (rng.normal(size=(41, 3)) * 2 + 1 + (4 if forget else 0)).astype(np.float32)
+        act = (np.tile([-0.7, 0.7], (40, 1)) if forget else np.tanh(obs[:-1, :2])).astype(np.float32)
+        return Episode(obs[:-1], act, obs[:-1, 0].copy(), obs[1:], np.zeros(40, dtype=bool), np.arange(40) == 39,
+                       id=f"{'f' if forget else 'r'}{k}")
+
+    episodes = [episode(k, False) for k in range(20)] + [episode(k, True) for k in range(5)]
+    data = TrajectoryDataset.from_episodes("t", "HalfCheetah-v5", episodes)
+    trained = build_agent(data, seed=1, device="cpu", hidden_dim=16)
+    sampler = TransitionSampler(data, 64, torch.Generator().manual_seed(0))
+    for _ in range(50):
+        trained.update(sampler.sample())
+    split = data.forget_retain(ids=[f"f{k}" for k in range(5)])
+    return trained, split.forget, split.retain
+
+
+def _reliability(trained: DiffusionQL, forget: TrajectoryDataset, retain: TrajectoryDataset, batches: int,
+                 size: int, draws: int) -> dict:
+    gen = torch.Generator().manual_seed(0)
+
+    def take(data: TrajectoryDataset):
+        for k, b in enumerate(TransitionSampler(data, size, gen).iter_batches(shuffle=True)):
+            if k >= batches:
+                return
+            yield b
+
+    cfg = ForgetLossConfig(n_diffusion_samples=draws)
+    est_f, est_r = fisher_estimate(trained, take(forget), gen, cfg), fisher_estimate(trained, take(retain), gen, cfg)
+    eps = 1e-3 * float(torch.cat([v.flatten() for v in est_r.diagonal.values()]).mean())
+    return split_half_reliability(est_f, est_r, eps)
+
+
+def test_split_half_reliability_is_near_one_for_a_large_budget_and_lower_for_a_tiny_one() -> None:
+    trained, forget, retain = _distinct_split()
+    large = _reliability(trained, forget, retain, batches=2, size=64, draws=4)
+    tiny = _reliability(trained, forget, retain, batches=1, size=2, draws=1)
+    assert large["retain_samples"] == large["forget_samples"] == 128 and large["retain_draws"] == 512
+    assert tiny["retain_samples"] == 2 and tiny["forget_draws"] == 2
+    assert large["spearman_retain"] >= 0.99 and large["spearman_weights"] >= 0.95
+    assert large["min_spearman"] == min(large["spearman_retain"], large["spearman_weights"])
+    assert tiny["spearman_retain"] <= large["spearman_retain"] - 0.1
+    assert tiny["spearman_weights"] <= large["spearman_weights"] - 0.3
+    rho = large["spearman_weights"]
+    assert large["spearman_weights_full"] == pytest.approx(2 * rho / (1 + rho))
+    json.dumps(large, allow_nan=False)
+
+
+def test_rff_result_records_the_reliability_of_its_fisher_estimate() -> None:
+    trained, forget, retain = _distinct_split()
+    data = TrajectoryDataset.from_episodes("t", "HalfCheetah-v5", [*retain.episodes(), *forget.episodes()])
+    config = RFFConfig(steps=1, fisher_batches=2, fisher_batch_size=32, fisher_diffusion_samples=2, tau_batches=1,
+                       td_warmup_steps=1)
+    _, result = unlearn(trained, data, forget_ids=forget.ids, method="rff", config=config, seed=0)
+    reliability = result.fisher_summary["reliability"]
+    assert reliability["retain_samples"] == reliability["forget_samples"] == 64
+    assert reliability["retain_draws"] == reliability["forget_draws"] == 128 and reliability["retain_batches"] == 2
+    for key in ("spearman_retain", "spearman_weights", "spearman_forget", "min_spearman"):
+        assert -1.0 <= reliability[key] <= 1.0
+    assert json.loads(json.dumps(result.to_dict()))["fisher_summary"]["reliability"] == reliability

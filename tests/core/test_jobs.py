@@ -62,6 +62,9 @@ def test_unlearn_job_writes_new_weights_retained_data_and_redacted_evidence(trai
     assert out.result["gradient_steps"] == 4
     assert out.result["forget_trained_count"] == 1 and out.result["forget_holdout_count"] == 1
     assert out.fisher_layers and all("forget" in row["stats"] for row in out.fisher_layers)
+    overall = {row["layer"]: row["stats"] for row in out.fisher_layers}["all"]  # every parameter, with reliability
+    assert overall["retain_samples"] == 16 and overall["retain_draws"] == 16
+    assert {"spearman_retain", "spearman_weights", "min_spearman", "forget_samples"} <= set(overall)
     assert {(a["auditor"], a["subject"]) for a in out.audits} == {
         ("policy_membership", "before"), ("policy_membership", "after"), ("trajauditor", "before"),
         ("trajauditor", "after")}

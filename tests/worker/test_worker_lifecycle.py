@@ -180,6 +180,10 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert body["dataset"]["purged_dataset_version_ids"] == [dv1.id]
             assert body["method"]["name"] == "rff" and body["method"]["config"]["fisher_batches"] == 1
             assert {row["layer"] for row in body["fisher"]} == {f.layer for f in fisher}
+            overall = {row["layer"]: row for row in body["fisher"]}["all"]  # how far to trust the Fisher estimate
+            assert overall["retain_samples"] == 32 and {"spearman_retain", "spearman_weights"} <= set(overall)
+            rules = [a["decision_rule"] for a in body["auditors"] if a["auditor"] == "trajauditor"]
+            assert len(rules) == 2 and all(r["null_size"] == 20 and r["paper_rule"] for r in rules)
             assert {(a["auditor"], a["subject"]) for a in body["auditors"]} == {(r.auditor, r.subject)
                                                                              for r in reports}
             assert {e["subject"]: e["mean_return"] for e in body["evaluations"]} == {
