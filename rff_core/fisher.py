@@ -64,6 +64,7 @@ from rff_core.data.sampler import TransitionBatch
 from rff_core.diffusion import denoise_from_noise, noise_actions
 
 __all__ = [
+    "RELIABILITY_THRESHOLD",
     "FisherEstimate",
     "ForgetGradient",
     "ForgetLossConfig",
@@ -412,13 +413,20 @@ def _spearman_brown(rho: float | None) -> float | None:
     return None if rho is None or rho <= -1.0 else 2.0 * rho / (1.0 + rho)
 
 
-def split_half_reliability(forget: FisherEstimate, retain: FisherEstimate, eps: float) -> dict[str, Any]:
+RELIABILITY_THRESHOLD = 0.9
+"""Split-half ρ an estimate should reach on F^r and on w (``split_half_reliability``'s ``reliable``)."""
+
+
+def split_half_reliability(
+    forget: FisherEstimate, retain: FisherEstimate, eps: float, threshold: float = RELIABILITY_THRESHOLD
+) -> dict[str, Any]:
     """Split-half Spearman ρ of F^r, F^f and w = F^f/(F^r + ε′) over all parameters, with the budgets behind them.
 
     Keys: ``spearman_retain``, ``spearman_forget``, ``spearman_weights`` (None where a half is missing or
     constant), their Spearman–Brown predictions ``*_full``, ``retain_samples`` / ``retain_draws`` /
-    ``forget_samples`` / ``forget_draws``, and ``min_spearman`` = min(ρ_retain, ρ_weights), the figure a
-    reader should hold against a threshold such as 0.9.
+    ``forget_samples`` / ``forget_draws``, ``min_spearman`` = min(ρ_retain, ρ_weights), and ``reliable``:
+    ``min_spearman ≥ threshold`` (None when it is undefined). A low ρ_weights with a high ρ_retain means the
+    ordering of w is mostly sampling noise, typically because D_f's gradients look like D_r's.
     """
     names = sorted(forget.diagonal)
     out: dict[str, Any] = {"method": "split-half: alternate transitions of every minibatch, Spearman over parameters"}
@@ -433,6 +441,8 @@ def split_half_reliability(forget: FisherEstimate, retain: FisherEstimate, eps: 
         out[f"spearman_{key}_full"] = _spearman_brown(value)
     kept = [v for v in (rho["retain"], rho["weights"]) if v is not None]
     out["min_spearman"] = min(kept) if len(kept) == 2 else None
+    out["threshold"] = threshold
+    out["reliable"] = None if out["min_spearman"] is None else bool(out["min_spearman"] >= threshold)
     for name, est in (("retain", retain), ("forget", forget)):
         out[f"{name}_samples"], out[f"{name}_draws"], out[f"{name}_batches"] = est.samples, est.draws, est.batches
     return out

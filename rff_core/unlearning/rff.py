@@ -160,7 +160,9 @@ class RFFConfig:
 
     # ---------------------------------------------------------------- Fisher (Eq. 2–3)
     fisher_batches: int = 2
-    """Minibatches per Fisher estimate (one shuffled pass over the set, capped at this many)."""
+    """Minibatches per Fisher estimate (one shuffled pass over the set, capped at this many). At 2 × 256 the
+    split-half ρ of F^r is ≈ 0.93 on a hidden-256 agent; that of w ≈ 0.95 for a D_f unlike D_r and ≈ 0.1 for
+    one drawn like D_r, which 2–4× the budget does not raise (``fisher_summary["reliability"]``)."""
     fisher_batch_size: int = 256
     """Transitions per Fisher minibatch."""
     fisher_diffusion_samples: int = 1

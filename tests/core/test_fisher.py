@@ -325,6 +325,7 @@ def test_split_half_reliability_is_near_one_for_a_large_budget_and_lower_for_a_t
     assert tiny["retain_samples"] == 2 and tiny["forget_draws"] == 2
     assert large["spearman_retain"] >= 0.99 and large["spearman_weights"] >= 0.95
     assert large["min_spearman"] == min(large["spearman_retain"], large["spearman_weights"])
+    assert large["reliable"] is True and tiny["reliable"] is False and large["threshold"] == 0.9
     assert tiny["spearman_retain"] <= large["spearman_retain"] - 0.1
     assert tiny["spearman_weights"] <= large["spearman_weights"] - 0.3
     rho = large["spearman_weights"]
