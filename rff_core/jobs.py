@@ -38,7 +38,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -47,6 +47,9 @@ from rff_core.commands import TrainRequest, config_for_dataset
 from rff_core.data.dataset import TrajectoryDataset
 from rff_core.device import resolve_device
 from rff_core.envs import get_suite
+
+if TYPE_CHECKING:
+    from rff_core.audit import TrajAuditorConfig
 
 __all__ = [
     "DEFAULT_AUDIT",
@@ -264,10 +267,19 @@ def _fisher_layers(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     return [{"layer": "all", "stats": dict(summary)}]
 
 
+def _trajauditor_config(options: Mapping[str, Any]) -> TrajAuditorConfig:
+    """TrajAuditorConfig of the audit options (raises ValueError on a bad value, so a job can refuse it up front)."""
+    from rff_core.audit import ShadowConfig, TrajAuditorConfig
+
+    shadow_config = ShadowConfig(count=int(options["shadow_count"]), steps=int(options["shadow_steps"]))
+    evals = options["trajauditor_noisy_evals"] or math.ceil(20 / shadow_config.count)
+    return TrajAuditorConfig(shadows=shadow_config, noisy_evals=int(evals), pairing=options["trajauditor_pairing"])
+
+
 def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, retain: TrajectoryDataset,
             holdout: TrajectoryDataset, options: Mapping[str, Any], device: torch.device,
             report: _Progress) -> list[dict[str, Any]]:
-    from rff_core.audit import PolicyMembershipAuditor, ShadowConfig, ShadowSet, TrajAuditor, TrajAuditorConfig
+    from rff_core.audit import PolicyMembershipAuditor, ShadowSet, TrajAuditor
 
     out: list[dict[str, Any]] = []
     if options["policy_audit"] and holdout.num_trajectories > 0 and retain.num_trajectories > 0:
@@ -278,16 +290,15 @@ def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, reta
                         "positive_rate": r.forget_positive_rate, "auc": r.forget_auc, "report": r.to_dict()})
     report("auditing", 0.2, "policy audit done")
     if options["trajauditor"] and retain.num_trajectories > 0:
-        shadow_config = ShadowConfig(count=int(options["shadow_count"]), steps=int(options["shadow_steps"]))
+        traj_config = _trajauditor_config(options)
+        shadow_config = traj_config.shadows
         if options.get("shadow_dir"):
             shadows = ShadowSet.load_or_train(Path(options["shadow_dir"]), agent_before, retain, shadow_config,
                                               device=device)
         else:
             shadows = ShadowSet.train(agent_before, retain, shadow_config)
         report("auditing", 0.8, "shadows ready")
-        evals = options["trajauditor_noisy_evals"] or math.ceil(20 / shadow_config.count)
-        traj = TrajAuditor(agent_before, shadows, TrajAuditorConfig(
-            shadows=shadow_config, noisy_evals=int(evals), pairing=options["trajauditor_pairing"]))
+        traj = TrajAuditor(agent_before, shadows, traj_config)
         for subject, agent in (("before", agent_before), ("after", agent_after)):
             r = traj.audit(agent, forget, retain)
             out.append({"auditor": "trajauditor", "subject": subject, "positive_rate": r.forget_positive_rate,
@@ -307,6 +318,8 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
     if unknown:
         raise ValueError(f"unknown audit option(s): {', '.join(unknown)}; valid: {', '.join(sorted(DEFAULT_AUDIT))}")
     resolved = build_config(get_method(spec.method), dict(spec.method_config))  # validates before any work
+    if spec.audit and options["trajauditor"]:
+        _trajauditor_config(options)
     report = _Progress(progress, {"loading": 2, "unlearning": 60, "auditing": 30 if spec.audit else 0,
                                   "evaluating": 6 if spec.eval_episodes else 0, "writing": 2})
     report("loading")

@@ -99,3 +99,8 @@ def test_bad_inputs_fail_before_any_work(trained, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown audit option"):
         unlearn_job(UnlearnJobSpec(forget_ids=("driver-1",), method_config=TINY_RFF, audit_overrides={"x": 1},
                                    **base))
+    with pytest.raises(ValueError, match="pairing must be"):
+        unlearn_job(UnlearnJobSpec(forget_ids=("driver-1",), method_config=TINY_RFF,
+                                   audit_overrides={"trajauditor_pairing": "mine"},
+                                   **{**base, "out_dir": tmp_path / "p"}))
+    assert not (tmp_path / "p").exists()
