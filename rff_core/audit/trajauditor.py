@@ -48,6 +48,14 @@ default is therefore the reference's null / D_r pairing applied to D_f as well:
   meaningful next to ``retain_positive_rate``.
 * ``"reference"``: the table above, for reproducing the reference's numbers.
 
+Measured on the toy of ``tests/core/test_audit_separation.py`` (5 shadows × 10 steps, 6 D_f trajectories),
+D_f positives: the original 5/6 under every pairing; a model trained again with another seed 3/6 by default,
+0/6 under ``reference`` and ``own_critic`` (0/24 on D_r too); a model never trained on D_f 0/6 (G ≈ 100 against
+≈ 1). Limits that no pairing removes: the shadows are fine-tunes of the original on D_r, so the null spread is
+mostly the perturbation's, and a policy trained from scratch on the same data can still be an outlier; and the
+longer the shadows are fine-tuned on D_r alone, the more they forget D_f themselves (on that toy, after 200
+steps the original's own D_f trajectories are outliers, 0/6).
+
 The retain sample is 30 % of D_r drawn with a fixed shuffle (the reference: ``train_test_split(
 train_episodes, test_size=0.7, shuffle=True)``).
 
