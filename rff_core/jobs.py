@@ -31,6 +31,10 @@ request — :data:`DEFAULT_AUDIT`: the policy audit always, TrajAuditor with 2 s
 reference's 5 × 5000 is an experiment budget; pass ``{"shadow_count": 5, "shadow_steps": 5000}`` to match it);
 the membership audit is off unless asked for (``{"membership": True}``: 8 references × 1000 steps, built once per
 model version when ``reference_dir`` is given; margin 0.1 and α 0.05 for the verdict, utility share 0.9).
+TrajAuditor keeps the paper's decision rule (n = 20 null lists, α = 1e-4, G_crit ≈ 1.471) at any shadow count
+that divides 20: ``trajauditor_noisy_evals`` None means ⌈20 / shadow_count⌉ noisy evaluations per shadow (10 for
+2 shadows; 4 noisy evaluations with 2 shadows would be n = 8 and G_crit ≈ 5). Each report's ``decision_rule``
+says which rule decided.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -52,6 +56,9 @@ from rff_core.commands import TrainRequest, config_for_dataset
 from rff_core.data.dataset import HoldoutStrategy, TrajectoryDataset
 from rff_core.device import resolve_device
 from rff_core.envs import get_suite
+
+if TYPE_CHECKING:
+    from rff_core.audit import TrajAuditorConfig
 
 __all__ = [
     "DEFAULT_AUDIT",
@@ -78,6 +85,8 @@ DEFAULT_AUDIT: dict[str, Any] = {
     "verdict_margin": 0.1,
     "verdict_alpha": 0.05,
     "utility_share": 0.9,
+    "trajauditor_noisy_evals": None,
+    "trajauditor_pairing": "original_critic",
 }
 """Audit options of :class:`UnlearnJobSpec` (``audit_overrides`` replaces any of them)."""
 
@@ -299,7 +308,10 @@ def _fisher_layers(summary: Mapping[str, Any] | None) -> list[dict[str, Any]]:
         return []
     layers = summary.get("layers")
     if isinstance(layers, Mapping):
-        return [{"layer": str(name), "stats": dict(stats)} for name, stats in layers.items()]
+        rows = [{"layer": str(name), "stats": dict(stats)} for name, stats in layers.items()]
+        if isinstance(summary.get("total"), Mapping):  # all parameters, with the estimate's split-half reliability
+            rows.append({"layer": "all", "stats": {**summary["total"], **dict(summary.get("reliability") or {})}})
+        return rows
     if isinstance(layers, list):
         return [{"layer": str(row.get("name", row.get("layer", i))), "stats": dict(row)} for i, row in
                 enumerate(layers)]
@@ -380,10 +392,19 @@ def _utility(evaluations: list[dict[str, Any]], options: Mapping[str, Any]) -> d
     return {"scale": "normalized" if key == "episode_normalized" else "raw", **gate.to_dict()}
 
 
+def _trajauditor_config(options: Mapping[str, Any]) -> TrajAuditorConfig:
+    """TrajAuditorConfig of the audit options (raises ValueError on a bad value, so a job can refuse it up front)."""
+    from rff_core.audit import ShadowConfig, TrajAuditorConfig
+
+    shadow_config = ShadowConfig(count=int(options["shadow_count"]), steps=int(options["shadow_steps"]))
+    evals = options["trajauditor_noisy_evals"] or math.ceil(20 / shadow_config.count)
+    return TrajAuditorConfig(shadows=shadow_config, noisy_evals=int(evals), pairing=options["trajauditor_pairing"])
+
+
 def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, retain: TrajectoryDataset,
             holdout: TrajectoryDataset, options: Mapping[str, Any], device: torch.device,
             report: _Progress) -> list[dict[str, Any]]:
-    from rff_core.audit import PolicyMembershipAuditor, ShadowConfig, ShadowSet, TrajAuditor, TrajAuditorConfig
+    from rff_core.audit import PolicyMembershipAuditor, ShadowSet, TrajAuditor
 
     out: list[dict[str, Any]] = []
     if options["policy_audit"] and holdout.num_trajectories > 0 and retain.num_trajectories > 0:
@@ -394,14 +415,15 @@ def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, reta
                         "positive_rate": r.forget_positive_rate, "auc": r.forget_auc, "report": r.to_dict()})
     report("auditing", 0.2, "policy audit done")
     if options["trajauditor"] and retain.num_trajectories > 0:
-        shadow_config = ShadowConfig(count=int(options["shadow_count"]), steps=int(options["shadow_steps"]))
+        traj_config = _trajauditor_config(options)
+        shadow_config = traj_config.shadows
         if options.get("shadow_dir"):
             shadows = ShadowSet.load_or_train(Path(options["shadow_dir"]), agent_before, retain, shadow_config,
                                               device=device)
         else:
             shadows = ShadowSet.train(agent_before, retain, shadow_config)
         report("auditing", 0.8, "shadows ready")
-        traj = TrajAuditor(agent_before, shadows, TrajAuditorConfig(shadows=shadow_config))
+        traj = TrajAuditor(agent_before, shadows, traj_config)
         for subject, agent in (("before", agent_before), ("after", agent_after)):
             r = traj.audit(agent, forget, retain)
             out.append({"auditor": "trajauditor", "subject": subject, "positive_rate": r.forget_positive_rate,
@@ -424,6 +446,8 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
     if options["membership"]:
         _reference_config(options)
         _verdict_config(options)
+    if spec.audit and options["trajauditor"]:
+        _trajauditor_config(options)
     report = _Progress(progress, {"loading": 2, "unlearning": 60, "auditing": 30 if spec.audit else 0,
                                   "evaluating": 6 if spec.eval_episodes else 0, "writing": 2})
     report("loading")

@@ -63,9 +63,16 @@ def test_unlearn_job_writes_new_weights_retained_data_and_redacted_evidence(trai
     assert out.result["gradient_steps"] == 4
     assert out.result["forget_trained_count"] == 1 and out.result["forget_holdout_count"] == 1
     assert out.fisher_layers and all("forget" in row["stats"] for row in out.fisher_layers)
+    overall = {row["layer"]: row["stats"] for row in out.fisher_layers}["all"]  # every parameter, with reliability
+    assert overall["retain_samples"] == 16 and overall["retain_draws"] == 16
+    assert {"spearman_retain", "spearman_weights", "min_spearman", "forget_samples"} <= set(overall)
     assert {(a["auditor"], a["subject"]) for a in out.audits} == {
         ("policy_membership", "before"), ("policy_membership", "after"), ("trajauditor", "before"),
         ("trajauditor", "after")}
+    for audit in (a for a in out.audits if a["auditor"] == "trajauditor"):
+        rule = audit["report"]["decision_rule"]  # 1 shadow × ⌈20/1⌉ noisy evaluations: the paper's rule
+        assert rule["null_size"] == 20 and rule["paper_rule"] is True and rule["pairing"] == "original_critic"
+        assert rule["critical_value"] == pytest.approx(1.471, abs=5e-4)
     blob = json.dumps({"r": out.result, "a": out.audits})
     assert "driver-2" not in blob and "h:2-revird" in blob  # every trajectory ID went through redact
     assert [e.fraction for e in events] == sorted(e.fraction for e in events) and events[-1].fraction == 1.0
@@ -93,3 +100,8 @@ def test_bad_inputs_fail_before_any_work(trained, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown audit option"):
         unlearn_job(UnlearnJobSpec(forget_ids=("driver-1",), method_config=TINY_RFF, audit_overrides={"x": 1},
                                    **base))
+    with pytest.raises(ValueError, match="pairing must be"):
+        unlearn_job(UnlearnJobSpec(forget_ids=("driver-1",), method_config=TINY_RFF,
+                                   audit_overrides={"trajauditor_pairing": "mine"},
+                                   **{**base, "out_dir": tmp_path / "p"}))
+    assert not (tmp_path / "p").exists()
