@@ -45,7 +45,8 @@ from sqlalchemy import Select, bindparam, func, select, text
 from sqlalchemy.orm import Session
 
 from rff_core.data import TrajectoryDataset
-from rff_core.data.errors import DatasetError
+from rff_core.data.decoded_size import enforce_limit
+from rff_core.data.errors import DatasetError, DecodedSizeError
 from service.audit_log import append_event
 from service.bulk import in_list
 from service.db import on_postgresql
@@ -70,9 +71,13 @@ __all__ = [
     "CHECKPOINT_FILES",
     "DATASET_FORMATS",
     "DEFAULT_ALIAS",
+    "UNKNOWN_ENV_ID",
     "DatasetImportError",
+    "DecodedTooLargeError",
     "LineageError",
     "Resolution",
+    "UploadEnvError",
+    "archive_sizes",
     "collect_garbage",
     "current_versions_holding",
     "current_versions_holding_rows",
@@ -83,6 +88,7 @@ __all__ = [
     "holdout_ids_for_version",
     "import_dataset_file",
     "is_member",
+    "known_env_ids",
     "materialize_dataset_version",
     "materialize_model_version",
     "move_alias",
@@ -95,6 +101,7 @@ __all__ = [
     "register_uploaded_checkpoint",
     "resolve_trajectories",
     "resolve_trajectories_many",
+    "settle_env_id",
     "validate_checkpoint_dir",
     "version_numbers",
 ]
@@ -114,6 +121,34 @@ class LineageError(ValueError):
 
 class DatasetImportError(LineageError):
     """An uploaded dataset that cannot be read in the declared format."""
+
+
+class DecodedTooLargeError(DatasetImportError):
+    """An upload whose arrays would decode to more than the limit (found from its headers, nothing read)."""
+
+    def __init__(self, exc: DecodedSizeError) -> None:
+        super().__init__(str(exc))
+        self.decoded_bytes = exc.decoded_bytes
+        self.limit_bytes = exc.limit_bytes
+        self.complete = exc.complete
+        self.largest = exc.largest
+
+
+class UploadEnvError(DatasetImportError):
+    """The upload's environment is missing, unknown, or contradicts the ``env_id`` given with it.
+
+    ``slug`` is the problem type (``environment-required``, ``unknown-environment``, ``environment-mismatch``),
+    ``file_env_id`` what the file names (None: nothing), ``valid`` the accepted values."""
+
+    def __init__(self, message: str, *, slug: str, file_env_id: str | None, valid: Sequence[str]) -> None:
+        super().__init__(message)
+        self.slug = slug
+        self.file_env_id = file_env_id
+        self.valid = list(valid)
+
+
+UNKNOWN_ENV_ID = "unknown"
+"""What the readers put where a file names no environment (plain NPZ, D4RL HDF5, Minari without an env spec)."""
 
 
 # ------------------------------------------------------------------------------------------------ archives
@@ -170,32 +205,122 @@ def extract_archive(archive: Path, dest: Path, *, max_bytes: int) -> Path:
 
 
 # ------------------------------------------------------------------------------------------------ datasets
-def import_dataset_file(path: Path, fmt: str, name: str, *, max_bytes: int = 1 << 34) -> TrajectoryDataset:
+def archive_sizes(archive: Path, limit: int) -> tuple[dict[str, int], bool]:
+    """Uncompressed size of each regular file in the .zip or .tar(.gz) ``archive``, from its headers (nothing is
+    unpacked), and whether the listing is complete: a tar is read lazily and stops at the first member that takes
+    the total past ``limit`` (its headers are spread through the stream)."""
+    sizes: dict[str, int] = {}
+    if zipfile.is_zipfile(archive):
+        with zipfile.ZipFile(archive) as zf:
+            return {i.filename: i.file_size for i in zf.infolist() if not i.is_dir()}, True
+    try:
+        with tarfile.open(archive) as tf:
+            total = 0
+            for member in tf:
+                if member.isfile():
+                    sizes[member.name] = member.size
+                    total += member.size
+                    if total > limit:
+                        return sizes, False
+    except (tarfile.TarError, OSError, EOFError) as exc:
+        raise LineageError("the upload is neither a zip nor a tar archive") from exc
+    return sizes, True
+
+
+def import_dataset_file(path: Path, fmt: str, name: str, *, max_bytes: int = 1 << 34,
+                        max_decoded_bytes: int | None = None, env_id: str | None = None) -> TrajectoryDataset:
     """Read an uploaded file: ``native`` / ``minari`` (a .zip or .tar of the directory), ``hdf5`` (D4RL-style),
-    ``npz``. Raises :class:`DatasetImportError` with the reason."""
+    ``npz``. Archives unpack to at most ``max_bytes``; the arrays must decode to at most ``max_decoded_bytes``,
+    which is checked from the file's headers before any array is read (:class:`DecodedTooLargeError`; a native
+    dataset is read whole, so its archive's member sizes are its decoded size). The environment is then settled
+    with ``env_id`` (:func:`settle_env_id`). Raises :class:`DatasetImportError` with the reason."""
     if fmt not in DATASET_FORMATS:
         raise DatasetImportError(f"unknown dataset format {fmt!r}; expected one of {', '.join(DATASET_FORMATS)}")
     try:
         if fmt == "npz":
             from rff_core.data.formats import from_npz
 
-            return from_npz(path, name=name)
-        if fmt == "hdf5":
+            data = from_npz(path, name=name, max_decoded_bytes=max_decoded_bytes)
+        elif fmt == "hdf5":
             from rff_core.data.formats import from_d4rl_hdf5
 
-            return from_d4rl_hdf5(path, name=name)
-        with tempfile.TemporaryDirectory() as tmp:
-            root = extract_archive(path, Path(tmp) / "x", max_bytes=max_bytes)
-            if fmt == "native":
-                return TrajectoryDataset.load(root).with_name(name)
-            return _import_minari(root, name)
+            data = from_d4rl_hdf5(path, name=name, max_decoded_bytes=max_decoded_bytes)
+        else:
+            if fmt == "native" and max_decoded_bytes is not None:
+                sizes, complete = archive_sizes(path, max_decoded_bytes)
+                if sizes:
+                    enforce_limit("the native dataset", sizes, max_decoded_bytes, complete=complete)
+            with tempfile.TemporaryDirectory() as tmp:
+                root = extract_archive(path, Path(tmp) / "x", max_bytes=max_bytes)
+                if fmt == "native":
+                    data = TrajectoryDataset.load(root).with_name(name)
+                else:
+                    data = _import_minari(root, name, max_decoded_bytes)
+    except DecodedSizeError as exc:
+        raise DecodedTooLargeError(exc) from exc
     except LineageError as exc:
         raise DatasetImportError(str(exc)) from exc
     except (DatasetError, OSError, KeyError, ValueError, TypeError) as exc:
         raise DatasetImportError(f"cannot read the upload as {fmt}: {exc}") from exc
+    return settle_env_id(data, env_id)
 
 
-def _import_minari(root: Path, name: str) -> TrajectoryDataset:
+def known_env_ids() -> tuple[str, ...]:
+    """Every value an upload's ``env_id`` may take: the task suites' short names, then their gym ids."""
+    from rff_core.envs.registry import SUITES
+
+    return (*SUITES, *(s.gym_id for s in SUITES.values()))
+
+
+def _suite_gym_id(env_id: str) -> str | None:
+    from rff_core.envs.registry import get_suite
+
+    try:
+        return get_suite(env_id).gym_id
+    except ValueError:
+        return None
+
+
+def settle_env_id(data: TrajectoryDataset, env_id: str | None) -> TrajectoryDataset:
+    """``data`` with the environment it will be trained on, from the file or ``env_id`` (a suite's short name or
+    gym id), refusing (:class:`UploadEnvError`) what training would fail on later:
+
+    * ``env_id`` not a known suite → ``unknown-environment``;
+    * the file names no environment (every D4RL file) and no ``env_id`` → ``environment-required``;
+    * the file names one that is not a known suite → ``unknown-environment``;
+    * the file names one and ``env_id`` another suite → ``environment-mismatch`` (a conflict is refused, never
+      settled by either side winning: one of them is wrong about the data).
+
+    A file without an environment gets the suite's gym id; a file naming one keeps its own spelling (its stored
+    fingerprint covers it)."""
+    valid = known_env_ids()
+    listed = ", ".join(valid)
+    requested = None
+    if env_id is not None:
+        requested = _suite_gym_id(env_id)
+        if requested is None:
+            raise UploadEnvError(f"env_id {env_id!r} is not a known environment; valid values: {listed}.",
+                                 slug="unknown-environment", file_env_id=None, valid=valid)
+    named = data.env_id if data.env_id != UNKNOWN_ENV_ID else None
+    if named is None:
+        if requested is None:
+            raise UploadEnvError(
+                "The file names no environment (D4RL files never do). Name it with the form field env_id, e.g. "
+                f"-F env_id=halfcheetah; valid values: {listed}.",
+                slug="environment-required", file_env_id=None, valid=valid)
+        return data.with_env_id(requested)
+    file_suite = _suite_gym_id(named)
+    if requested is not None and requested != file_suite:
+        raise UploadEnvError(
+            f"The file names environment {named!r} but the form field env_id says {env_id!r}; they must agree "
+            "(leave env_id out to use the file's).", slug="environment-mismatch", file_env_id=named, valid=valid)
+    if file_suite is None:
+        raise UploadEnvError(f"The file names environment {named!r}, which is not a known environment; valid "
+                             f"values: {listed}.", slug="unknown-environment", file_env_id=named, valid=valid)
+    return data
+
+
+def _import_minari(root: Path, name: str, max_decoded_bytes: int | None = None) -> TrajectoryDataset:
     from rff_core.data.formats import from_minari
 
     # Minari finds datasets through MINARI_DATASETS_PATH/<id>/data; lay the upload out that way, under a lock
@@ -210,7 +335,7 @@ def _import_minari(root: Path, name: str) -> TrajectoryDataset:
         old = os.environ.get("MINARI_DATASETS_PATH")
         os.environ["MINARI_DATASETS_PATH"] = tmp
         try:
-            return from_minari(dataset_id, name=name)
+            return from_minari(dataset_id, name=name, max_decoded_bytes=max_decoded_bytes)
         finally:
             if old is None:
                 os.environ.pop("MINARI_DATASETS_PATH", None)

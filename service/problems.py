@@ -75,6 +75,19 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "invalid-page-token": ("Invalid page token",
                            "The page_token was not issued by this service for this listing, or was altered."),
     "invalid-upload": ("Invalid upload", "The uploaded file could not be read in the declared format."),
+    "decoded-too-large": ("Upload decodes to too much",
+                          "The uploaded file is within the upload limit, but its arrays would decode to more than "
+                          "RFF_MAX_DECODED_BYTES ('limit_bytes'); 'decoded_bytes' says how much its headers declare. "
+                          "Nothing was read."),
+    "environment-required": ("Environment required",
+                             "The uploaded file names no environment (D4RL files never do): send the form field "
+                             "env_id with one of 'valid_values'."),
+    "unknown-environment": ("Unknown environment",
+                            "The env_id given, or the environment the file names, is not a known task suite; "
+                            "'valid_values' lists the accepted names."),
+    "environment-mismatch": ("Environment mismatch",
+                             "The file names one environment and the form field env_id another; they must agree "
+                             "(leave env_id out to use the file's)."),
     "certificate-not-issued": ("Certificate not issued yet",
                                "The deletion certificate is written when the request's job succeeds."),
     "service-unavailable": ("Service unavailable", "A dependency (database or broker) is not reachable."),

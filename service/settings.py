@@ -62,6 +62,15 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1024)
     """Largest dataset or weights upload accepted (bytes)."""
 
+    max_decoded_bytes: int = Field(default=1024 * 1024 * 1024, ge=1024)
+    """Most bytes an uploaded dataset's arrays may decode to (all arrays together). Checked from the file's own
+    headers before any array is read — NPZ zip entries and .npy headers, HDF5 dataset shapes, chunks and gzip
+    streams, Minari metadata, native archive members — so a small compressed file that stands for gigabytes of
+    zeros is refused (413) with the API's memory untouched. Parsing a dataset that passes takes a few times its
+    decoded size in memory (the import copies and converts the arrays), so keep this well under the API's memory:
+    the default, 1 GiB, holds the D4RL MuJoCo datasets (Hopper/HalfCheetah/Walker2d medium-expert, 2M transitions:
+    about 0.35 GB; Ant's 1M with its 111-dim observations: 0.93 GB)."""
+
     max_request_bytes: int = Field(default=1024 * 1024, ge=1024)
     """Largest JSON request body accepted (bytes)."""
 

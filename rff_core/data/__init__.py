@@ -28,6 +28,7 @@ from rff_core.data.episode import Episode, TrajectoryInfo
 from rff_core.data.errors import (
     DatasetError,
     DatasetIntegrityError,
+    DecodedSizeError,
     DuplicateTrajectoryError,
     UnknownTrajectoryError,
 )
@@ -51,6 +52,7 @@ __all__ = [
     "FIELD_ORDER",
     "DatasetError",
     "DatasetIntegrityError",
+    "DecodedSizeError",
     "DuplicateTrajectoryError",
     "Episode",
     "ForgetRetainSplit",

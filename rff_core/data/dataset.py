@@ -741,6 +741,18 @@ class TrajectoryDataset:
             check_values=False,
         )
 
+    def with_env_id(self, env_id: str) -> TrajectoryDataset:
+        """The same trajectories labelled with another environment (the fingerprint changes with it)."""
+        return TrajectoryDataset(
+            self._name,
+            env_id,
+            self._arrays,
+            self._boundaries,
+            self._infos,
+            self._metadata,
+            check_values=False,
+        )
+
     def with_metadata(self, metadata: Mapping[str, Any]) -> TrajectoryDataset:
         return TrajectoryDataset(
             self._name,

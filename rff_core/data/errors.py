@@ -13,6 +13,7 @@ from collections.abc import Iterable
 __all__ = [
     "DatasetError",
     "DatasetIntegrityError",
+    "DecodedSizeError",
     "DuplicateTrajectoryError",
     "UnknownTrajectoryError",
     "format_id_list",
@@ -110,3 +111,33 @@ def find_duplicates(ids: Iterable[str]) -> list[str]:
         else:
             seen.add(i)
     return list(dup)
+
+
+class DecodedSizeError(DatasetError):
+    """A file's arrays would decode to more than the caller's limit (found from headers, before reading them).
+
+    ``.decoded_bytes`` is what the file's headers declare in all, ``.limit_bytes`` the limit and ``.largest`` the
+    biggest single part (``(name, bytes)``), so a message can say where the bytes are.
+    """
+
+    def __init__(self, where: str, *, decoded_bytes: int, limit_bytes: int, largest: tuple[str, int],
+                 complete: bool = True):
+        self.where = where
+        self.decoded_bytes = decoded_bytes
+        self.limit_bytes = limit_bytes
+        self.largest = largest
+        self.complete = complete
+        """False when ``decoded_bytes`` is a lower bound (the headers were read only up to the limit)."""
+        amount = f"{decoded_bytes} bytes" if complete else f"at least {decoded_bytes} bytes"
+        self.message = (f"{where} decodes to {amount} (the largest part, {largest[0]!r}, to {largest[1]} bytes), "
+                        f"over the limit of {limit_bytes} bytes")
+        super().__init__(self.message)
+
+    def __reduce__(self):
+        return (_rebuild_decoded_size_error,
+                (self.where, self.decoded_bytes, self.limit_bytes, self.largest, self.complete))
+
+
+def _rebuild_decoded_size_error(where, decoded_bytes, limit_bytes, largest, complete):
+    return DecodedSizeError(where, decoded_bytes=decoded_bytes, limit_bytes=limit_bytes, largest=tuple(largest),
+                            complete=complete)

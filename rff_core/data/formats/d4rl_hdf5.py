@@ -13,6 +13,10 @@ Writing (:func:`to_d4rl_hdf5`): the same layout plus ``next_observations``, ``in
 ``infos/boundaries`` and ``metadata/rff_manifest`` (the JSON manifest as a UTF-8 string), so that a
 round trip keeps IDs, labels, metadata, and is verified by content hash.  Files written here are
 readable by d4rl-style loaders (extra keys are ignored by them).
+
+With ``max_decoded_bytes`` the datasets the reader will read are checked from their metadata first
+(:func:`rff_core.data.decoded_size.check_hdf5`: shapes, chunks, filters, every gzip chunk's inflated
+size), and a file that would decode to more is refused before any array is read.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import numpy as np
 
 from rff_core.data._atomic import atomic_file
 from rff_core.data.dataset import TrajectoryDataset
+from rff_core.data.decoded_size import check_hdf5
 from rff_core.data.errors import DatasetError, DatasetIntegrityError
 from rff_core.data.formats.flat import from_flat_arrays
 from rff_core.data.hashing import FIELD_ORDER
@@ -79,11 +84,13 @@ def from_d4rl_hdf5(
     *,
     verify: bool = True,
     source: str = "unknown",
+    max_decoded_bytes: int | None = None,
 ) -> TrajectoryDataset:
     """Read a D4RL-style HDF5 file (see the module docstring).
 
     ``name`` defaults to the stored manifest's name or the file stem, ``env_id`` to the manifest's or
-    ``"unknown"``; trajectories without a manifest get ``source``.
+    ``"unknown"``; trajectories without a manifest get ``source``.  ``max_decoded_bytes``: refuse
+    (:class:`DecodedSizeError`), before reading any array, a file whose read datasets decode to more.
     """
     h5py = _h5py()
     where = str(path)
@@ -94,6 +101,8 @@ def from_d4rl_hdf5(
     except OSError as e:
         raise DatasetIntegrityError(f"{where}: cannot be opened as HDF5: {e}", path=where) from e
     with f:
+        if max_decoded_bytes is not None:
+            check_hdf5(f, (*FIELD_ORDER, _MANIFEST_KEY, _IDS_KEY, _BOUNDARIES_KEY), max_decoded_bytes, where=where)
         data: dict[str, Any] = {}
         for key in (*FIELD_ORDER,):
             if key in f:

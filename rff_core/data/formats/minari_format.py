@@ -24,6 +24,13 @@ loads with generated IDs ``f"{name}/{episode_id:05d}"``, ``name`` defaulting to 
 Minari needs the observation and action spaces: pass ``env`` (an id, spec or env Minari can
 ``gym.make``) or the spaces; by default unbounded float32 ``Box`` spaces of the dataset's dims are used.
 Minari dataset IDs look like ``[namespace/]name-v<version>``.
+
+Reading with ``max_decoded_bytes`` (what the service does with uploads) first checks the dataset from its
+metadata, reading no array: ``metadata.json`` (its size counts) must name the ``hdf5`` data format and
+both spaces as Box spaces (without them Minari would ``gym.make`` the stored ``env_spec``, whose entry point
+is whatever the file says; JPEG-encoded image spaces decode to more than their stored bytes and are refused
+too), and every dataset of ``main_data.hdf5`` goes through
+:func:`rff_core.data.decoded_size.check_hdf5` (shapes, chunks, filters, gzip chunks' inflated sizes).
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from rff_core.data.dataset import TrajectoryDataset, generated_id
+from rff_core.data.decoded_size import check_hdf5, enforce_limit
 from rff_core.data.episode import as_bool_array, as_float_array
 from rff_core.data.errors import DatasetError, DatasetIntegrityError, format_id_list
 from rff_core.data.manifest import build_manifest, dataset_from_manifest, decode_manifest, encode_manifest
@@ -142,10 +150,17 @@ def from_minari(
     env_id: str | None = None,
     verify: bool = True,
     source: str = "minari",
+    max_decoded_bytes: int | None = None,
 ) -> TrajectoryDataset:
-    """Load the local Minari dataset ``dataset_id`` (see the module docstring)."""
+    """Load the local Minari dataset ``dataset_id`` (see the module docstring).
+
+    ``max_decoded_bytes``: check the dataset from its metadata first and refuse
+    (:class:`DecodedSizeError`), before reading any array, one that decodes to more bytes than this.
+    """
     minari = _minari()
     where = f"minari:{dataset_id}"
+    if max_decoded_bytes is not None:
+        _check_decoded_size(dataset_id, max_decoded_bytes, where)
     mds = minari.load_dataset(dataset_id, download=False)
     raw_meta = mds.storage.metadata
     obs_l, act_l, rew_l, term_l, tout_l, lens, ep_ids = [], [], [], [], [], [], []
@@ -204,3 +219,48 @@ def from_minari(
         sources=source,
         metadata=json.loads(json.dumps(meta)),
     )
+
+
+def _check_decoded_size(dataset_id: str, limit: int, where: str) -> None:
+    """See the module docstring: metadata.json's format and spaces, then main_data.hdf5's datasets, unread."""
+    import h5py
+    from minari.dataset.minari_storage import is_image_space
+    from minari.serialization import deserialize_space
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    data = get_dataset_path(dataset_id) / "data"
+    meta_path, main = data / "metadata.json", data / "main_data.hdf5"
+    if not meta_path.is_file():
+        raise DatasetError(f"{where}: no data/metadata.json")
+    meta_bytes = meta_path.stat().st_size
+    enforce_limit(where, {"metadata.json": meta_bytes}, limit)
+    try:
+        meta = json.loads(meta_path.read_bytes())
+    except ValueError as e:
+        raise DatasetError(f"{where}: data/metadata.json is not JSON: {e}") from e
+    if not isinstance(meta, dict) or meta.get("data_format", "hdf5") != "hdf5":
+        fmt = meta.get("data_format") if isinstance(meta, dict) else None
+        raise DatasetError(f"{where}: only Minari's 'hdf5' data format is accepted, not {fmt!r}")
+    import gymnasium as gym
+
+    for key in ("observation_space", "action_space"):
+        text = meta.get(key)
+        if not isinstance(text, str):
+            raise DatasetError(f"{where}: data/metadata.json must hold the {key} (a serialised Box space)")
+        try:
+            space = deserialize_space(text)
+        except Exception as e:  # minari raises assorted errors for a malformed space
+            raise DatasetError(f"{where}: the {key} in data/metadata.json cannot be read: {e}") from e
+        if not isinstance(space, gym.spaces.Box):
+            raise DatasetError(f"{where}: only flat Box observations/actions are supported ({key}: {space})")
+        if is_image_space(space) and bool(meta.get("jpeg_encoding", True)):
+            raise DatasetError(f"{where}: JPEG-encoded image spaces are not accepted ({key}: {space})")
+    if not main.is_file():
+        raise DatasetError(f"{where}: no data/main_data.hdf5")
+    try:
+        f = h5py.File(main, "r")
+    except OSError as e:
+        raise DatasetIntegrityError(f"{where}: data/main_data.hdf5 cannot be opened as HDF5: {e}", path=where) from e
+    with f:
+        arrays = check_hdf5(f, None, max(limit - meta_bytes, 0), where=where)
+    enforce_limit(where, {"metadata.json": meta_bytes, "main_data.hdf5": arrays}, limit)

@@ -7,6 +7,8 @@ manifest of :mod:`rff_core.data.manifest` as a uint8 array of UTF-8 bytes).  Not
 :func:`from_npz` also reads a *plain* NPZ with only the D4RL arrays (``next_observations`` and
 ``timeouts`` optional, no ``boundaries``): it is split into episodes by terminals|timeouts, following
 :mod:`rff_core.data.formats.flat`.  A ``boundaries`` array without a manifest is used as given.
+With ``max_decoded_bytes`` every member's zip entry and ``.npy`` header is read first
+(:mod:`rff_core.data.decoded_size`), and a file whose arrays would decode to more is refused unread.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from rff_core.data._atomic import atomic_file
 from rff_core.data.dataset import TrajectoryDataset
+from rff_core.data.decoded_size import enforce_limit, npz_decoded_bytes
 from rff_core.data.errors import DatasetError, DatasetIntegrityError
 from rff_core.data.formats.flat import from_flat_arrays
 from rff_core.data.hashing import FIELD_ORDER
@@ -64,13 +67,19 @@ def from_npz(
     env_id: str | None = None,
     verify: bool = True,
     source: str = "unknown",
+    max_decoded_bytes: int | None = None,
 ) -> TrajectoryDataset:
     """Read an NPZ written by :func:`to_npz` (verified) or a plain D4RL-style NPZ (split by flags).
 
     For a plain file ``name`` defaults to the file stem, ``env_id`` to ``"unknown"`` and every
-    trajectory gets ``source``.
+    trajectory gets ``source``.  ``max_decoded_bytes``: refuse (:class:`DecodedSizeError`), before
+    reading any array, a file whose members decode to more bytes than this.
     """
     where = str(path)
+    if max_decoded_bytes is not None:
+        if not Path(path).exists():
+            raise FileNotFoundError(where)
+        enforce_limit(where, npz_decoded_bytes(path), max_decoded_bytes)
     try:
         z = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as e:

@@ -2,7 +2,11 @@
 
 An upload is streamed to a staging file with a server-generated name, parsed by :mod:`service.lineage` (in the
 threadpool: these are sync routes, so a multi-second parse never blocks the event loop), registered as
-version 1 with one row per trajectory, and the staging file removed. Trajectory lookups go by keyed hash, so
+version 1 with one row per trajectory, and the staging file removed. Two limits guard the parse: the upload's
+size (``max_upload_bytes``) and what its arrays decode to (``max_decoded_bytes``, read from the file's headers
+before any array is, so a compressed bomb costs no memory). The environment the data will be trained on is
+settled at upload, from the file or the ``env_id`` form field, so a file naming none (every D4RL file) is refused
+here rather than failing its training job later. Trajectory lookups go by keyed hash, so
 a deleted trajectory (whose raw ID is gone) still answers precisely: 410 Gone, naming the request that erased it.
 """
 
@@ -53,8 +57,35 @@ def _detail(session: Session, ds: Dataset) -> DatasetDetail:
     return DatasetDetail(**base.model_dump(), versions=[dataset_version_out(v) for v in versions])
 
 
+_UPLOAD_DESCRIPTION = """\
+The file becomes version 1 of a new dataset, one trajectory row per episode.
+
+**Environment.** Training needs to know which task suite the data comes from. A native, Minari or rff-written file
+names it; a plain NPZ or D4RL HDF5 file does not, and then the form field `env_id` must name it (a suite's short
+name such as `halfcheetah`, or its gym id such as `HalfCheetah-v5`). An unknown `env_id`, a file naming none without
+`env_id`, or a file and an `env_id` naming different suites are refused with 422 (`valid_values` lists the accepted
+names).
+
+**Limits.** The upload itself may be at most `RFF_MAX_UPLOAD_BYTES`; its arrays may decode to at most
+`RFF_MAX_DECODED_BYTES`, checked from the file's headers before any array is read (413 `decoded-too-large` with
+`limit_bytes` and `decoded_bytes`). HDF5 files may use the gzip, shuffle and fletcher32 filters only, and no external
+links, external storage or virtual datasets.
+"""
+
+
+def _env_id_problem(exc: lineage.UploadEnvError, env_id: str | None) -> ProblemError:
+    extra: dict[str, object] = {"valid_values": exc.valid}
+    if exc.file_env_id is not None:
+        extra["file_env_id"] = exc.file_env_id
+    if env_id is not None or exc.slug == "environment-required":  # the form field is what to fix
+        extra["errors"] = [{"location": ["body", "env_id"], "field": "env_id", "message": str(exc),
+                            "type": exc.slug.replace("-", "_")}]
+    return ProblemError(422, exc.slug, str(exc), **extra)
+
+
 @router.post("", status_code=201, response_model=DatasetCreated, operation_id="uploadDataset",
-             summary="Upload a dataset (becomes version 1)", responses=problems(401, 403, 409, 413, 422))
+             summary="Upload a dataset (becomes version 1)", description=_UPLOAD_DESCRIPTION,
+             responses=problems(401, 403, 409, 413, 422))
 def upload_dataset(
     principal: Operator, session: SessionDep, state: StateDep, response: Response,
     file: Annotated[UploadFile, File(description="The dataset: .npz, .hdf5, or a .zip/.tar of a native or Minari "
@@ -62,8 +93,19 @@ def upload_dataset(
     format: Annotated[DatasetFormat, Form(description="How to read the file.")],
     name: Annotated[str, Form(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
                               description="Dataset name, unique per tenant; prefixes generated trajectory IDs.")],
+    env_id: Annotated[str | None, Form(min_length=1, max_length=100,
+                                       description="The task suite the data comes from: a short name (hopper, "
+                                                   "halfcheetah, walker2d, ant, cheetah-dir, cheetah-vel, ant-dir) "
+                                                   "or its gym id (e.g. HalfCheetah-v5). Required when the file "
+                                                   "names no environment (plain NPZ, D4RL HDF5); must agree with "
+                                                   "the file's when it names one.")] = None,
 ) -> DatasetCreated:
     settings = state.settings
+    if env_id is not None and env_id not in lineage.known_env_ids():  # refused before the upload is read
+        valid = lineage.known_env_ids()
+        raise _env_id_problem(lineage.UploadEnvError(
+            f"env_id {env_id!r} is not a known environment; valid values: {', '.join(valid)}.",
+            slug="unknown-environment", file_env_id=None, valid=valid), env_id)
     existing = session.execute(select(Dataset.id).where(Dataset.tenant_id == principal.tenant_id,
                                                         Dataset.name == name)).scalar_one_or_none()
     if existing is not None:
@@ -72,7 +114,17 @@ def upload_dataset(
     session.rollback()  # parsing may take seconds: hold no transaction (on SQLite, the write lock) meanwhile
     with staged_upload(file, state.store, settings.max_upload_bytes) as (path, size):
         try:
-            data = lineage.import_dataset_file(path, format, name, max_bytes=settings.max_upload_bytes * UNPACK_FACTOR)
+            data = lineage.import_dataset_file(path, format, name, max_bytes=settings.max_upload_bytes * UNPACK_FACTOR,
+                                               max_decoded_bytes=settings.max_decoded_bytes, env_id=env_id)
+        except lineage.DecodedTooLargeError as exc:
+            amount = f"{exc.decoded_bytes} bytes" if exc.complete else f"at least {exc.decoded_bytes} bytes"
+            raise ProblemError(
+                413, "decoded-too-large",
+                f"The uploaded {format} file decodes to {amount} ({exc.largest[0]!r} alone to {exc.largest[1]} "
+                f"bytes), over the limit of {exc.limit_bytes} bytes on decoded data (RFF_MAX_DECODED_BYTES).",
+                limit_bytes=exc.limit_bytes, decoded_bytes=exc.decoded_bytes, format=format) from exc
+        except lineage.UploadEnvError as exc:
+            raise _env_id_problem(exc, env_id) from exc
         except lineage.DatasetImportError as exc:
             raise ProblemError(422, "invalid-upload", f"The file cannot be read as {format}: {exc}",
                                format=format) from exc
