@@ -106,13 +106,15 @@ def npz_decoded_bytes(path: str | os.PathLike[str]) -> dict[str, int]:
 
 
 # ------------------------------------------------------------------------------------------------ HDF5
-def check_hdf5(f: Any, keys: Iterable[str] | None, limit: int | None, *, where: str) -> int:
+def check_hdf5(f: Any, keys: Iterable[str] | None, limit: int | None, *, where: str,
+               also: Mapping[str, int] | None = None) -> int:
     """Check what reading datasets ``keys`` of the open h5py file ``f`` (``None``: every dataset) would decode to.
 
-    Returns the decoded bytes. Refuses (:class:`DatasetError`) external links, external storage, virtual
-    datasets and filters other than gzip/shuffle/fletcher32; raises :class:`DecodedSizeError` past ``limit``
-    (shape × itemsize of each dataset, or its chunk size where that is larger); then inflates every stored chunk
-    of each deflate-filtered dataset into a buffer of its declared size and refuses one that runs past it.
+    Returns the decoded bytes, counting ``also`` (other parts the reader reads, e.g. a metadata file). Refuses
+    (:class:`DatasetError`) external links, external storage, virtual datasets and filters other than
+    gzip/shuffle/fletcher32; raises :class:`DecodedSizeError` past ``limit`` (shape × itemsize of each dataset, or
+    its chunk size where that is larger); then inflates every stored chunk of each deflate-filtered dataset into a
+    buffer of its declared size and refuses one that runs past it.
     """
     import h5py
 
@@ -135,7 +137,7 @@ def check_hdf5(f: Any, keys: Iterable[str] | None, limit: int | None, *, where: 
             if isinstance(obj, h5py.Dataset):
                 datasets.append((key, obj))
     plans: list[tuple[str, Any, list[tuple[int, tuple[int, ...]]], int]] = []
-    parts: dict[str, int] = {}
+    parts: dict[str, int] = dict(also or {})
     for name, ds in datasets:
         if ds.is_virtual or ds.external:
             raise DatasetError(f"{where}: {name!r} is a virtual or externally stored dataset, which is not accepted")

@@ -262,5 +262,4 @@ def _check_decoded_size(dataset_id: str, limit: int, where: str) -> None:
     except OSError as e:
         raise DatasetIntegrityError(f"{where}: data/main_data.hdf5 cannot be opened as HDF5: {e}", path=where) from e
     with f:
-        arrays = check_hdf5(f, None, max(limit - meta_bytes, 0), where=where)
-    enforce_limit(where, {"metadata.json": meta_bytes, "main_data.hdf5": arrays}, limit)
+        check_hdf5(f, None, limit, where=where, also={"metadata.json": meta_bytes})
