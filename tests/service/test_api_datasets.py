@@ -1,5 +1,6 @@
-"""Dataset upload (NPZ through rff_core.data), the upload cap, format errors, listing with signed page tokens,
-and trajectory listing/lookup — including a deleted trajectory's 410 naming the request that erased it."""
+"""Dataset upload (NPZ through rff_core.data), the upload cap, format errors, the environment (from the file or the
+env_id form field, validated at upload), listing with signed page tokens, and trajectory listing/lookup — including
+a deleted trajectory's 410 naming the request that erased it. Decompression bombs: test_upload_bombs.py."""
 
 from __future__ import annotations
 
@@ -177,3 +178,92 @@ def test_trajectory_listing_and_lookup(env, tmp_path) -> None:  # type: ignore[n
     r = client.get(f"/v1/datasets/{ds['id']}/trajectories?status=active&page_token={page1['next_page_token']}",
                    headers=h)
     assert r.status_code == 400
+
+
+def _d4rl_hdf5(tmp_path, name: str = "d4rl.hdf5") -> bytes:  # type: ignore[no-untyped-def]
+    """A D4RL-style file as D4RL ships them: flat arrays, no manifest, no environment."""
+    import h5py
+    import numpy as np
+
+    rng = np.random.default_rng(1)
+    n = 12
+    terminals = np.zeros(n, bool)
+    terminals[[3, 7]] = True
+    timeouts = np.zeros(n, bool)
+    timeouts[-1] = True
+    with h5py.File(tmp_path / name, "w") as f:
+        f["observations"] = rng.standard_normal((n, 3)).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+        f["rewards"] = rng.standard_normal(n).astype(np.float32)
+        f["terminals"], f["timeouts"] = terminals, timeouts
+    return (tmp_path / name).read_bytes()
+
+
+def _post(client, tenant, fmt: str, name: str, content: bytes, **fields: str):  # type: ignore[no-untyped-def]
+    return client.post("/v1/datasets", headers=tenant.headers("operator"), data={"format": fmt, "name": name, **fields},
+                       files={"file": ("f", content)})
+
+
+def test_a_file_naming_no_environment_needs_env_id_and_gets_it(env, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    client, tenant, settings = env
+    d4rl = _d4rl_hdf5(tmp_path)
+    r = _post(client, tenant, "hdf5", "walker", d4rl)
+    assert r.status_code == 422 and r.headers["content-type"] == PROBLEM_JSON
+    body = r.json()
+    assert body["type"] == "/problems/environment-required"
+    assert "names no environment" in body["detail"] and "form field env_id" in body["detail"]
+    assert body["errors"][0]["location"] == ["body", "env_id"]
+    assert {"halfcheetah", "HalfCheetah-v5", "walker2d", "ant-dir", "rff/AntDir-v0"} <= set(body["valid_values"])
+    assert client.get("/v1/datasets", headers=tenant.headers()).json()["items"] == []
+
+    r = _post(client, tenant, "hdf5", "walker", d4rl, env_id="walker2d")  # a short name: stored as the gym id
+    assert r.status_code == 201, r.text
+    assert r.json()["latest_version"]["env_id"] == "Walker2d-v5" and r.json()["latest_version"]["num_trajectories"] == 3
+
+    import numpy as np
+
+    plain = tmp_path / "plain.npz"
+    np.savez(plain, observations=np.zeros((4, 3), np.float32), actions=np.zeros((4, 2), np.float32),
+             rewards=np.zeros(4, np.float32), terminals=np.array([0, 1, 0, 1], bool))
+    r = _post(client, tenant, "npz", "hop", plain.read_bytes(), env_id="Hopper-v5")
+    assert r.status_code == 201 and r.json()["latest_version"]["env_id"] == "Hopper-v5", r.text
+    assert list((settings.resolved_artifact_root / "tmp").iterdir()) == []
+
+
+def test_env_id_must_be_known_and_agree_with_the_file(env, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    client, tenant, _ = env
+    named = npz_bytes(tmp_path, ["x", "y"])  # written by rff_core: names HalfCheetah-v5
+    r = _post(client, tenant, "npz", "a", named, env_id="cheetah")
+    assert r.status_code == 422 and r.json()["type"] == "/problems/unknown-environment"
+    assert "env_id 'cheetah' is not a known environment; valid values: hopper, halfcheetah" in r.json()["detail"]
+    assert r.json()["errors"][0]["field"] == "env_id" and "HalfCheetah-v5" in r.json()["valid_values"]
+
+    r = _post(client, tenant, "npz", "a", named, env_id="hopper")
+    assert r.status_code == 422 and r.json()["type"] == "/problems/environment-mismatch"
+    assert r.json()["file_env_id"] == "HalfCheetah-v5"
+    assert r.json()["detail"] == ("The file names environment 'HalfCheetah-v5' but the form field env_id says "
+                                  "'hopper'; they must agree (leave env_id out to use the file's).")
+    assert client.get("/v1/datasets", headers=tenant.headers()).json()["items"] == []
+
+    r = _post(client, tenant, "npz", "a", named, env_id="halfcheetah")  # the same suite: the file's spelling stays
+    assert r.status_code == 201 and r.json()["latest_version"]["env_id"] == "HalfCheetah-v5", r.text
+
+    foreign = npz_bytes(tmp_path, ["z"], env_id="Hopper-v2")  # an environment no suite has
+    r = _post(client, tenant, "npz", "b", foreign)
+    assert r.status_code == 422 and r.json()["type"] == "/problems/unknown-environment"
+    assert r.json()["file_env_id"] == "Hopper-v2"
+    assert "'Hopper-v2', which is not a known environment" in r.json()["detail"]
+    r = _post(client, tenant, "npz", "b", foreign, env_id="hopper")
+    assert r.status_code == 422 and r.json()["type"] == "/problems/environment-mismatch"
+
+
+def test_openapi_documents_env_id_and_the_decoded_limit(env) -> None:  # type: ignore[no-untyped-def]
+    client, _, _ = env
+    doc = client.get("/openapi.json").json()
+    op = doc["paths"]["/v1/datasets"]["post"]
+    ref = op["requestBody"]["content"]["multipart/form-data"]["schema"]["$ref"].rsplit("/", 1)[1]
+    fields = doc["components"]["schemas"][ref]["properties"]
+    assert "env_id" in fields and "halfcheetah" in fields["env_id"]["description"]
+    assert "env_id" not in doc["components"]["schemas"][ref].get("required", [])
+    assert "RFF_MAX_DECODED_BYTES" in op["description"] and "env_id" in op["description"]
+    assert {"413", "422"} <= set(op["responses"])
