@@ -66,8 +66,10 @@ class Settings(BaseSettings):
     """Most bytes an uploaded dataset's arrays may decode to (all arrays together). Checked from the file's own
     headers before any array is read — NPZ zip entries and .npy headers, HDF5 dataset shapes, chunks and gzip
     streams, Minari metadata, native archive members — so a small compressed file that stands for gigabytes of
-    zeros is refused (413) with the API's memory untouched. Parsing a dataset that passes takes a few times its
-    decoded size in memory (the import copies and converts the arrays), so keep this well under the API's memory:
+    zeros is refused (413) with the API's memory untouched. Parsing a dataset that passes takes about 3× its
+    decoded size in memory (the import copies the arrays and rebuilds next_observations; a 98 MB plain NPZ of 1M
+    HalfCheetah transitions took the parse and native save 260 MB above the process's baseline), so keep this
+    well under a third of the API's memory:
     the default, 1 GiB, holds the D4RL MuJoCo datasets (Hopper/HalfCheetah/Walker2d medium-expert, 2M transitions:
     about 0.35 GB; Ant's 1M with its 111-dim observations: 0.93 GB)."""
 
