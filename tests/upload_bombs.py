@@ -127,6 +127,19 @@ def native_bomb(gib: int = 3) -> bytes:
                    npy_member("bomb/observations.npy", (rows, 16))])
 
 
+def native_tar_bomb(gib: int = 3) -> bytes:
+    """A .tar.gz of a native dataset directory whose ``observations.npy`` member is ``gib`` GiB of zeros: one tar
+    header, then zeros (the member's data, then the end-of-archive blocks), in a gzip wrapper built by hand."""
+    info = tarfile.TarInfo("bomb/observations.npy")
+    info.size = gib * (1 << 30)
+    header = info.tobuf(format=tarfile.GNU_FORMAT)
+    n_mib = gib * 1024 + 1  # the data, then a MiB of zeros for the end-of-archive blocks
+    deflated = deflate_zeros(n_mib, prefix=header)
+    size = len(header) + n_mib * MIB
+    return (b"\x1f\x8b\x08\x00\x00\x00\x00\x00\x00\xff" + deflated
+            + struct.pack("<II", crc32_zeros(header, n_mib), size & 0xFFFFFFFF))
+
+
 def hdf5_fill_bomb(path: Path, gib: int = 3, key: str = "observations") -> Path:
     """A D4RL-style HDF5 file whose gzip, chunked ``key`` of ``gib`` GiB was never written (about 2 KB: reading it
     materialises the fill value, zeros)."""

@@ -128,3 +128,27 @@ def test_bombs_of_every_format_are_refused_unread_and_the_api_stays_small(server
     assert list((server.data_dir / "artifacts" / "tmp").iterdir()) == []  # no staging file left behind
     r = httpx.get(f"{server.url}/v1/datasets", headers=server.headers)
     assert [d["name"] for d in r.json()["items"]] == ["fine"]
+
+
+def test_a_native_tar_bomb_is_refused_at_its_first_header(tmp_path: Path) -> None:
+    """A tar's headers are spread through its stream: the listing stops at the first member past the limit, so the
+    3 GiB of zeros behind it are never inflated (nor unpacked), and the size is reported as a lower bound."""
+    import gzip
+    import tarfile
+
+    from upload_bombs import native_tar_bomb
+
+    from service import lineage
+
+    path = tmp_path / "bomb.tar.gz"
+    path.write_bytes(native_tar_bomb(3))
+    assert path.stat().st_size < 4 * 1024 * 1024
+    with gzip.open(path) as gz, tarfile.open(fileobj=gz, mode="r|") as tf:  # a real tar.gz
+        first = next(iter(tf))
+        assert first.name == "bomb/observations.npy" and first.size == 3 * GIB
+    started = time.perf_counter()
+    with pytest.raises(lineage.DecodedTooLargeError) as info:
+        lineage.import_dataset_file(path, "native", "x", max_bytes=8 * GIB, max_decoded_bytes=GIB)
+    assert time.perf_counter() - started < 2  # inflating 3 GiB would take several seconds
+    assert not info.value.complete and info.value.decoded_bytes == 3 * GIB and info.value.limit_bytes == GIB
+    assert f"at least {3 * GIB} bytes" in str(info.value)
