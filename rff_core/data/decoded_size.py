@@ -118,24 +118,17 @@ def check_hdf5(f: Any, keys: Iterable[str] | None, limit: int | None, *, where: 
     """
     import h5py
 
+    # Any external link anywhere would let a path (through soft links too) lead into another file: refuse them all.
+    links: list[str] = []
+    f.visititems_links(lambda name, link: links.append(name) if isinstance(link, h5py.ExternalLink) else None)
+    if links:
+        raise DatasetError(f"{where}: external links are not accepted: {links[:5]}")
     if keys is None:
-        links: list[str] = []
-        f.visititems_links(lambda name, link: links.append(name) if isinstance(link, h5py.ExternalLink) else None)
-        if links:
-            raise DatasetError(f"{where}: external links are not accepted: {links[:5]}")
         found: list[tuple[str, Any]] = []
         f.visititems(lambda name, obj: found.append((name, obj)) if isinstance(obj, h5py.Dataset) else None)
         datasets = found
     else:
-        datasets = []
-        for key in keys:
-            if key not in f:
-                continue
-            if isinstance(f.get(key, getlink=True), h5py.ExternalLink):
-                raise DatasetError(f"{where}: {key!r} is an external link, which is not accepted")
-            obj = f[key]
-            if isinstance(obj, h5py.Dataset):
-                datasets.append((key, obj))
+        datasets = [(key, f[key]) for key in keys if key in f and isinstance(f[key], h5py.Dataset)]
     plans: list[tuple[str, Any, list[tuple[int, tuple[int, ...]]], int]] = []
     parts: dict[str, int] = dict(also or {})
     for name, ds in datasets:

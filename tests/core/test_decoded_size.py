@@ -138,12 +138,14 @@ def test_hdf5_external_links_storage_virtual_datasets_and_other_filters_are_refu
     raw.write_bytes(bytes(48))
     cases = {
         "link": lambda f: f.__setitem__("observations", h5py.ExternalLink(str(other), "observations")),
+        "nested": lambda f: (f.create_dataset("observations", data=np.zeros((4, 3), np.float32)),
+                             f.__setitem__("infos", h5py.ExternalLink(str(other), "/"))),  # infos/... leads out
         "storage": lambda f: f.create_dataset("observations", shape=(4, 3), dtype="<f4", external=[(str(raw), 0, 48)]),
         "virtual": lambda f: f.create_virtual_dataset("observations", _layout(other)),
         "lzf": lambda f: f.create_dataset("observations", data=np.zeros((4, 3), np.float32), compression="lzf"),
     }
-    messages = {"link": "external link", "storage": "externally stored", "virtual": "virtual",
-                "lzf": "only gzip, shuffle and fletcher32"}
+    messages = {"link": "external link", "nested": "external link", "storage": "externally stored",
+                "virtual": "virtual", "lzf": "only gzip, shuffle and fletcher32"}
     for case, make in cases.items():
         path = tmp_path / f"{case}.h5"
         with h5py.File(path, "w") as f:
