@@ -84,7 +84,8 @@ def npz_decoded_bytes(path: str | os.PathLike[str]) -> dict[str, int]:
                                             f"{MAX_NPZ_MEMBERS} are read", path=where)
             for info in infos:
                 if not info.filename.endswith(".npy"):
-                    parts[info.filename] = info.file_size
+                    with zf.open(info):  # checks the member's local header against the directory
+                        parts[info.filename] = info.file_size
                     continue
                 with zf.open(info) as fp:
                     shape, dtype, header = npy_header(fp)
@@ -116,6 +117,17 @@ def check_hdf5(f: Any, keys: Iterable[str] | None, limit: int | None, *, where: 
     its chunk size where that is larger); then inflates every stored chunk of each deflate-filtered dataset into a
     buffer of its declared size and refuses one that runs past it.
     """
+    try:
+        return _check_hdf5(f, keys, limit, where=where, also=also)
+    except DatasetError:
+        raise
+    except (OSError, RuntimeError, SystemError, KeyError, TypeError, ValueError) as exc:  # h5py, on a corrupt file
+        # (SystemError: an error inside a visit callback comes out of h5py's lock as one)
+        raise DatasetIntegrityError(f"{where}: the HDF5 metadata cannot be read: {exc}", path=where) from exc
+
+
+def _check_hdf5(f: Any, keys: Iterable[str] | None, limit: int | None, *, where: str,
+                also: Mapping[str, int] | None) -> int:
     import h5py
 
     # Any external link anywhere would let a path (through soft links too) lead into another file: refuse them all.
@@ -128,7 +140,13 @@ def check_hdf5(f: Any, keys: Iterable[str] | None, limit: int | None, *, where: 
         f.visititems(lambda name, obj: found.append((name, obj)) if isinstance(obj, h5py.Dataset) else None)
         datasets = found
     else:
-        datasets = [(key, f[key]) for key in keys if key in f and isinstance(f[key], h5py.Dataset)]
+        datasets = []
+        for key in keys:
+            if key in f:
+                obj = f[key]
+                if not isinstance(obj, h5py.Dataset):  # a group or a committed type where the reader wants data
+                    raise DatasetError(f"{where}: {key!r} is not a dataset")
+                datasets.append((key, obj))
     plans: list[tuple[str, Any, list[tuple[int, tuple[int, ...]]], int]] = []
     parts: dict[str, int] = dict(also or {})
     for name, ds in datasets:

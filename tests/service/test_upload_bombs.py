@@ -152,3 +152,35 @@ def test_a_native_tar_bomb_is_refused_at_its_first_header(tmp_path: Path) -> Non
     assert time.perf_counter() - started < 2  # inflating 3 GiB would take several seconds
     assert not info.value.complete and info.value.decoded_bytes == 3 * GIB and info.value.limit_bytes == GIB
     assert f"at least {3 * GIB} bytes" in str(info.value)
+
+
+@pytest.mark.parametrize("fmt", ["npz", "hdf5"])
+def test_corrupted_files_through_the_checks_are_import_errors_never_crashes(tmp_path: Path, fmt: str) -> None:
+    """Random byte flips in real (gzip) files: the header checks run first on every upload, so whatever they meet
+    must come out as a DatasetImportError (a 422), never as another exception (a 500). 200 seeded cases each."""
+    import random
+
+    from test_api_support import make_dataset
+
+    from rff_core.data import to_d4rl_hdf5, to_npz
+    from service import lineage
+
+    ds = make_dataset([f"t{i}" for i in range(8)])
+    src = tmp_path / "src"
+    if fmt == "npz":
+        to_npz(ds, src, compressed=True)
+    else:
+        to_d4rl_hdf5(ds, src, compression="gzip")
+    base, rng, path = src.read_bytes(), random.Random(0), tmp_path / "f"
+    outcomes = {"ok": 0, "refused": 0}
+    for _ in range(200):
+        corrupt = bytearray(base)
+        for _ in range(rng.randint(1, 8)):
+            corrupt[rng.randrange(len(corrupt))] = rng.randrange(256)
+        path.write_bytes(corrupt)
+        try:
+            lineage.import_dataset_file(path, fmt, "x", max_decoded_bytes=GIB, env_id="halfcheetah")
+            outcomes["ok"] += 1
+        except lineage.DatasetImportError:
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 50, outcomes
