@@ -196,7 +196,11 @@ def _check_chunks(ds: Any, filters: list[tuple[int, tuple[int, ...]]], bound: in
             else:
                 data = _inflate(data, bound, chunk=info.chunk_offset, name=name, where=where)
 
-    ds.id.chunk_iter(check)
+    if hasattr(ds.id, "chunk_iter"):  # h5py >= 3.8 on HDF5 >= 1.12.3: one pass over the chunk index
+        ds.id.chunk_iter(check)
+    else:  # pragma: no cover - older HDF5
+        for i in range(ds.id.get_num_chunks()):
+            check(ds.id.get_chunk_info(i))
 
 
 def _unshuffle(data: bytes, element: int) -> bytes:
