@@ -70,9 +70,10 @@ def npy_header(fp: IO[bytes]) -> tuple[tuple[int, ...], np.dtype[Any], int]:
 def npz_decoded_bytes(path: str | os.PathLike[str]) -> dict[str, int]:
     """Bytes each member of the NPZ at ``path`` decodes to (``np.load`` reads every one), from headers only.
 
-    A ``.npy`` member counts its array (shape × itemsize, from its header); any other member its uncompressed
-    size. :class:`DatasetIntegrityError` for a file that is not a zip, holds more than :data:`MAX_NPZ_MEMBERS`
-    members, or a ``.npy`` member whose header declares more data than the member holds.
+    Keys are member names. A member holding a ``.npy`` (by its magic, whatever its name) counts its array
+    (shape × itemsize, from its header); any other member its uncompressed size. :class:`DatasetIntegrityError`
+    for a file that is not a zip, holds more than :data:`MAX_NPZ_MEMBERS` members, or a ``.npy`` member whose
+    header declares more data than the member holds.
     """
     where = str(path)
     parts: dict[str, int] = {}
@@ -83,11 +84,12 @@ def npz_decoded_bytes(path: str | os.PathLike[str]) -> dict[str, int]:
                 raise DatasetIntegrityError(f"{where}: the NPZ holds {len(infos)} members; at most "
                                             f"{MAX_NPZ_MEMBERS} are read", path=where)
             for info in infos:
-                if not info.filename.endswith(".npy"):
-                    with zf.open(info):  # checks the member's local header against the directory
-                        parts[info.filename] = info.file_size
+                with zf.open(info) as fp:  # opening checks the member's local header against the directory
+                    is_npy = fp.read(len(np.lib.format.MAGIC_PREFIX)) == np.lib.format.MAGIC_PREFIX
+                if not is_npy:  # np.load returns such a member's bytes as they are
+                    parts[info.filename] = info.file_size
                     continue
-                with zf.open(info) as fp:
+                with zf.open(info) as fp:  # np.load parses any member holding a .npy, whatever its name
                     shape, dtype, header = npy_header(fp)
                 nbytes = math.prod(shape) * dtype.itemsize
                 if header + nbytes > info.file_size:
@@ -95,7 +97,7 @@ def npz_decoded_bytes(path: str | os.PathLike[str]) -> dict[str, int]:
                         f"{where}: member {info.filename!r} declares a {dtype.str} array of shape {list(shape)} "
                         f"({nbytes} bytes) but holds only {max(info.file_size - header, 0)} bytes of data",
                         path=where)
-                parts[info.filename.removesuffix(".npy")] = nbytes
+                parts[info.filename] = nbytes
     except DatasetError:
         raise
     except zipfile.BadZipFile as exc:

@@ -52,7 +52,7 @@ def test_npz_passes_at_exactly_its_decoded_size_and_is_refused_one_byte_below(tm
     path = to_npz(ds, tmp_path / "d.npz", compressed=compressed)
     parts = npz_decoded_bytes(path)
     arrays = ds.transitions().as_dict()
-    assert {k: parts[k] for k in arrays} == {k: v.nbytes for k, v in arrays.items()}
+    assert {k: parts[f"{k}.npy"] for k in arrays} == {k: v.nbytes for k, v in arrays.items()}
     total = sum(parts.values())
     assert from_npz(path, max_decoded_bytes=total).equals(ds)
     with pytest.raises(DecodedSizeError) as info:
@@ -67,7 +67,7 @@ def test_npz_bomb_is_refused_from_its_headers(tmp_path: Path) -> None:
     assert path.stat().st_size < 4 * MIB
     with pytest.raises(DecodedSizeError) as info:
         from_npz(path, max_decoded_bytes=GIB)
-    assert info.value.decoded_bytes == 3 * GIB and info.value.largest == ("observations", 3 * GIB)
+    assert info.value.decoded_bytes == 3 * GIB and info.value.largest == ("observations.npy", 3 * GIB)
     assert f"decodes to {3 * GIB} bytes" in str(info.value) and f"limit of {GIB} bytes" in str(info.value)
 
 
@@ -77,6 +77,11 @@ def test_npz_member_declaring_more_than_it_holds_and_non_zips_are_integrity_erro
     liar.write_bytes(zip_of([(name, stream, crc, size - MIB)]))  # the zip entry says 1 MiB less than the header
     with pytest.raises(DatasetIntegrityError, match=r"declares a <f4 array of shape \[524288\].*holds only"):
         from_npz(liar, max_decoded_bytes=GIB)
+    # a member holding a .npy under another name is parsed by np.load all the same, so it is checked the same
+    unnamed = tmp_path / "unnamed.npz"
+    unnamed.write_bytes(zip_of([("observations", stream, crc, size - MIB)]))
+    with pytest.raises(DatasetIntegrityError, match="member 'observations' declares"):
+        from_npz(unnamed, max_decoded_bytes=GIB)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"\x93NUMPY not a zip")
     with pytest.raises(DatasetIntegrityError, match=r"not an \.npz"):
