@@ -566,9 +566,14 @@ def register_uploaded_checkpoint(
         state = validate_checkpoint_dir(root)
         config = state["config"]
         dims = _dataset_dims(store, dataset_version)
-        if dims is not None and (config.get("obs_dim"), config.get("act_dim")) != dims:
-            raise LineageError(f"the checkpoint's obs_dim/act_dim {config.get('obs_dim')}/{config.get('act_dim')} "
-                               f"do not match the dataset version's {dims[0]}/{dims[1]}")
+        # rff_core.agents.checkpoint writes DiffusionQLConfig.to_dict(): the dimensions are state_dim/action_dim.
+        held = (config.get("state_dim"), config.get("action_dim")) if isinstance(config, dict) else (None, None)
+        if not all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in held):
+            raise LineageError(f"state.json's config lacks positive integer state_dim/action_dim (found "
+                               f"{held[0]!r}/{held[1]!r})")
+        if dims is not None and held != dims:
+            raise LineageError(f"the checkpoint's state_dim/action_dim {held[0]}/{held[1]} do not match the dataset "
+                               f"version's observation/action dimensions {dims[0]}/{dims[1]}")
         parent = newest_model_version(session, model.id)
         return register_model_version(session, store, settings, tenant_id=tenant_id, model=model,
                                       checkpoint_dir=root, parent=parent, dataset_version=dataset_version,

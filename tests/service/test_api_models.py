@@ -1,12 +1,21 @@
-"""Models: creation, checkpoint upload (zip and tar, validated without torch), versions and their lineage,
+"""Models: creation, checkpoint upload (zip and tar of what `rff train` writes, validated without torch), versions and their lineage,
 aliases with their append-only history."""
 
 from __future__ import annotations
 
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 from test_api_support import (
+    ACT_DIM,
+    OBS_DIM,
     checkpoint_archive,
     make_client,
+    make_dataset,
     make_tenant,
     module_database,
     upload_npz,
@@ -51,15 +60,38 @@ def test_create_model_and_conflicts(env) -> None:  # type: ignore[no-untyped-def
     assert [m["id"] for m in listed] == [model["id"]]
 
 
-def test_upload_checkpoints_builds_a_lineage_with_production_alias(env) -> None:  # type: ignore[no-untyped-def]
-    r = _upload(env, checkpoint_archive(write_checkpoint(env["tmp"] / "c1", seed=1), "zip"))
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> dict[int, Path]:  # type: ignore[no-untyped-def]
+    """Checkpoints exactly as `rff train` writes them (two seeds, a few steps) on data shaped like ``env``'s."""
+    root = tmp_path_factory.mktemp("rff-train")
+    data = make_dataset(["a", "b", "c"]).save(root / "data")
+    out = {}
+    for seed in (1, 2):
+        run = root / f"run-{seed}"
+        subprocess.run([sys.executable, "-m", "rff_core.cli", "train", "--data", str(data), "--out", str(run),
+                        "--steps", "2", "--seed", str(seed), "--device", "cpu", "--threads", "1", "--no-progress",
+                        "--set", "hidden_dim=16", "--set", "batch_size=4"], check=True, capture_output=True,
+                       timeout=300)
+        out[seed] = run / "checkpoint"
+    return out
+
+
+def test_the_test_checkpoint_names_the_dimensions_as_rff_train_does(trained, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    real = json.loads((trained[1] / "state.json").read_text())
+    fake = json.loads((write_checkpoint(tmp_path / "fake") / "state.json").read_text())
+    assert set(fake["config"]) <= set(real["config"]) and {"state_dim", "action_dim"} <= set(fake["config"])
+    assert (real["config"]["state_dim"], real["config"]["action_dim"]) == (OBS_DIM, ACT_DIM)
+
+
+def test_upload_checkpoints_builds_a_lineage_with_production_alias(env, trained) -> None:  # type: ignore[no-untyped-def]
+    r = _upload(env, checkpoint_archive(trained[1], "zip"))
     assert r.status_code == 201, r.text
     v1 = r.json()
     assert r.headers["location"] == f"/v1/model-versions/{v1['id']}"
     assert (v1["version"], v1["method"], v1["parent_version_id"], v1["dataset_version_id"]) == (1, "upload", None,
                                                                                                 env["dv"])
     assert len(v1["weights_sha256"]) == 64 and [e["id"] for e in v1["lineage"]] == [v1["id"]]
-    r = _upload(env, checkpoint_archive(write_checkpoint(env["tmp"] / "c2", seed=2), "tar"))
+    r = _upload(env, checkpoint_archive(trained[2], "tar"))
     assert r.status_code == 201, r.text
     v2 = r.json()
     assert v2["version"] == 2 and v2["parent_version_id"] == v1["id"] and v2["weights_sha256"] != v1["weights_sha256"]
@@ -100,14 +132,21 @@ def test_aliases_move_and_keep_history(env) -> None:  # type: ignore[no-untyped-
     assert r.status_code == 409 and "was purged" in r.json()["detail"]
 
 
-def test_bad_checkpoints_are_precise_422s(env) -> None:  # type: ignore[no-untyped-def]
-    ckpt = write_checkpoint(env["tmp"] / "bad")
+def test_bad_checkpoints_are_precise_422s(env, trained) -> None:  # type: ignore[no-untyped-def]
+    ckpt = shutil.copytree(trained[1], env["tmp"] / "bad")
     (ckpt / "training.safetensors").unlink()
     r = _upload(env, checkpoint_archive(ckpt))
     assert r.status_code == 422 and "lacks training.safetensors" in r.json()["detail"]
-    ckpt = write_checkpoint(env["tmp"] / "dims", obs_dim=7)
+    ckpt = shutil.copytree(trained[1], env["tmp"] / "dims")  # as if trained on data with 7-dimensional states
+    state = json.loads((ckpt / "state.json").read_text())
+    state["config"]["state_dim"] = 7
+    (ckpt / "state.json").write_text(json.dumps(state))
     r = _upload(env, checkpoint_archive(ckpt))
-    assert r.status_code == 422 and "obs_dim/act_dim 7/2" in r.json()["detail"]
+    assert r.status_code == 422 and "state_dim/action_dim 7/2" in r.json()["detail"]
+    del state["config"]["action_dim"]
+    (ckpt / "state.json").write_text(json.dumps(state))
+    r = _upload(env, checkpoint_archive(ckpt))
+    assert r.status_code == 422 and "lacks positive integer state_dim/action_dim" in r.json()["detail"]
     r = _upload(env, b"not an archive")
     assert r.status_code == 422 and r.json()["type"] == "/problems/invalid-upload"
     r = _upload(env, checkpoint_archive(write_checkpoint(env["tmp"] / "ok")), dv="missing")

@@ -147,7 +147,9 @@ def write_checkpoint(directory: Path, *, seed: int = 0, obs_dim: int = OBS_DIM, 
               metadata={"format": "rff-diffusion-ql/1"})
     sha = {n: hashlib.sha256((directory / n).read_bytes()).hexdigest()
            for n in ("weights.safetensors", "training.safetensors")}
-    state = {"format": "rff-diffusion-ql/1", "config": {"obs_dim": obs_dim, "act_dim": act_dim}, "seed": seed,
+    # The dimensions under the names DiffusionQLConfig.to_dict() writes (test_api_models checks them against a
+    # checkpoint `rff train` wrote).
+    state = {"format": "rff-diffusion-ql/1", "config": {"state_dim": obs_dim, "action_dim": act_dim}, "seed": seed,
              "step": 10, "sha256": sha}
     (directory / "state.json").write_text(json.dumps(state))
     return directory
