@@ -1,5 +1,5 @@
-"""Models: creation, checkpoint upload (zip and tar of what `rff train` writes, validated without torch), versions and their lineage,
-aliases with their append-only history."""
+"""Models: creation, checkpoint upload (zip and tar of what `rff train` writes, validated without torch), versions
+and their lineage, aliases with their append-only history."""
 
 from __future__ import annotations
 
