@@ -195,15 +195,6 @@ class ServerOptions:
         return {"log_level": self.log_level, "access_log": self.access_log, "factory": self.factory}
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGTERM this process when its parent dies (a killed supervisor leaves no server holding the port)."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        pr_set_pdeathsig = 1
-        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
-
-
 class Rebalancer:
     """Keeps each server process at its fair share of the open connections.
 
@@ -262,11 +253,15 @@ class Rebalancer:
         return marked
 
 
-def _serve(options: ServerOptions, ready: EventType, counts: Any, slot: int) -> None:
-    """One server process: its own listener, uvicorn on it; ``ready`` is set once its startup is done."""
+def _serve(options: ServerOptions, ready: EventType, counts: Any, slot: int, parent: int) -> None:
+    """One server process: its own listener, uvicorn on it; ``ready`` is set once its startup is done. SIGTERM
+    (uvicorn's graceful shutdown) when the supervisor ``parent`` dies, however it dies: a killed supervisor
+    leaves no server holding the port."""
     import uvicorn
 
-    _die_with_parent()
+    from service.children import set_parent_death_signal
+
+    set_parent_death_signal(signal.SIGTERM, parent=parent)
     rebalancer = Rebalancer(counts, slot) if options.rebalance else None
 
     class _Server(uvicorn.Server):
@@ -314,7 +309,7 @@ class Supervisor:
     def _start(self, slot: int) -> _Slot:
         ready = self._context.Event()
         self._counts[slot] = -1  # not serving until its first tick
-        process = self._context.Process(target=_serve, args=(self.options, ready, self._counts, slot),
+        process = self._context.Process(target=_serve, args=(self.options, ready, self._counts, slot, os.getpid()),
                                         name=f"rff-api-{slot}", daemon=False)
         process.start()
         return _Slot(process, ready)

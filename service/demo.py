@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -24,7 +25,8 @@ from typing import Any
 
 import httpx
 
-from service.serve import stop_process_groups, wait_ready
+from service.children import spawn, stop_process_groups
+from service.serve import wait_ready
 
 __all__ = ["certificate_rows", "run_service_demo"]
 
@@ -54,6 +56,10 @@ def _poll(client: httpx.Client, location: str, label: str) -> dict[str, Any]:
                 raise RuntimeError(f"{label} job ended {job['status']}: {json.dumps(job.get('error'))}")
             return job
         time.sleep(1.0)
+
+
+def _raise_exit(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _table(rows: list[tuple[str, str]]) -> str:
@@ -110,8 +116,11 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
     timings: dict[str, float] = {}
 
     print(f"[1/6] starting the embedded service on 127.0.0.1:{port} (state in {state})")
-    proc = subprocess.Popen([sys.executable, "-m", "service.serve", "serve", "--port", str(port)], env=env,
-                            start_new_session=True)
+    # The service stops with the demo however the demo ends: SIGTERM/SIGHUP unwind through the `finally` below
+    # (a graceful stop), and if the demo is killed outright the kernel sends `rff serve` SIGTERM (its own graceful
+    # stop of the API and the worker: service.children).
+    previous = {s: signal.signal(s, _raise_exit) for s in (signal.SIGTERM, signal.SIGHUP)}
+    proc = spawn([sys.executable, "-m", "service.serve", "serve", "--port", str(port)], env=env)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
             wait_ready(f"http://127.0.0.1:{port}", proc, 120)
@@ -162,6 +171,8 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
             after = client.get(f"/v1/datasets/{ds['id']}/trajectories/{ids[0]}")
     finally:
         stop_process_groups([proc], 60.0)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     timings["total_s"] = time.perf_counter() - t_start
     body = cert["certificates"][0]["body"]
     print(f"\nDeletion certificate {body['certificate_id']} ({body['format']}; full JSON in "

@@ -10,7 +10,12 @@ production shape (see docker-compose.yml, where the API and the workers are sepa
 image).
 
 The children are separate processes started with ``exec`` semantics (not ``fork`` of this one), so no torch or
-SQLAlchemy state crosses into them.
+SQLAlchemy state crosses into them. They die with the supervisor however it dies (:mod:`service.children`: a
+process group each and the kernel's parent-death signal), and ``<data dir>/serve.lock`` / ``serve.json`` make a
+restart refuse while a supervisor lives there and stop whatever a dead one left running.
+
+The Alembic scripts are package data (``service/migrations``): :func:`migrate` runs them from the installed
+package, with no ``alembic.ini`` needed.
 """
 
 from __future__ import annotations
@@ -23,13 +28,20 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from service import api_server
+from service.children import AlreadyRunning, SupervisorState, spawn, stop_process_groups
 from service.settings import Settings, get_settings
 
-__all__ = ["migrate", "prestart", "register", "serve", "stop_process_groups", "wait_for_database", "wait_ready"]
+if TYPE_CHECKING:
+    from alembic.config import Config
 
-ROOT = Path(__file__).resolve().parents[1]
+__all__ = ["MIGRATIONS", "alembic_config", "migrate", "prestart", "register", "serve", "stop_process_groups",
+           "wait_for_database", "wait_ready"]
+
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+"""The Alembic environment and revisions (package data of ``service``: in a checkout and in an installed wheel)."""
 
 
 def wait_for_database(settings: Settings, *, attempts: int = 60, delay_s: float = 1.0) -> None:
@@ -70,29 +82,24 @@ def wait_ready(base_url: str, proc: subprocess.Popen[bytes], timeout_s: float, *
     raise RuntimeError(f"the service at {base_url} did not become ready within {timeout_s:.0f} s")
 
 
-def stop_process_groups(procs: Sequence[subprocess.Popen[bytes]], grace_s: float = 30.0) -> None:
-    """SIGTERM the process group of every child still running (a warm shutdown: Celery re-queues unacknowledged
-    late-ack messages), wait up to ``grace_s`` for all of them together, then SIGKILL what is left."""
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    for p in procs:
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+def alembic_config(url: str) -> Config:
+    """The Alembic configuration ``rff-service migrate`` runs: the scripts shipped inside this package
+    (:data:`MIGRATIONS`), so an installed wheel needs no ``alembic.ini`` (the checkout's one points at the same
+    directory, for developers' ``alembic`` commands)."""
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    cfg.set_main_option("path_separator", "os")
+    cfg.attributes["url"] = url
+    return cfg
 
 
 def migrate(settings: Settings, revision: str = "head") -> None:
     """``alembic upgrade <revision>`` against the settings' database."""
     from alembic import command
-    from alembic.config import Config
 
-    cfg = Config(str(ROOT / "alembic.ini"))
-    cfg.attributes["url"] = settings.resolved_database_url
-    command.upgrade(cfg, revision)
+    command.upgrade(alembic_config(settings.resolved_database_url), revision)
 
 
 def prestart(settings: Settings) -> str | None:
@@ -115,7 +122,7 @@ def _children(args: argparse.Namespace, settings: Settings) -> list[list[str]]:
     if not args.no_worker:
         out.append([py, "-m", "celery", "-A", "worker.app", "--quiet", "worker", "--pool", "prefork", "--concurrency",
                     str(args.concurrency), "-Q", f"{settings.long_queue},{settings.short_queue}", "--beat",
-                    "--schedule", str(settings.data_dir / "celerybeat-schedule"), "--loglevel",
+                    "--schedule", str(settings.data_dir.resolve() / "celerybeat-schedule"), "--loglevel",
                     args.log_level.upper(), "--hostname", f"rff-embedded-{os.getpid()}@%h"])
     return out
 
@@ -123,22 +130,35 @@ def _children(args: argparse.Namespace, settings: Settings) -> list[list[str]]:
 def serve(args: argparse.Namespace) -> int:
     """Run the API and a worker until interrupted (or until one of them exits)."""
     settings = get_settings()
-    prestart(settings)
-    env = {**os.environ, "RFF_DATA_DIR": str(settings.data_dir.resolve())}
-    procs = [subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True) for cmd in _children(args, settings)]
-    db, broker = settings.resolved_database_url.split("@")[-1], settings.resolved_broker_url.split("@")[-1]
-    where = f"database {db}, broker {broker}"
-    print(f"rff serve: API on http://{args.host}:{args.port} ({where}); {len(procs) - 1} worker", flush=True)
+    state = SupervisorState(settings.data_dir)
+    try:
+        for line in state.acquire():
+            print(f"rff serve: stopped {line}, left running by an rff serve that died", file=sys.stderr, flush=True)
+    except AlreadyRunning as exc:
+        print(f"rff serve: {exc}", file=sys.stderr)
+        return 1
+    procs: list[subprocess.Popen[bytes]] = []
     stopping = False
 
     def stop(*_: object) -> None:
         nonlocal stopping
         stopping = True
 
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    previous: dict[int, Any] = {}
     code = 0
     try:
+        prestart(settings)
+        previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+        env = {**os.environ, "RFF_DATA_DIR": str(settings.data_dir.resolve())}
+        # Each child leads its own process group and gets SIGTERM from the kernel if this process dies, SIGKILL
+        # included (service.children); the state file lets a restart stop any that outlived us anyway.
+        for cmd in _children(args, settings):
+            if not stopping:
+                procs.append(spawn(cmd, env=env))
+        state.record(procs)
+        db, broker = settings.resolved_database_url.split("@")[-1], settings.resolved_broker_url.split("@")[-1]
+        where = f"database {db}, broker {broker}"
+        print(f"rff serve: API on http://{args.host}:{args.port} ({where}); {len(procs) - 1} worker", flush=True)
         while not stopping:
             exited = [p for p in procs if p.poll() is not None]
             if exited:
@@ -149,6 +169,9 @@ def serve(args: argparse.Namespace) -> int:
             time.sleep(0.5)
     finally:
         stop_process_groups(procs, 30.0)
+        state.release()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     return code
 
 
