@@ -4,8 +4,9 @@ Only elementwise kernels live here (currently Mish): eager PyTorch spends one me
 per elementwise op, and Mish with its derivative is ~14 of them, while a C loop does it in one pass. The
 shared object is built from ``kernels/*.c`` into a cache directory (``RFF_KERNEL_CACHE``, default
 ``~/.cache/rff/kernels``) keyed by the source's SHA-256 and the machine, so the ~0.3 s compile happens
-once per machine. Everything degrades gracefully: without a compiler, with ``RFF_NATIVE_KERNELS=0``, or
-for tensors that are not contiguous float32 on the CPU, callers use their pure-torch path (same maths).
+once per machine. Everything degrades gracefully: without a compiler, without the kernel source (package
+data; an install that lost it), with ``RFF_NATIVE_KERNELS=0``, or for tensors that are not contiguous float32
+on the CPU, callers use their pure-torch path (same maths).
 """
 
 from __future__ import annotations
@@ -51,7 +52,12 @@ def _library() -> ctypes.CDLL | None:
     if compiler is None:
         _LOG.info("no C compiler found: using the pure-torch Mish")
         return None
-    key = hashlib.sha256(_SOURCE.read_bytes() + " ".join([*_FLAGS, platform.machine(), platform.node()]).encode())
+    try:
+        source = _SOURCE.read_bytes()
+    except OSError as exc:  # an install that left the kernel source out: slower, same maths
+        _LOG.warning("native kernel source unreadable (%s): using the pure-torch Mish", exc)
+        return None
+    key = hashlib.sha256(source + " ".join([*_FLAGS, platform.machine(), platform.node()]).encode())
     target = _cache_dir() / f"rff_kernels_{key.hexdigest()[:16]}.so"
     try:
         if not target.exists():

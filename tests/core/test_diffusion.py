@@ -196,3 +196,25 @@ def test_native_and_torch_mish_paths_agree_with_f_mish() -> None:
         torch.set_num_threads(threads)
         torch.testing.assert_close(native.mish_forward(x.detach()), expected.detach(), rtol=1e-5, atol=1e-5)
     torch.set_num_threads(1)
+
+
+def test_mish_without_the_kernel_source_falls_back_to_torch(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """An install that lost ``kernels/mish.c`` (package data) still trains: the pure-torch path, same values."""
+    from rff_core.nn import native
+
+    monkeypatch.setattr(native, "_SOURCE", tmp_path / "absent" / "mish.c")
+    monkeypatch.setenv("RFF_KERNEL_CACHE", str(tmp_path / "cache"))
+    native._library.cache_clear()
+    try:
+        assert not native.native_kernels_available()
+        x = (torch.randn(64, 33) * 4).requires_grad_()
+        y = mish(x)
+        (grad,) = torch.autograd.grad(y.sum(), x)
+        expected = F.mish(x)
+        (want,) = torch.autograd.grad(expected.sum(), x)
+        torch.testing.assert_close(y.detach(), expected.detach(), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(grad, want, rtol=1e-4, atol=1e-5)
+        with torch.no_grad():
+            torch.testing.assert_close(mish(x), expected.detach(), rtol=1e-5, atol=1e-5)
+    finally:
+        native._library.cache_clear()
