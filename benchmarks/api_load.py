@@ -194,14 +194,20 @@ def _audit_check(settings: Any, verify: bool = False) -> dict[str, Any]:
     return out
 
 
+def _migration_files(tree: Path) -> list[str]:
+    """The Alembic revision files of a checkout (under service/migrations, or migrations/ before they moved)."""
+    versions = next((d for d in (tree / "service" / "migrations" / "versions", tree / "migrations" / "versions")
+                     if d.is_dir()), tree / "service" / "migrations" / "versions")
+    return sorted(p.name for p in versions.glob("*.py"))
+
+
 def _worktree(ref: str, work: Path) -> Path:
     """``ref`` checked out (detached) in a temporary git worktree, for a baseline run of older code against the
     same database: it must share this tree's migrations (the schema is migrated once, by this tree)."""
     path = work / "baseline"
     subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), ref], check=True,
                    capture_output=True, text=True)
-    theirs = sorted(p.name for p in (path / "migrations" / "versions").glob("*.py"))
-    ours = sorted(p.name for p in (ROOT / "migrations" / "versions").glob("*.py"))
+    theirs, ours = _migration_files(path), _migration_files(ROOT)
     if theirs != ours:
         _remove_worktree(path)
         raise SystemExit(f"--baseline-ref {ref}: its migrations differ from this tree's; it cannot share the database")
