@@ -48,8 +48,12 @@ def test_compose_has_the_production_services_wired_to_real_code() -> None:
         assert services[name]["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
 
 
-def test_dockerfile_pins_torch_before_the_project() -> None:
+def test_dockerfile_pins_torch_before_the_project_and_installs_the_wheel() -> None:
     text = (ROOT / "Dockerfile").read_text()
-    assert text.index("torch==2.13.0") < text.index('pip install ".[')
-    for package in ("rff_core", "service", "worker", "migrations"):
-        assert f"COPY {package} {package}" in text
+    build, final = text.split("\nFROM ", 2)[1:]  # the wheel stage, the image
+    for package in ("rff_core", "service", "worker"):  # what tests/service/test_packaging.py copies and builds
+        assert f"COPY {package} {package}" in build and f"COPY {package}" not in final
+    assert "pip wheel --no-deps" in build and "migrations" not in text.replace("service/migrations", "")
+    install = 'pip install "$(ls /wheels/rff-*.whl)[core,service,worker,monitoring]"'
+    assert final.index("torch==2.13.0") < final.index(install)  # a non-editable install of the wheel
+    assert " -e " not in text and "pip install ." not in text
