@@ -5,7 +5,7 @@
   directory serves; a second supervisor on a directory whose supervisor lives is refused with a message.
 - A child that outlived a dead supervisor anyway is stopped by the next ``rff serve`` on that directory, and a
   recorded pid that now belongs to another process (another start time) is left alone.
-- SIGTERM of ``rff service-demo``: the service it started, and everything under it, stops with it.
+- SIGTERM or SIGKILL of ``rff service-demo``: the service it started, and everything under it, stops with it.
 """
 
 from __future__ import annotations
@@ -214,7 +214,8 @@ def test_a_live_lock_holder_is_never_cleaned_up(tmp_path: Path) -> None:
     SupervisorState(tmp_path).acquire()  # free once released
 
 
-def test_sigterm_of_service_demo_stops_the_service_it_started(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_the_death_of_service_demo_stops_the_service_it_started(tmp_path: Path, sig: signal.Signals) -> None:
     port, log = free_port(), tmp_path / "demo.log"
     env = _env(tmp_path / "unused")
     with log.open("wb") as fh:  # a file, not a pipe: a pipe nobody reads would block the demo's progress bars
@@ -229,11 +230,14 @@ def test_sigterm_of_service_demo_stops_the_service_it_started(tmp_path: Path) ->
                 pytest.fail(f"the demo did not reach step 3: {log.read_text(errors='replace')[-3000:]}")
             time.sleep(0.3)
         tree = _wait_for_worker_pool(demo.pid)
-        demo.send_signal(signal.SIGTERM)
+        demo.send_signal(sig)
         demo.wait(120)
-        assert demo.returncode == 128 + signal.SIGTERM, log.read_text(errors="replace")[-3000:]
-        left = _wait_gone(tree, 5)
-        assert not left, f"still running after SIGTERM of rff service-demo: {left}"
+        # SIGTERM unwinds the demo (its `finally` stops the service); SIGKILL leaves it to the kernel's
+        # parent-death signal, which makes `rff serve` stop its own children.
+        expected = 128 + signal.SIGTERM if sig == signal.SIGTERM else -signal.SIGKILL
+        assert demo.returncode == expected, log.read_text(errors="replace")[-3000:]
+        left = _wait_gone(tree, 5 if sig == signal.SIGTERM else 40)
+        assert not left, f"still running after {sig.name} of rff service-demo: {left}"
         assert _port_free(port)
     finally:
         stop_process_groups([demo], 5)
