@@ -81,6 +81,8 @@ def certificate_rows(body: dict[str, Any], verify: dict[str, Any], forgotten_now
         return "—" if e is None else f"{e['mean_return']:.0f} (normalised {e['mean_normalized']:.1f})"
 
     model, data, unl = body["model"], body["dataset"], body["unlearning"]
+    membership = (body.get("verdict") or {}).get("membership") or {}
+    utility = (body.get("verdict") or {}).get("utility") or {}
     return [
         ("request", f"{body['deletion_request']['id']}: {body['deletion_request']['reason']}"),
         ("trajectories", f"{len(body['trajectories']['erased_by_this_job'])} erased (keyed hashes only)"),
@@ -94,6 +96,9 @@ def certificate_rows(body: dict[str, Any], verify: dict[str, Any], forgotten_now
         ("policy audit on D_f", f"{rate('policy_membership', 'before')} → {rate('policy_membership', 'after')} "
                                 "positive"),
         ("return", f"{ret('before')} → {ret('after')}"),
+        ("verdict", f"{membership.get('label', 'not audited')}"
+                    + (f" — {membership['reason']}" if membership.get("reason") else "")),
+        ("utility gate", str(utility.get("status", "not evaluated")) if utility else "not evaluated"),
         ("chain position", f"event {body['audit_event']['seq']}, hash {body['audit_event']['hash'][:16]}…"),
         ("forgotten ID now", forgotten_now),
         ("audit chain", f"{'intact' if verify.get('ok') else 'BROKEN'}, {verify.get('checked')} events, head "
@@ -111,6 +116,8 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
     if state.exists():
         shutil.rmtree(state)  # a fresh service each run; the behaviour data below is cached
     env = {**os.environ, "RFF_DATA_DIR": str(state.resolve()), "RFF_ENV": "development"}
+    # the membership audit's 8 reference agents at 200 steps each, not the default 1000: the demo stays in minutes
+    env.setdefault("RFF_AUDIT_REFERENCE_STEPS", "200")
     for name in ("RFF_DATABASE_URL", "RFF_BROKER_URL", "RFF_ARTIFACT_ROOT"):
         env.pop(name, None)  # the demo is the embedded default
     timings: dict[str, float] = {}

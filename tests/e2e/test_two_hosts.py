@@ -314,7 +314,8 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
         "RFF_ARTIFACT_S3_SECRET_ACCESS_KEY": S3_SECRET, "RFF_ARTIFACT_S3_REGION": S3_REGION,
         "RFF_SCRATCH_DIR": str(lab.scratch), "RFF_DATA_DIR": str(lab.scratch / "data"),
         "RFF_WORKER_THREADS": "1", "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0", "RFF_AUDIT_SHADOW_COUNT": "1",
-        "RFF_AUDIT_SHADOW_STEPS": "2", "RFF_LEASE_S": "60", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+        "RFF_AUDIT_SHADOW_STEPS": "2", "RFF_AUDIT_REFERENCE_COUNT": "4", "RFF_AUDIT_REFERENCE_STEPS": "2",
+        "RFF_LEASE_S": "60", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
         "PYTHONUNBUFFERED": "1"})
     settings = Settings(_env_file=None, **{k[4:].lower(): v for k, v in env.items()  # type: ignore[arg-type]
                                            if k.startswith("RFF_")})

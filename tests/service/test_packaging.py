@@ -127,7 +127,8 @@ def test_the_installed_wheel_migrates_serves_trains_and_unlearns(installed: Path
                 "RFF_DATA_DIR": str(tmp_path / "data"), "RFF_ARTIFACT_ROOT": str(tmp_path / "artifacts"),
                 "RFF_SECRET_KEY": "packaging-test-secret-key-of-sufficient-length", "RFF_WORKER_THREADS": "1",
                 "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0", "RFF_AUDIT_SHADOW_COUNT": "1",
-                "RFF_AUDIT_SHADOW_STEPS": "2", "RFF_KERNEL_CACHE": str(tmp_path / "kernels"),
+                "RFF_AUDIT_SHADOW_STEPS": "2", "RFF_AUDIT_REFERENCE_COUNT": "4", "RFF_AUDIT_REFERENCE_STEPS": "2",
+                "RFF_KERNEL_CACHE": str(tmp_path / "kernels"),
                 "PATH": f"{installed}{os.pathsep}{env.get('PATH', '')}"})
     py = str(installed / "python")
 
