@@ -275,6 +275,7 @@ def test_default_app_enqueues_committed_jobs_to_redis(pg_settings, redis_url, tm
                     json={"trajectory_ids": ["r1"], "reason": "r"})
     assert r.status_code == 202
     job_ids = [j["id"] for j in r.json()["jobs"]]
+    assert client.app.state.rff.intake.wait_idle(30)  # the batch's jobs are sent after its answers
     sent = [json.loads(base64.b64decode(m["body"]))[0] for m in _redis_messages(redis_url, pg_settings.long_queue)]
     assert sorted(sent) == sorted([[j] for j in job_ids])
     with session_scope(pg_settings) as s:
