@@ -25,6 +25,11 @@
   bound). Jobs take seconds to hours, so their number grows slowly; if it ever makes scrapes slow, the cure is a
   duration column with an index, not a smaller window (a histogram's counts must never fall).
 
+* ``rff_job_phase_seconds{kind, phase}``: a histogram of the seconds each phase of a succeeded job took (its
+  recorded phase history, ``result["phases"]``: where a deletion job's time goes). Parsing every job's JSON on
+  every scrape would grow without bound, so each process keeps the cumulative counts and reads only the jobs
+  that finished since its last scrape (by ``(finished_at, id)``); a new process reads the history once.
+
 Each app has its own registry (tests build many apps in one process). With several uvicorn worker processes
 each serves its own counters; the jobs gauge is the same from all of them.
 """
@@ -32,6 +37,7 @@ each serves its own counters; the jobs gauge is the same from all of them.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Iterator
 from datetime import UTC, datetime
@@ -40,21 +46,24 @@ from typing import Any
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
-from sqlalchemy import Float, case, cast, extract, func, select
+from sqlalchemy import Float, and_, case, cast, extract, func, or_, select
 from sqlalchemy.orm import Session
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.db import get_sessionmaker
+from service.job_phases import phase_durations
 from service.models import AuditOutbox, Job, JobStatus, utcnow
 from service.settings import Settings
 
-__all__ = ["JOB_DURATION_BUCKETS", "UNMATCHED_ROUTE", "Metrics", "MetricsMiddleware"]
+__all__ = ["JOB_DURATION_BUCKETS", "PHASE_BUCKETS", "UNMATCHED_ROUTE", "Metrics", "MetricsMiddleware"]
 
 UNMATCHED_ROUTE = "<unmatched>"
 _JOB_STATUSES = (JobStatus.PENDING, JobStatus.RUNNING, JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 _KINDS = ("unlearn", "train")
 JOB_DURATION_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0, 21600.0)
 """Upper bounds (seconds) of ``rff_job_duration_seconds``: a tiny test job to the 6 h default time limit."""
+PHASE_BUCKETS = (0.1, 0.5, 1.0, 2.5, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 900.0, 3600.0)
+"""Upper bounds (seconds) of ``rff_job_phase_seconds``: a phase takes from milliseconds to an hour."""
 log = logging.getLogger(__name__)
 
 _FAMILIES = (
@@ -68,7 +77,50 @@ _FAMILIES = (
     (HistogramMetricFamily, "rff_job_duration_seconds",
      "Run time of finished jobs (started to finished), by kind and final status (from the database).",
      ["kind", "status"]),
+    (HistogramMetricFamily, "rff_job_phase_seconds",
+     "Seconds each phase of succeeded jobs took, by kind and phase (from their recorded phase histories).",
+     ["kind", "phase"]),
 )
+
+
+class _PhaseCounts:
+    """Cumulative phase-duration histogram counts over succeeded jobs, extended by the jobs finished since."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()  # scrapes may run in parallel threads; each job is counted once
+        self.after: tuple[datetime, str] | None = None
+        self.counts: dict[tuple[str, str], list[float]] = {}  # per bucket (cumulative), then +Inf
+        self.sums: dict[tuple[str, str], float] = {}
+
+    def update(self, session: Session, *, page: int = 2000) -> None:
+        while True:
+            query = (select(Job.id, Job.kind, Job.started_at, Job.finished_at, Job.result)
+                     .where(Job.status == JobStatus.SUCCEEDED, Job.started_at.is_not(None),
+                            Job.finished_at.is_not(None))
+                     .order_by(Job.finished_at, Job.id).limit(page))
+            if self.after is not None:
+                done_at, job_id = self.after
+                query = query.where(or_(Job.finished_at > done_at, and_(Job.finished_at == done_at, Job.id > job_id)))
+            rows = session.execute(query).all()
+            for job_id, kind, started, finished, result in rows:
+                self.after = (finished, job_id)
+                phases = (result or {}).get("phases") or []
+                if not phases:
+                    continue
+                for phase, seconds in phase_durations(phases, (finished - started).total_seconds()).items():
+                    key = (kind, phase)
+                    counts = self.counts.setdefault(key, [0.0] * (len(PHASE_BUCKETS) + 1))
+                    for k, bound in enumerate(PHASE_BUCKETS):
+                        counts[k] += seconds <= bound
+                    counts[-1] += 1
+                    self.sums[key] = self.sums.get(key, 0.0) + seconds
+            if len(rows) < page:
+                return
+
+    def add_to(self, histogram: HistogramMetricFamily) -> None:
+        for (kind, phase), counts in sorted(self.counts.items()):
+            buckets = [(f"{bound:g}", counts[k]) for k, bound in enumerate(PHASE_BUCKETS)]
+            histogram.add_metric([kind, phase], [*buckets, ("+Inf", counts[-1])], sum_value=self.sums[(kind, phase)])
 
 
 def _duration_s(session: Session) -> Any:
@@ -93,6 +145,7 @@ class _JobsCollector(Collector):
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        self.phases = _PhaseCounts()
 
     def describe(self) -> Iterator[Metric]:
         # Names only: without this, registering would run collect() and query the database at app creation.
@@ -138,6 +191,9 @@ class _JobsCollector(Collector):
         made["rff_audit_outbox_backlog"].add_metric([], float(backlog))
         made["rff_audit_outbox_oldest_age_seconds"].add_metric([], _age_s(now, first))
         self._durations(session, made["rff_job_duration_seconds"])
+        with self.phases.lock:
+            self.phases.update(session)
+            self.phases.add_to(made["rff_job_phase_seconds"])
         return list(made.values())
 
     @staticmethod

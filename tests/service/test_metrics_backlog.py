@@ -71,3 +71,42 @@ def test_metrics_report_backlogs_and_job_durations(request: pytest.FixtureReques
     assert m[("rff_job_duration_seconds_sum", (("kind", "train"), ("status", "failed")))] == pytest.approx(
         0.5, abs=0.01)
     assert ("rff_job_duration_seconds_count", (("kind", "unlearn"), ("status", "running"))) not in m
+
+
+@pytest.mark.parametrize("backend", ["pg_settings", "sqlite_settings"])
+def test_phase_histogram_counts_each_succeeded_job_once_across_scrapes(request: pytest.FixtureRequest,
+                                                                       backend: str) -> None:
+    settings: Settings = request.getfixturevalue(backend)
+    client, _ = make_client(settings)  # one app: its collector carries the counts from scrape to scrape
+    tenant = make_tenant(settings)
+    now = utcnow()
+
+    def add_job(total: float, phases: list[tuple[str, float]]) -> None:
+        # the phase history as the worker records it: each phase's start in seconds since the job began
+        with session_scope(settings) as s:
+            s.add(Job(tenant_id=tenant.id, kind="unlearn", method="rff", status="succeeded",
+                      started_at=now - timedelta(seconds=total + 1), finished_at=now - timedelta(seconds=1),
+                      result={"phases": [{"phase": p, "at_s": at, "progress": 0.0} for p, at in phases]}))
+
+    def scrape() -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+        r = client.get("/metrics")
+        return {(s.name, tuple(sorted(s.labels.items()))): s.value
+                for family in text_string_to_metric_families(r.text) for s in family.samples}
+
+    def phase(m: dict, name: str, what: str) -> float:
+        return m[(f"rff_job_phase_seconds_{what}", (("kind", "unlearn"), ("phase", name)))]
+
+    add_job(60.0, [("materializing", 0.0), ("unlearning", 1.0), ("auditing", 7.0)])  # 1 s, 6 s, 53 s
+    first = scrape()
+    assert phase(first, "auditing", "count") == 1 and phase(first, "auditing", "sum") == pytest.approx(53.0)
+    assert phase(first, "unlearning", "sum") == pytest.approx(6.0)
+    assert first[("rff_job_phase_seconds_bucket", (("kind", "unlearn"), ("le", "5"), ("phase", "unlearning")))] == 0
+    assert first[("rff_job_phase_seconds_bucket", (("kind", "unlearn"), ("le", "10"), ("phase", "unlearning")))] == 1
+    def phases_only(m: dict) -> dict:
+        return {k: v for k, v in m.items() if k[0].startswith("rff_job_phase_seconds")}
+
+    assert phases_only(scrape()) == phases_only(first)  # nothing new: the same counts, nothing counted twice
+    add_job(20.0, [("materializing", 0.0), ("auditing", 2.0)])  # 2 s, 18 s
+    later = scrape()
+    assert phase(later, "auditing", "count") == 2 and phase(later, "auditing", "sum") == pytest.approx(71.0)
+    assert phase(later, "materializing", "count") == 2 and phase(later, "unlearning", "count") == 1
