@@ -26,6 +26,26 @@ TINY_REFERENCES = {"audit_reference_count": 4, "audit_reference_steps": 2}
 """The membership audit's reference set at a test's budget (the default trains 8 agents × 1000 steps)."""
 
 
+def cheetah_dataset(prefix: str, seed: int, *, name: str | None = None, trajectories: int = 12,  # type: ignore[no-untyped-def]
+                    length: int = 8):
+    """A small dataset of HalfCheetah's shape (17 / 6), seeded, trajectory IDs ``{prefix}/run-{k}``, named ``name``
+    (default ``prefix``): what the end-to-end tests upload."""
+    import numpy as np
+
+    from rff_core.data import Episode, TrajectoryDataset
+
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for k in range(trajectories):
+        obs = rng.standard_normal((length + 1, 17)).astype(np.float32)
+        timeouts = np.zeros(length, dtype=bool)
+        timeouts[-1] = True
+        episodes.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (length, 6)).astype(np.float32),
+                                rewards=rng.standard_normal(length).astype(np.float32), next_observations=obs[1:],
+                                terminals=np.zeros(length, dtype=bool), timeouts=timeouts, id=f"{prefix}/run-{k}"))
+    return TrajectoryDataset.from_episodes(name or prefix, "HalfCheetah-v5", episodes)
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on now, for a server a test starts."""
     with socket.socket() as s:

@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,7 @@ __all__ = [
     "load_agent",
     "read_extra",
     "save_agent",
+    "save_agent_set",
     "weights_sha256",
 ]
 
@@ -208,3 +210,26 @@ def load_agent(
     agent.step = state["step"]
     extra_tensors = {k[len("extra.") :]: v for k, v in training.items() if k.startswith("extra.")}
     return agent, state["extra"], extra_tensors
+
+
+def save_agent_set(path: str | Path, agents: Sequence[DiffusionQL], names: Sequence[str], manifest_name: str,
+                   manifest_text: str, *, overwrite: bool = False, extra: dict[str, Any] | None = None) -> Path:
+    """Write several agents (one checkpoint directory each, under ``names``) and a manifest to directory ``path``
+    atomically: a temporary sibling renamed into place, so a crash leaves the old set or none, never half of one.
+    Shared by TrajAuditor's shadow sets and the membership audit's reference sets."""
+    target = Path(path)
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        for name, agent in zip(names, agents, strict=True):
+            save_agent(agent, tmp / name, extra=extra)
+        (tmp / manifest_name).write_text(manifest_text)
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return target

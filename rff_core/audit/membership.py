@@ -88,8 +88,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
@@ -99,7 +97,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rff_core.agents.checkpoint import load_agent, save_agent
+from rff_core.agents.checkpoint import load_agent, save_agent_set
 from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig
 from rff_core.agents.training import build_agent
 from rff_core.audit.draws import sample_ids, stream_generator, stream_seed
@@ -424,35 +422,21 @@ class ReferenceSet:
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
         """Write the set to directory ``path`` (JSON manifest + one safetensors checkpoint per reference)."""
-        target = Path(path)
-        if target.exists() and not overwrite:
-            raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-        try:
-            names = [f"reference_{k:02d}" for k in range(len(self.agents))]
-            for name, agent in zip(names, self.agents, strict=True):
-                save_agent(agent, tmp / name)
-            manifest = {
-                "format": REFERENCE_SET_FORMAT,
-                "config": self.config.to_dict(),
-                "agent_config": self.agent_config,
-                "population": self.population,
-                "membership": {i: [int(f) for f in flags] for i, flags in self.membership.items()},
-                "scores": {i: {"actor": list(a), "critic": list(c)} for i, (a, c) in self.scores.items()},
-                "references": names,
-                "reference_fingerprints": list(self.reference_fingerprints),
-                "train_seconds": self.train_seconds,
-                "score_seconds": self.score_seconds,
-            }
-            (tmp / _MANIFEST).write_text(json.dumps(manifest, sort_keys=True, allow_nan=False))
-            if target.exists():
-                shutil.rmtree(target)
-            tmp.rename(target)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return target
+        names = [f"reference_{k:02d}" for k in range(len(self.agents))]
+        manifest = {
+            "format": REFERENCE_SET_FORMAT,
+            "config": self.config.to_dict(),
+            "agent_config": self.agent_config,
+            "population": self.population,
+            "membership": {i: [int(f) for f in flags] for i, flags in self.membership.items()},
+            "scores": {i: {"actor": list(a), "critic": list(c)} for i, (a, c) in self.scores.items()},
+            "references": names,
+            "reference_fingerprints": list(self.reference_fingerprints),
+            "train_seconds": self.train_seconds,
+            "score_seconds": self.score_seconds,
+        }
+        return save_agent_set(path, self.agents, names, _MANIFEST,
+                              json.dumps(manifest, sort_keys=True, allow_nan=False), overwrite=overwrite)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], *, agents: bool = True,

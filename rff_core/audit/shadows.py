@@ -39,8 +39,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -49,7 +47,7 @@ from typing import Any
 
 import torch
 
-from rff_core.agents.checkpoint import load_agent, save_agent
+from rff_core.agents.checkpoint import load_agent, save_agent_set
 from rff_core.agents.diffusion_ql import DiffusionQL
 from rff_core.audit.fingerprint import agent_fingerprint
 from rff_core.data.dataset import TrajectoryDataset
@@ -210,32 +208,18 @@ class ShadowSet:
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
         """Write the set to directory ``path`` (atomically: a temporary sibling renamed into place)."""
-        target = Path(path)
-        if target.exists() and not overwrite:
-            raise FileExistsError(f"{target} exists; pass overwrite=True to replace it")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-        try:
-            names = [f"shadow_{j:02d}" for j in range(len(self.agents))]
-            for name, agent in zip(names, self.agents, strict=True):
-                save_agent(agent, tmp / name, extra={"shadow_set_source": self.source_fingerprint})
-            manifest = {
-                "format": SHADOW_SET_FORMAT,
-                "source_fingerprint": self.source_fingerprint,
-                "dataset_fingerprint": self.dataset_fingerprint,
-                "config": self.config.to_dict(),
-                "members": names,
-                "shadow_fingerprints": list(self.shadow_fingerprints),
-                "train_seconds": self.train_seconds,
-            }
-            (tmp / _MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
-            if target.exists():
-                shutil.rmtree(target)
-            tmp.rename(target)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return target
+        names = [f"shadow_{j:02d}" for j in range(len(self.agents))]
+        manifest = {
+            "format": SHADOW_SET_FORMAT,
+            "source_fingerprint": self.source_fingerprint,
+            "dataset_fingerprint": self.dataset_fingerprint,
+            "config": self.config.to_dict(),
+            "members": names,
+            "shadow_fingerprints": list(self.shadow_fingerprints),
+            "train_seconds": self.train_seconds,
+        }
+        return save_agent_set(path, self.agents, names, _MANIFEST, json.dumps(manifest, indent=2, sort_keys=True),
+                              overwrite=overwrite, extra={"shadow_set_source": self.source_fingerprint})
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], *, device: str | torch.device | None = "auto") -> ShadowSet:

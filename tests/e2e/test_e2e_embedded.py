@@ -15,29 +15,14 @@ import uuid
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-from service_support import free_port
+from service_support import cheetah_dataset, free_port
 
-from rff_core.data import Episode, TrajectoryDataset
 from rff_core.data.formats import to_npz
 from service.serve import stop_process_groups, wait_ready
 
 ROOT = Path(__file__).resolve().parents[2]
 
-
-def _dataset() -> TrajectoryDataset:
-    rng = np.random.default_rng(1)
-    episodes = []
-    for k in range(12):
-        length = 8
-        obs = rng.standard_normal((length + 1, 17)).astype(np.float32)
-        timeouts = np.zeros(length, dtype=bool)
-        timeouts[-1] = True
-        episodes.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (length, 6)).astype(np.float32),
-                                rewards=rng.standard_normal(length).astype(np.float32), next_observations=obs[1:],
-                                terminals=np.zeros(length, dtype=bool), timeouts=timeouts, id=f"operator-7/run-{k}"))
-    return TrajectoryDataset.from_episodes("teleop", "HalfCheetah-v5", episodes)
 
 
 def _poll(client: httpx.Client, location: str, timeout_s: float = 240) -> dict:
@@ -78,7 +63,7 @@ def served(tmp_path: Path):  # type: ignore[no-untyped-def]
 
 def test_embedded_service_end_to_end(served: httpx.Client, tmp_path: Path) -> None:
     client = served
-    npz = to_npz(_dataset(), tmp_path / "teleop.npz")
+    npz = to_npz(cheetah_dataset("operator-7", 1, name="teleop"), tmp_path / "teleop.npz")
     with open(npz, "rb") as fh:
         r = client.post("/v1/datasets", data={"format": "npz", "name": "teleop"},
                         files={"file": ("teleop.npz", fh, "application/octet-stream")})

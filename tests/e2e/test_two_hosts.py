@@ -31,11 +31,17 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-from service_support import S3_KEY, S3_REGION, S3_SECRET, create_bucket, migrate, moto_s3_server
+from service_support import (
+    S3_KEY,
+    S3_REGION,
+    S3_SECRET,
+    cheetah_dataset,
+    create_bucket,
+    migrate,
+    moto_s3_server,
+)
 
-from rff_core.data import Episode, TrajectoryDataset
 from rff_core.data.formats import to_npz
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -243,19 +249,6 @@ def _start_storage(lab: Lab, logs: Path) -> dict[str, str]:
     return {"db": f"postgresql+psycopg://postgres@{addr}:{PG_PORT}/rff", "redis": f"redis://{addr}:{REDIS_PORT}/0"}
 
 
-def _dataset(prefix: str, seed: int) -> TrajectoryDataset:
-    rng = np.random.default_rng(seed)
-    episodes = []
-    for k in range(12):
-        length = 8
-        obs = rng.standard_normal((length + 1, 17)).astype(np.float32)
-        timeouts = np.zeros(length, dtype=bool)
-        timeouts[-1] = True
-        episodes.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (length, 6)).astype(np.float32),
-                                rewards=rng.standard_normal(length).astype(np.float32), next_observations=obs[1:],
-                                terminals=np.zeros(length, dtype=bool), timeouts=timeouts, id=f"{prefix}/run-{k}"))
-    return TrajectoryDataset.from_episodes(prefix, "HalfCheetah-v5", episodes)
-
 
 def _bundle_digests(db_url: str) -> set[str]:
     """Every blob a dataset or model version row references now."""
@@ -352,7 +345,7 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
 
         datasets, models, train_jobs = {}, {}, []
         for name, seed in (("alpha", 1), ("beta", 2)):
-            npz = to_npz(_dataset(name, seed), lab.base / f"{name}.npz")
+            npz = to_npz(cheetah_dataset(name, seed), lab.base / f"{name}.npz")
             with open(npz, "rb") as fh:
                 r = client.post("/v1/datasets", data={"format": "npz", "name": name},
                                 files={"file": (f"{name}.npz", fh, "application/octet-stream")})

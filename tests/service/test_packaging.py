@@ -28,11 +28,9 @@ import uuid
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-from service_support import ROOT, _admin_execute, _pg_url, free_port
+from service_support import ROOT, _admin_execute, _pg_url, cheetah_dataset, free_port
 
-from rff_core.data import Episode, TrajectoryDataset
 from rff_core.data.formats import to_npz
 from service.children import stop_process_groups
 from service.serve import wait_ready
@@ -64,19 +62,6 @@ print(json.dumps({"files": [rff_core.__file__, service.__file__, worker.__file__
                   "dist": str(dist.locate_file("")), "unmet": bad, "kernel_source": native._SOURCE.is_file()}))
 """
 
-
-def _dataset() -> TrajectoryDataset:
-    rng = np.random.default_rng(3)
-    episodes = []
-    for k in range(12):
-        length = 8
-        obs = rng.standard_normal((length + 1, 17)).astype(np.float32)
-        timeouts = np.zeros(length, dtype=bool)
-        timeouts[-1] = True
-        episodes.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (length, 6)).astype(np.float32),
-                                rewards=rng.standard_normal(length).astype(np.float32), next_observations=obs[1:],
-                                terminals=np.zeros(length, dtype=bool), timeouts=timeouts, id=f"pkg/run-{k}"))
-    return TrajectoryDataset.from_episodes("pkg", "HalfCheetah-v5", episodes)
 
 
 def _poll(client: httpx.Client, location: str, timeout_s: float = 300) -> dict:
@@ -159,7 +144,7 @@ def test_the_installed_wheel_migrates_serves_trains_and_unlearns(installed: Path
 
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30,
                           headers={"Authorization": f"Bearer {key}"}) as client:
-            npz = to_npz(_dataset(), tmp_path / "pkg.npz")
+            npz = to_npz(cheetah_dataset("pkg", 3), tmp_path / "pkg.npz")
             with open(npz, "rb") as fh:
                 r = client.post("/v1/datasets", data={"format": "npz", "name": "pkg"},
                                 files={"file": ("pkg.npz", fh, "application/octet-stream")})
