@@ -1,10 +1,23 @@
 """Datasets, trajectories and model versions as the SQL log knows them: registration, membership, lineage, purge.
 
-Membership of a trajectory in a dataset version is derived, not copied: trajectory ``t`` is in version ``V`` of
-its dataset iff ``added_in(t).version ≤ V.version`` and (``t`` is live or ``deleted_in(t).version > V.version``).
-Dataset versions form a line: uploads create version 1, each unlearning job creates version ``n+1`` without the
-forgotten trajectories. Model versions form a line per model (parent → child), each pointing at the dataset
-version it is trained on.
+**One line per dataset, shared by all its models.** Uploads create version 1; every later version is derived
+from the dataset's *newest* version (:func:`derive_dataset_version`), never from the version a model was trained
+on, so a dataset's versions form one line ``1 ⊇ 2 ⊇ … ⊇ n`` (each drops trajectories, none adds any). On a line,
+membership is a number comparison: trajectory ``t`` is in version ``V`` iff ``added_in(t).version ≤ V.version``
+and (``t`` never left the line or ``deleted_in(t).version > V.version``) — :func:`is_member`. Model versions
+form a line per model (parent → child), each pointing at the line version whose content it was trained on.
+
+**A per-model forget.** A request that names one model takes the trajectory out of the dataset's line: the job
+writes ``newest − forget`` as the next version and moves its model there. Every *other* model whose current
+version points at an older line version still holds the trajectory, and membership says so (its version number
+is below ``deleted_in``): a request for the ID on such a model is accepted, "forget everywhere" fans out to it,
+and the trajectory's raw data stays until the last such model lets go of it. The next unlearning job on such a
+model *catches up*: since its new version must sit on the line's newest version, it also unlearns every
+trajectory its old version holds that has left the line since (:func:`left_line`), and its certificate lists
+those keyed hashes apart from the request's own. A job that finds the line moved under it while it computed
+(another model's job dropped a trajectory this model still holds) writes nothing and is requeued
+(:class:`LineMoved`). Versions forked by older releases (two models deriving from their own bases) are repaired
+by ``rff-service repair-lineage`` (:mod:`service.lineage_repair`).
 
 Purging (:func:`purge_trajectories`) happens once no consumer needs the old data any more. When an unlearning job
 finishes, the forgotten trajectories leave the dataset's line (``deleted_in`` = the new version) at once. Their raw
@@ -15,10 +28,11 @@ model's job finishes, not the first (the second still needs the forget set to un
 to unlearn keeps its training data alive, and the rows say so (live, with ``deleted_in`` set). Purged rows keep
 only the keyed hash. Ancestor model versions whose weights were trained on the data are emptied too. The blobs to
 delete are *returned*: the caller removes them from the store only after its transaction commits, so a crash
-never leaves the database pointing at missing files.
+never leaves the database pointing at missing files; blobs left behind by a crash or a failed write are collected
+by :func:`collect_garbage` (the sweeper runs it).
 
-A derived dataset version with the same content (fingerprint) as an existing version of the dataset is reused,
-not duplicated: the second model's job lands on the version the first job created, keeping the line linear.
+A derived version with the same content as the newest (the second model's job of "forget everywhere", whose
+trajectories the first job already dropped) is not duplicated: the job lands on the newest version.
 
 This module never imports torch: checkpoints are validated from their safetensors headers and ``state.json``.
 """
@@ -41,7 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Select, bindparam, func, select, text
+from sqlalchemy import Connection, Select, bindparam, func, select, text
 from sqlalchemy.orm import Session
 
 from rff_core.data import TrajectoryDataset
@@ -51,6 +65,7 @@ from service.bulk import in_list
 from service.db import on_postgresql
 from service.models import (
     AliasMove,
+    BlobDeletion,
     Dataset,
     DatasetVersion,
     DeletionRequestTrajectory,
@@ -71,6 +86,7 @@ __all__ = [
     "DATASET_FORMATS",
     "DEFAULT_ALIAS",
     "DatasetImportError",
+    "LineMoved",
     "LineageError",
     "Resolution",
     "collect_garbage",
@@ -78,15 +94,19 @@ __all__ = [
     "current_versions_holding_rows",
     "current_versions_holding_rows_many",
     "dataset_version_members",
+    "derive_dataset_version",
+    "drain_blob_deletions",
     "extract_archive",
     "forget_ids_for_job",
     "holdout_ids_for_version",
     "import_dataset_file",
     "is_member",
+    "left_line",
     "materialize_dataset_version",
     "materialize_model_version",
     "move_alias",
     "needed_dataset_versions",
+    "newest_dataset_version",
     "newest_model_version",
     "purge_trajectories",
     "referenced_blobs",
@@ -95,6 +115,7 @@ __all__ = [
     "register_uploaded_checkpoint",
     "resolve_trajectories",
     "resolve_trajectories_many",
+    "schedule_blob_deletions",
     "validate_checkpoint_dir",
     "version_numbers",
 ]
@@ -110,6 +131,11 @@ _minari_lock = threading.Lock()
 
 class LineageError(ValueError):
     """A request the lineage cannot honour (wrong dataset, malformed checkpoint, …); the message says why."""
+
+
+class LineMoved(LineageError):
+    """The dataset's line dropped trajectories this run's model still holds while it computed: its result cannot
+    sit on the newest version; the run is to be redone from the current line (the worker requeues it)."""
 
 
 class DatasetImportError(LineageError):
@@ -225,10 +251,12 @@ def _save_native(data: TrajectoryDataset, tmp: Path) -> Path:
 def register_dataset_version(
     session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, dataset: Dataset,
     data: TrajectoryDataset | Path, source_format: str, parent: DatasetVersion | None, job_id: str | None,
-    actor: str,
+    actor: str, written: set[str] | None = None,
 ) -> DatasetVersion:
     """Store ``data`` as the next version of ``dataset``. Version 1 creates the trajectory rows; a child version
-    must hold a subset of its parent's live trajectories (its removed ones are purged by the caller)."""
+    extends the line: ``parent`` must be the dataset's newest version and ``data`` a subset of its members (the
+    removed ones are purged by the caller). Content equal to the parent's is the parent (nothing new). The digests
+    of the blobs stored are added to ``written`` (for the caller's clean-up if its transaction fails)."""
     with tempfile.TemporaryDirectory(dir=store.root / "tmp") as tmp:
         if isinstance(data, Path):
             native_dir, loaded = data, TrajectoryDataset.load(data)
@@ -236,14 +264,17 @@ def register_dataset_version(
             loaded = data
             native_dir = _save_native(data, Path(tmp))
         bundle = store.put_bundle(native_dir)
+    if written is not None:
+        written.update(bundle.values())
     if parent is not None and parent.dataset_id != dataset.id:
         raise LineageError("the parent version belongs to another dataset")
     if parent is not None:
-        same = session.execute(select(DatasetVersion).where(
-            DatasetVersion.dataset_id == dataset.id, DatasetVersion.fingerprint == loaded.fingerprint(),
-            DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars().first()
-        if same is not None:
-            return same
+        newest = newest_dataset_version(session, dataset.id)
+        if newest is None or newest.id != parent.id:
+            raise LineageError(f"a derived dataset version extends the line's newest version "
+                               f"({getattr(newest, 'version', None)}), not version {parent.version}")
+        if parent.fingerprint == loaded.fingerprint() and parent.bundle is not None:
+            return parent
     number = (session.execute(select(func.max(DatasetVersion.version)).where(
         DatasetVersion.dataset_id == dataset.id)).scalar_one_or_none() or 0) + 1
     version = DatasetVersion(tenant_id=tenant_id, dataset_id=dataset.id, version=number,
@@ -283,6 +314,60 @@ def register_dataset_version(
                           "num_trajectories": version.num_trajectories, "num_transitions": version.num_transitions,
                           "bundle": bundle})
     return version
+
+
+def newest_dataset_version(session: Session, dataset_id: str, *, lock: bool = False) -> DatasetVersion | None:
+    """The head of the dataset's line; with ``lock``, the dataset row is locked first (``FOR UPDATE``), so the
+    caller is the only one extending the line until it commits."""
+    if lock:
+        session.execute(select(Dataset.id).where(Dataset.id == dataset_id).with_for_update())
+    return session.execute(select(DatasetVersion).where(DatasetVersion.dataset_id == dataset_id).order_by(
+        DatasetVersion.version.desc()).limit(1)).scalar_one_or_none()
+
+
+def left_line(session: Session, version: DatasetVersion) -> list[Trajectory]:
+    """Live rows that ``version`` holds and the line's newest version no longer does: what a model on ``version``
+    must also unlearn to move to the newest version (the module docstring's catch-up), in dataset order."""
+    newest = newest_dataset_version(session, version.dataset_id)
+    if newest is None or newest.id == version.id:
+        return []
+    numbers = version_numbers(session, version.dataset_id)
+    rows = session.execute(select(Trajectory).where(
+        Trajectory.dataset_id == version.dataset_id, Trajectory.status == TrajectoryStatus.ACTIVE,
+        Trajectory.deleted_in_version_id.is_not(None)).order_by(Trajectory.position)).scalars()
+    return [t for t in rows if is_member(t, version, numbers) and not is_member(t, newest, numbers)]
+
+
+def derive_dataset_version(
+    session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, dataset: Dataset,
+    base: DatasetVersion, retained: Path, forget_ids: Sequence[str], job_id: str | None, actor: str,
+    written: set[str] | None = None,
+) -> DatasetVersion:
+    """The line's next version after an unlearning run on ``base`` that forgot ``forget_ids`` (``retained``:
+    ``base`` without them, as the run wrote it): ``newest − forget_ids``, under the dataset row's lock.
+
+    When ``base`` is the newest version, ``retained`` is that content. Otherwise the newest version's data is
+    read and the forgotten trajectories dropped from it; if the line dropped a trajectory that ``base`` holds
+    and the run did not forget (another model's job, while this one computed), the model's new weights would
+    still hold it under a version that says otherwise: :class:`LineMoved`."""
+    newest = newest_dataset_version(session, dataset.id, lock=True)
+    assert newest is not None  # base is one of its versions
+    if newest.id == base.id:
+        return register_dataset_version(session, store, settings, tenant_id=tenant_id, dataset=dataset,
+                                        data=retained, source_format="native", parent=newest, job_id=job_id,
+                                        actor=actor, written=written)
+    forget = set(forget_ids)
+    moved = [t for t in left_line(session, base) if t.external_id not in forget]
+    if moved:
+        raise LineMoved(f"dataset {dataset.id} moved to version {newest.version} while the run computed on "
+                        f"version {base.version}: {len(moved)} trajectories it holds left the line meanwhile")
+    with materialize_dataset_version(store, newest) as directory:
+        current = TrajectoryDataset.load(directory)
+        drop = [i for i in current.ids if i in forget]
+        data = current.without(drop) if drop else current
+        return register_dataset_version(session, store, settings, tenant_id=tenant_id, dataset=dataset, data=data,
+                                        source_format="native", parent=newest, job_id=job_id, actor=actor,
+                                        written=written)
 
 
 def is_member(trajectory: Trajectory, version: DatasetVersion, versions: dict[str, int]) -> bool:
@@ -521,14 +606,17 @@ def register_model_version(
     session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, model: Model,
     checkpoint_dir: Path, parent: ModelVersion | None, dataset_version: DatasetVersion | None, method: str,
     config: dict[str, Any], holdout_ids: Iterable[str], job_id: str | None, actor: str,
+    written: set[str] | None = None,
 ) -> ModelVersion:
     """Store a checkpoint as the model's next version; aliases that pointed at ``parent`` move to it (the first
-    version gets ``production``)."""
+    version gets ``production``). The digests of the blobs stored are added to ``written``."""
     validate_checkpoint_dir(checkpoint_dir)
     session.execute(select(Model.id).where(Model.id == model.id).with_for_update())  # serialise version numbers
     number = (session.execute(select(func.max(ModelVersion.version)).where(
         ModelVersion.model_id == model.id)).scalar_one_or_none() or 0) + 1
     bundle = store.put_bundle(checkpoint_dir)
+    if written is not None:
+        written.update(bundle.values())
     keys = sorted(trajectory_key(settings.secret_key, dataset_version.dataset_id, i) for i in holdout_ids) \
         if dataset_version is not None else []
     version = ModelVersion(tenant_id=tenant_id, model_id=model.id, version=number,
@@ -710,23 +798,50 @@ def purge_trajectories(
     return doomed
 
 
-def referenced_blobs(session: Session) -> set[str]:
-    """Every digest a live dataset-version or model-version bundle points at."""
+def referenced_blobs(db: Session | Connection) -> set[str]:
+    """Every digest a live dataset-version or model-version bundle points at (``db``: a session, or a connection
+    of its own that sees only what is committed)."""
     used: set[str] = set()
-    for (bundle,) in session.execute(select(DatasetVersion.bundle).where(DatasetVersion.bundle.is_not(None))):
+    for (bundle,) in db.execute(select(DatasetVersion.bundle).where(DatasetVersion.bundle.is_not(None))):
         used.update((bundle or {}).values())
-    for (bundle,) in session.execute(select(ModelVersion.bundle)):
+    for (bundle,) in db.execute(select(ModelVersion.bundle)):
         used.update((bundle or {}).values())
     return used
 
 
+def schedule_blob_deletions(session: Session, digests: Sequence[str], *, job_id: str | None) -> None:
+    """Record blobs a purge in this transaction doomed (``blob_deletions``): they are deleted after the commit
+    (:func:`drain_blob_deletions`), by the writer or, if it died first, by the sweeper."""
+    session.add_all([BlobDeletion(digest=d, job_id=job_id) for d in digests])
+
+
+def drain_blob_deletions(session: Session, store: ArtifactStore, *, job_id: str | None = None) -> list[str]:
+    """Delete the blobs recorded by :func:`schedule_blob_deletions` (of ``job_id``, or all) that no row references
+    now, and their records; returns the digests removed from the store."""
+    query = select(BlobDeletion)
+    if job_id is not None:
+        query = query.where(BlobDeletion.job_id == job_id)
+    rows = list(session.execute(query.with_for_update()).scalars())
+    if not rows:
+        return []
+    used = referenced_blobs(session)
+    removed = store.delete(sorted({r.digest for r in rows} - used))
+    for row in rows:
+        session.delete(row)
+    session.flush()
+    return removed
+
+
 def collect_garbage(session: Session, store: ArtifactStore, *, min_age_s: float = 3600.0) -> list[str]:
-    """Delete blobs no row references and older than ``min_age_s``: those of registrations whose transaction
-    rolled back after the blobs were written (personal data no purge would reach otherwise). The age guard
-    spares blobs of a registration still in flight."""
+    """Delete blobs no row references: first those a committed purge doomed (:func:`drain_blob_deletions`; the
+    writer died before deleting them), whatever their age; then every other unreferenced blob older than
+    ``min_age_s`` — those of writes that were killed or rolled back after storing their blobs (personal data no
+    purge would reach otherwise). The age guard spares the blobs of uploads and result writes still in flight,
+    which no committed row references yet."""
     import time as _time
 
+    removed = drain_blob_deletions(session, store)
     used = referenced_blobs(session)
     cutoff = _time.time() - min_age_s
     orphans = [digest for digest, mtime in store.blobs() if digest not in used and mtime < cutoff]
-    return store.delete(orphans)
+    return removed + store.delete(orphans)

@@ -15,6 +15,7 @@ Tables and what they hold::
     audit_events, audit_chain_head               append-only, hash-chained log (see :mod:`service.audit_log`)
     audit_outbox                 events committed by the request path, waiting to be chained (see audit_log)
     certificates                 the deletion certificate of a finished request/job
+    blob_deletions               blobs a committed purge doomed, until they are gone from the artifact store
 
 Every tenant-owned row carries ``tenant_id`` and every query filters on it: another tenant's IDs answer 404.
 Primary keys are UUID strings (portable across SQLite and PostgreSQL), time-ordered (:func:`new_id`); audit events
@@ -53,6 +54,7 @@ __all__ = [
     "AuditOutbox",
     "AuditorReport",
     "Base",
+    "BlobDeletion",
     "Certificate",
     "Dataset",
     "DatasetVersion",
@@ -430,4 +432,17 @@ class Certificate(Base):
     body_sha256: Mapped[str] = mapped_column(String(64))
     audit_seq: Mapped[int] = mapped_column(BigInteger)
     audit_hash: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class BlobDeletion(Base):
+    """A blob a committed purge doomed: written in the purge's transaction, removed once the blob is gone from the
+    artifact store (right after the commit, or by the sweeper when the writer died in between). Digests only: a
+    blob's name says nothing about its content."""
+
+    __tablename__ = "blob_deletions"
+    id: Mapped[int] = mapped_column(BigInteger().with_variant(Integer, "sqlite"), primary_key=True,
+                                    autoincrement=True)
+    digest: Mapped[str] = mapped_column(String(64), index=True)
+    job_id: Mapped[str | None] = mapped_column(String(36), default=None, index=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)

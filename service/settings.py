@@ -86,6 +86,12 @@ class Settings(BaseSettings):
     sweep_interval_s: int = Field(default=30, ge=1)
     """How often the sweeper looks for jobs whose message was lost or whose lease expired."""
 
+    gc_min_age_s: float = Field(default=3600.0, ge=0)
+    """Each sweep deletes the artifact-store blobs no row references once they are this old (seconds since
+    written): left by a killed or rolled-back write. Younger ones may belong to an upload or a result write still
+    in flight; keep it above the longest of those. Blobs a committed purge doomed go at the next sweep whatever
+    their age."""
+
     enqueue_grace_s: int = Field(default=60, ge=1)
     """A pending job not started this long after its (re-)enqueue is enqueued again by the sweeper."""
 

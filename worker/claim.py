@@ -8,7 +8,9 @@ In order, under row locks (the model row first, then the job rows: the order eve
 2. per-model serialisation: while another job of the same model runs under a live lease, this one stays pending
    and is re-enqueued with a countdown, so model lineage stays a line;
 3. rebase: an unlearning job starts from the model's newest version *now* (``base_version_id``) and that
-   version's dataset version, whatever was current when the request was made;
+   version's dataset version, whatever was current when the request was made; its forget set is the request's
+   trajectories that this dataset version holds plus those it holds that have left the dataset's line since
+   (forgotten on another model: the catch-up of :mod:`service.lineage`, so the result can sit on the line);
 4. merge: the other pending unlearning jobs of the same model with the same method and config join this run
    (``merged_into_job_id``); one computation over the union of their forget IDs serves them all;
 5. lease: ``running``, owner, expiry, ``attempts += 1``, ``job.started`` / ``job.merged`` audit events.
@@ -35,6 +37,7 @@ from service.lineage import (
     forget_ids_for_job,
     holdout_ids_for_version,
     is_member,
+    left_line,
     newest_model_version,
     version_numbers,
 )
@@ -254,6 +257,7 @@ def _claim_unlearn(session: Session, settings: Settings, job: Job, owner: str, n
         complete_unchanged(session, settings, group, base, dv, now)
         return Claim("completed", job.id, "the model's data holds none of the named trajectories any more",
                      merged=tuple(m.id for m in group[1:]))
+    forget.update(dict.fromkeys(t.external_id for t in left_line(session, dv) if t.external_id is not None))
     holdout = tuple(i for i in holdout_ids_for_version(session, base) if i not in forget)
     _lease_group(session, settings, group, owner, now, base_version_id=base.id, dataset_version_id=dv.id)
     plan = RunPlan(job_id=job.id, tenant_id=job.tenant_id, kind=UNLEARN, method=job.method,

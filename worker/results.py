@@ -4,7 +4,9 @@ For an unlearning run, under the model lock and the job-row locks (ownership re-
 taken away writes nothing, :class:`~worker.lease.LeaseLost`; a run whose base is no longer the model's newest
 version writes nothing either, :class:`BaseSuperseded`):
 
-1. the new dataset version without the forgotten trajectories (``register_dataset_version``);
+1. the line's next dataset version: its newest version without the forgotten trajectories
+   (``derive_dataset_version``, under the dataset row's lock; the newest version itself when it already lacks
+   them; :class:`~service.lineage.LineMoved` when the line dropped something the model still holds);
 2. the new model version (``register_model_version``: parent = base, method, resolved config, weights SHA-256;
    aliases that pointed at the base move to it) — registered *before* the purge, so blobs it shares with the
    purged versions are seen as still in use;
@@ -14,14 +16,17 @@ version writes nothing either, :class:`BaseSuperseded`):
 4. evidence rows (Fisher statistics, auditor reports, evaluations), one ``unlearning.completed`` audit event
    and one certificate per job of the run (merged jobs included), the jobs succeeded with their result links.
 
-Only after the commit are the returned blobs removed from the store (:func:`delete_blobs`): a crash between the
-two leaves unreferenced blobs, never a database row pointing at a deleted file.
+Only after the commit are the returned blobs removed from the store: the transaction records them in
+``blob_deletions`` and :func:`service.lineage.drain_blob_deletions` removes them, so a crash between the two leaves
+rows the sweeper finishes at its next sweep, never a database row pointing at a deleted file. A write that fails
+removes the blobs it stored that no committed row references, before its transaction lets go of its locks (a
+concurrent write of the same content waits on them, so it cannot lose a blob it deduplicated onto).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -30,8 +35,16 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.audit_log import append_event
-from service.db import session_scope
-from service.lineage import newest_model_version, purge_trajectories, register_dataset_version, register_model_version
+from service.db import autocommit_connection, session_scope
+from service.lineage import (
+    derive_dataset_version,
+    left_line,
+    newest_model_version,
+    purge_trajectories,
+    referenced_blobs,
+    register_model_version,
+    schedule_blob_deletions,
+)
 from service.models import (
     AuditorReport,
     Certificate,
@@ -67,7 +80,7 @@ __all__ = [
     "BaseSuperseded",
     "Written",
     "complete_unchanged",
-    "delete_blobs",
+    "discard_written",
     "fail_run",
     "requeue_run",
     "write_train_results",
@@ -198,151 +211,189 @@ def _succeed(job: Job, now: datetime, result: dict[str, Any], output_version_id:
 def write_unlearn_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
                           phases: list[dict[str, Any]]) -> Written:
     """Commit an ``rff_core.jobs.UnlearnJobOutput`` for the run (see the module docstring)."""
+    result = _transaction(settings, store, lambda session, written: _write_unlearn(
+        session, settings, store, plan, output, phases, written))
+    log.info("job %s: model version %s, dataset version %s, %d certificate(s), %d blob(s) to delete",
+             plan.job_id, result.output_version_id, result.output_dataset_version_id,
+             len(result.certificate_ids), len(result.doomed_blobs))
+    return result
+
+
+def _transaction(settings: Settings, store: ArtifactStore,
+                 write: Callable[[Session, set[str]], Written]) -> Written:
+    """Run ``write`` in one transaction; if it fails, remove the blobs it stored that no committed row references
+    (see the module docstring): while the transaction still holds its locks when ``write`` raises, after the
+    rollback when the commit itself fails."""
+    written: set[str] = set()
+    discarded = False
+    try:
+        with session_scope(settings) as session:
+            try:
+                return write(session, written)
+            except BaseException:
+                discarded = True
+                discard_written(settings, store, written)
+                raise
+    except BaseException:
+        if not discarded:
+            discard_written(settings, store, written)
+        raise
+
+
+def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
+                   phases: list[dict[str, Any]], written: set[str]) -> Written:
     assert plan.base_version is not None
     now = utcnow()
-    with session_scope(settings) as session:
-        jobs = _locked_run(session, plan)
-        newest = newest_model_version(session, plan.model_id)
-        if newest is None or newest.id != plan.base_version.id:
-            raise BaseSuperseded(f"model {plan.model_id} now has version {getattr(newest, 'id', None)}, not the "
-                                 f"base {plan.base_version.id} this run started from")
-        primary = jobs[0]
-        actor = job_actor(primary.id)
-        model = session.get(Model, plan.model_id)
-        base = session.get(ModelVersion, plan.base_version.id)
-        dv_before = session.get(DatasetVersion, plan.dataset_version.id)
-        assert model is not None and base is not None and dv_before is not None
-        dataset = session.get(Dataset, dv_before.dataset_id)
-        assert dataset is not None
-        forget = set(plan.forget_ids)
+    jobs = _locked_run(session, plan)
+    newest = newest_model_version(session, plan.model_id)
+    if newest is None or newest.id != plan.base_version.id:
+        raise BaseSuperseded(f"model {plan.model_id} now has version {getattr(newest, 'id', None)}, not the "
+                             f"base {plan.base_version.id} this run started from")
+    primary = jobs[0]
+    actor = job_actor(primary.id)
+    model = session.get(Model, plan.model_id)
+    base = session.get(ModelVersion, plan.base_version.id)
+    dv_before = session.get(DatasetVersion, plan.dataset_version.id)
+    assert model is not None and base is not None and dv_before is not None
+    dataset = session.get(Dataset, dv_before.dataset_id)
+    assert dataset is not None
+    forget = set(plan.forget_ids)
 
-        # Who asked for what, captured before the purge nulls the raw IDs.
-        per_job: dict[str, dict[str, Any]] = {}
-        assigned: set[str] = set()
-        for job in jobs:
-            rows = _request_rows(session, job, dataset.id)
-            live = [r for r in rows if r.status == TrajectoryStatus.ACTIVE and r.external_id in forget]
-            per_job[job.id] = {
-                "all": [r.id_key for r in rows],
-                "erased": [r.id_key for r in live],
-                "earlier": [r.id_key for r in rows if r.status == TrajectoryStatus.DELETED],
-                "purge": [r for r in live if r.id not in assigned],
-            }
-            assigned.update(r.id for r in live)
-
-        dv_after = register_dataset_version(session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
-                                            data=output.retained_dataset_dir, source_format="native",
-                                            parent=dv_before, job_id=primary.id, actor=actor)
-        options_config = dict(base.config or {})
-        config = {"agent": options_config.get("agent", options_config),
-                  "unlearning": {"method": output.method, "config": output.method_config,
-                                 "base_version_id": base.id, "job_id": primary.id,
-                                 "forget_count": len(plan.forget_ids)}}
-        superseded = _ancestors_on(session, base, dataset.id)
-        after = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
-                                       checkpoint_dir=output.checkpoint_dir, parent=base, dataset_version=dv_after,
-                                       method=output.method, config=normalise(config),
-                                       holdout_ids=plan.holdout_ids, job_id=primary.id, actor=actor)
-        holding = list(session.execute(select(DatasetVersion).where(
-            DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < dv_after.version,
-            DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars())
-        doomed: set[str] = set()
-        finishing = [j.id for j in jobs]
-        for index, job in enumerate(jobs):
-            if index > 0 and not per_job[job.id]["purge"]:
-                continue
-            doomed.update(purge_trajectories(
-                session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
-                trajectories=per_job[job.id]["purge"], new_version=dv_after, request_id=job.deletion_request_id,
-                job_id=job.id, actor=actor, superseded_models=superseded if index == 0 else (),
-                finishing_jobs=finishing))
-        # What the purge really removed: a version another model still trains on stays until its own job.
-        purged = {
-            "purged_dataset_version_ids": [dv.id for dv in holding if dv.bundle is None],
-            "retained_dataset_version_ids": [dv.id for dv in holding if dv.bundle is not None],
-            "purged_model_version_ids": [m.id for m in superseded if not m.bundle],
+    # Who asked for what, captured before the purge nulls the raw IDs.
+    per_job: dict[str, dict[str, Any]] = {}
+    assigned: set[str] = set()
+    for job in jobs:
+        rows = _request_rows(session, job, dataset.id)
+        live = [r for r in rows if r.status == TrajectoryStatus.ACTIVE and r.external_id in forget]
+        per_job[job.id] = {
+            "all": [r.id_key for r in rows],
+            "erased": [r.id_key for r in live],
+            "earlier": [r.id_key for r in rows if r.status == TrajectoryStatus.DELETED],
+            "purge": [r for r in live if r.id not in assigned],
         }
+        assigned.update(r.id for r in live)
 
-        for layer in output.fisher_layers:
-            session.add(FisherStat(tenant_id=plan.tenant_id, job_id=primary.id, model_version_id=after.id,
-                                   layer=str(layer["layer"])[:200], stats=normalise(layer.get("stats", {}))))
-        subject_version = {"before": base.id, "after": after.id}
-        for audit in output.audits:
-            session.add(AuditorReport(tenant_id=plan.tenant_id, job_id=primary.id,
-                                      model_version_id=subject_version[audit["subject"]],
-                                      auditor=str(audit["auditor"]), subject=str(audit["subject"]),
-                                      positive_rate=audit.get("positive_rate"), auc=audit.get("auc"),
-                                      report=normalise(audit.get("report", {}))))
-        for evaluation in output.evaluations:
-            session.add(Evaluation(tenant_id=plan.tenant_id, job_id=primary.id,
-                                   model_version_id=subject_version[evaluation["subject"]],
-                                   subject=str(evaluation["subject"]), metrics=normalise(evaluation["metrics"])))
+    caught_up = [t.id_key for t in left_line(session, dv_before) if t.external_id in forget]
+    dv_after = derive_dataset_version(session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
+                                      base=dv_before, retained=output.retained_dataset_dir,
+                                      forget_ids=plan.forget_ids, job_id=primary.id, actor=actor,
+                                      written=written)
+    options_config = dict(base.config or {})
+    config = {"agent": options_config.get("agent", options_config),
+              "unlearning": {"method": output.method, "config": output.method_config,
+                             "base_version_id": base.id, "job_id": primary.id,
+                             "forget_count": len(plan.forget_ids)}}
+    superseded = _ancestors_on(session, base, dataset.id)
+    after = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
+                                   checkpoint_dir=output.checkpoint_dir, parent=base, dataset_version=dv_after,
+                                   method=output.method, config=normalise(config),
+                                   holdout_ids=plan.holdout_ids, job_id=primary.id, actor=actor,
+                                   written=written)
+    holding = list(session.execute(select(DatasetVersion).where(
+        DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < dv_after.version,
+        DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars())
+    doomed: set[str] = set()
+    finishing = [j.id for j in jobs]
+    for index, job in enumerate(jobs):
+        if index > 0 and not per_job[job.id]["purge"]:
+            continue
+        doomed.update(purge_trajectories(
+            session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
+            trajectories=per_job[job.id]["purge"], new_version=dv_after, request_id=job.deletion_request_id,
+            job_id=job.id, actor=actor, superseded_models=superseded if index == 0 else (),
+            finishing_jobs=finishing))
+    # What the purge really removed: a version another model still trains on stays until its own job.
+    purged = {
+        "purged_dataset_version_ids": [dv.id for dv in holding if dv.bundle is None],
+        "retained_dataset_version_ids": [dv.id for dv in holding if dv.bundle is not None],
+        "purged_model_version_ids": [m.id for m in superseded if not m.bundle],
+    }
 
-        result = output.result
-        unlearning = {"gradient_steps": result.get("gradient_steps"), "wall_time_s": output.wall_time_s,
-                      "skipped": bool(result.get("unlearning_skipped")),
-                      "adjustments": result.get("adjustments", []),
-                      "forget_count": len(plan.forget_ids)}
-        evidence = {"fisher": fisher_summary(output.fisher_layers), "auditors": auditor_summary(output.audits),
-                    "evaluations": evaluation_summary(output.evaluations)}
-        certificate_ids = []
-        for job in jobs:
-            info = per_job[job.id]
-            certificate = _certify(session, job=job, run_job_id=primary.id, now=now, model=model, dataset=dataset,
-                                   before=base, after=after, dv_before=dv_before, dv_after=dv_after,
-                                   all_keys=info["all"], erased_keys=info["erased"], earlier_keys=info["earlier"],
-                                   method=output.method, method_config=output.method_config,
-                                   unlearning=unlearning, evidence=evidence, purged=purged)
-            certificate_ids.append(certificate.id)
-            _succeed(job, now, {
-                "output_version_id": after.id, "output_version": after.version,
-                "output_dataset_version_id": dv_after.id, "certificate_id": certificate.id,
-                "run_job_id": primary.id, "merged_job_ids": [j.id for j in jobs[1:]] if job is primary else [],
-                "weights_sha256_before": output.weights_sha256_before,
-                "weights_sha256_after": output.weights_sha256_after,
-                "gradient_steps": result.get("gradient_steps"), "unlearning_skipped": unlearning["skipped"],
-                "wall_time_s": output.wall_time_s, "phases": phases, "blobs_purged": len(doomed),
-            }, after.id)
-        session.flush()
-        written = Written(after.id, dv_after.id, tuple(certificate_ids), tuple(sorted(doomed)))
-    log.info("job %s: model version %s, dataset version %s, %d certificate(s), %d blob(s) to delete",
-             plan.job_id, written.output_version_id, written.output_dataset_version_id,
-             len(written.certificate_ids), len(written.doomed_blobs))
-    return written
+    for layer in output.fisher_layers:
+        session.add(FisherStat(tenant_id=plan.tenant_id, job_id=primary.id, model_version_id=after.id,
+                               layer=str(layer["layer"])[:200], stats=normalise(layer.get("stats", {}))))
+    subject_version = {"before": base.id, "after": after.id}
+    for audit in output.audits:
+        session.add(AuditorReport(tenant_id=plan.tenant_id, job_id=primary.id,
+                                  model_version_id=subject_version[audit["subject"]],
+                                  auditor=str(audit["auditor"]), subject=str(audit["subject"]),
+                                  positive_rate=audit.get("positive_rate"), auc=audit.get("auc"),
+                                  report=normalise(audit.get("report", {}))))
+    for evaluation in output.evaluations:
+        session.add(Evaluation(tenant_id=plan.tenant_id, job_id=primary.id,
+                               model_version_id=subject_version[evaluation["subject"]],
+                               subject=str(evaluation["subject"]), metrics=normalise(evaluation["metrics"])))
+
+    result = output.result
+    unlearning = {"gradient_steps": result.get("gradient_steps"), "wall_time_s": output.wall_time_s,
+                  "skipped": bool(result.get("unlearning_skipped")),
+                  "adjustments": result.get("adjustments", []),
+                  "forget_count": len(plan.forget_ids),
+                  # trajectories forgotten on other models that this model's old version still held: they
+                  # had left the dataset's line, so moving the model onto it unlearned them too
+                  "caught_up_keyed_hashes": sorted(caught_up)}
+    evidence = {"fisher": fisher_summary(output.fisher_layers), "auditors": auditor_summary(output.audits),
+                "evaluations": evaluation_summary(output.evaluations)}
+    certificate_ids = []
+    for job in jobs:
+        info = per_job[job.id]
+        certificate = _certify(session, job=job, run_job_id=primary.id, now=now, model=model, dataset=dataset,
+                               before=base, after=after, dv_before=dv_before, dv_after=dv_after,
+                               all_keys=info["all"], erased_keys=info["erased"], earlier_keys=info["earlier"],
+                               method=output.method, method_config=output.method_config,
+                               unlearning=unlearning, evidence=evidence, purged=purged)
+        certificate_ids.append(certificate.id)
+        _succeed(job, now, {
+            "output_version_id": after.id, "output_version": after.version,
+            "output_dataset_version_id": dv_after.id, "certificate_id": certificate.id,
+            "run_job_id": primary.id, "merged_job_ids": [j.id for j in jobs[1:]] if job is primary else [],
+            "weights_sha256_before": output.weights_sha256_before,
+            "weights_sha256_after": output.weights_sha256_after,
+            "gradient_steps": result.get("gradient_steps"), "unlearning_skipped": unlearning["skipped"],
+            "wall_time_s": output.wall_time_s, "phases": phases, "blobs_purged": len(doomed),
+        }, after.id)
+    schedule_blob_deletions(session, sorted(doomed), job_id=primary.id)
+    session.flush()
+    return Written(after.id, dv_after.id, tuple(certificate_ids), tuple(sorted(doomed)))
 
 
 def write_train_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
                         train_config: dict[str, Any], phases: list[dict[str, Any]]) -> Written:
     """Commit an ``rff_core.jobs.TrainJobOutput``: the model's new version (parent None, method ``train``, the
     held-out IDs), its evaluation, a ``training.completed`` event, the job succeeded."""
+    return _transaction(settings, store, lambda session, written: _write_train(
+        session, settings, store, plan, output, train_config, phases, written))
+
+
+def _write_train(session: Session, settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
+                 train_config: dict[str, Any], phases: list[dict[str, Any]], written: set[str]) -> Written:
     now = utcnow()
-    with session_scope(settings) as session:
-        jobs = _locked_run(session, plan)
-        job = jobs[0]
-        model = session.get(Model, plan.model_id)
-        dv = session.get(DatasetVersion, plan.dataset_version.id)
-        assert model is not None and dv is not None
-        version = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
-                                         checkpoint_dir=output.checkpoint_dir, parent=None, dataset_version=dv,
-                                         method="train", config=normalise({"agent": output.config,
-                                                                           "train": train_config}),
-                                         holdout_ids=output.holdout_ids, job_id=job.id, actor=job_actor(job.id))
-        if output.evaluation is not None:
-            session.add(Evaluation(tenant_id=plan.tenant_id, job_id=job.id, model_version_id=version.id,
-                                   subject="after", metrics=normalise(output.evaluation)))
-        append_event(session, tenant_id=plan.tenant_id, event_type="training.completed", actor=job_actor(job.id),
-                     model_id=model.id, model_version_id=version.id, job_id=job.id,
-                     payload={"dataset_version_id": dv.id, "weights_sha256": version.weights_sha256,
-                              "gradient_steps": output.gradient_steps, "holdout_count": len(output.holdout_ids),
-                              "config_sha256": body_sha256(version.config)})
-        _succeed(job, now, {"output_version_id": version.id, "output_version": version.version,
-                            "dataset_version_id": dv.id, "weights_sha256": version.weights_sha256,
-                            "gradient_steps": output.gradient_steps, "wall_time_s": output.wall_time_s,
-                            "holdout_count": len(output.holdout_ids), "evaluation": output.evaluation,
-                            "phases": phases}, version.id)
-        session.flush()
-        written = Written(version.id, None, (), ())
-    return written
+    jobs = _locked_run(session, plan)
+    job = jobs[0]
+    model = session.get(Model, plan.model_id)
+    dv = session.get(DatasetVersion, plan.dataset_version.id)
+    assert model is not None and dv is not None
+    version = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
+                                     checkpoint_dir=output.checkpoint_dir, parent=None, dataset_version=dv,
+                                     method="train", config=normalise({"agent": output.config,
+                                                                       "train": train_config}),
+                                     holdout_ids=output.holdout_ids, job_id=job.id, actor=job_actor(job.id),
+                                     written=written)
+    if output.evaluation is not None:
+        session.add(Evaluation(tenant_id=plan.tenant_id, job_id=job.id, model_version_id=version.id,
+                               subject="after", metrics=normalise(output.evaluation)))
+    append_event(session, tenant_id=plan.tenant_id, event_type="training.completed", actor=job_actor(job.id),
+                 model_id=model.id, model_version_id=version.id, job_id=job.id,
+                 payload={"dataset_version_id": dv.id, "weights_sha256": version.weights_sha256,
+                          "gradient_steps": output.gradient_steps, "holdout_count": len(output.holdout_ids),
+                          "config_sha256": body_sha256(version.config)})
+    _succeed(job, now, {"output_version_id": version.id, "output_version": version.version,
+                        "dataset_version_id": dv.id, "weights_sha256": version.weights_sha256,
+                        "gradient_steps": output.gradient_steps, "wall_time_s": output.wall_time_s,
+                        "holdout_count": len(output.holdout_ids), "evaluation": output.evaluation,
+                        "phases": phases}, version.id)
+    session.flush()
+    return Written(version.id, None, (), ())
 
 
 def complete_unchanged(session: Session, settings: Settings, group: Sequence[Job], base: ModelVersion,
@@ -407,9 +458,18 @@ def requeue_run(settings: Settings, plan: RunPlan, reason: str) -> bool:
     return True
 
 
-def delete_blobs(store: ArtifactStore, digests: Sequence[str]) -> list[str]:
-    """Remove purged blobs after the commit (idempotent)."""
-    removed = store.delete(digests)
+def discard_written(settings: Settings, store: ArtifactStore, written: set[str]) -> list[str]:
+    """Remove the blobs a failed result write stored that no committed row references (read on a connection of
+    its own, outside the failed transaction): a rolled-back write leaves no personal data behind."""
+    if not written:
+        return []
+    try:
+        with autocommit_connection(settings) as conn:
+            used = referenced_blobs(conn)
+        removed = store.delete(sorted(written - used))
+    except Exception:  # the write's own error matters more; the sweeper's collection is the safety net
+        log.exception("could not remove the %d blob(s) of a failed result write", len(written))
+        return []
     if removed:
-        log.info("deleted %d purged blob(s) from the artifact store", len(removed))
+        log.info("removed %d blob(s) of a failed result write", len(removed))
     return removed

@@ -7,12 +7,18 @@
       ├─ Heartbeat thread renews the lease every lease_s / 3
       ├─ materialise the base checkpoint and the dataset version into temporary directories
       ├─ rff_core.jobs.unlearn_job / train_job, with a ProgressRecorder writing phase / progress / ETA
-      ├─ success → results.write_*_results (ONE transaction), then the purged blobs are deleted
+      ├─ success → results.write_*_results (ONE transaction), then the purged blobs it recorded are deleted
       ├─ exception → results.fail_run: job failed with a problem, ``job.failed``, nothing else
       └─ lease lost → nothing written (the new holder decides)
 
 A crash (the child or the whole worker killed) writes nothing either: the lease expires and the sweeper
-re-enqueues the job or, after ``max_attempts``, fails it. Temporary directories live under the artifact store's
+re-enqueues the job or, after ``max_attempts``, fails it; a crash after the commit leaves the purged blobs to the
+sweeper (``blob_deletions``). A run whose result cannot go on the dataset's line any more (another model's job
+dropped data this model holds, :class:`~service.lineage.LineMoved`) or whose base was superseded is requeued.
+
+``RFF_TEST_PAUSE_AFTER_COMMIT`` (a file path; tests only) makes the child create that file right after a
+successful result commit and wait there, so a test can SIGKILL the worker between the commit and the blob
+deletion. Temporary directories live under the artifact store's
 ``tmp/`` and are removed on every path that returns.
 
 Torch is imported here only through ``rff_core.jobs``, inside :func:`_compute_unlearn` / :func:`_compute_train`,
@@ -22,15 +28,18 @@ i.e. in the child that runs the job.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from service.lineage import materialize_dataset_version, materialize_model_version
+from service.db import session_scope
+from service.lineage import LineMoved, drain_blob_deletions, materialize_dataset_version, materialize_model_version
 from service.security import trajectory_key
 from service.settings import Settings
 from service.storage import ArtifactStore
@@ -41,7 +50,6 @@ from worker.progress import ProgressRecorder
 from worker.results import (
     BaseSuperseded,
     Written,
-    delete_blobs,
     fail_run,
     requeue_run,
     write_train_results,
@@ -104,12 +112,16 @@ def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> O
                 recorder.phase("writing-results", 0.98)
                 heartbeat.stop()
                 written = write_unlearn_results(settings, store, plan, output, recorder.history)
-        delete_blobs(store, written.doomed_blobs)
+        _pause_after_commit()
+        if written.doomed_blobs:
+            with session_scope(settings) as session:
+                removed = drain_blob_deletions(session, store, job_id=plan.job_id)
+            log.info("job %s: deleted %d purged blob(s) from the artifact store", job_id, len(removed))
         return _succeeded(plan, written)
     except LeaseLost as exc:
         log.warning("job %s: %s; writing nothing", job_id, exc)
         return Outcome("lost", job_id, str(exc))
-    except BaseSuperseded as exc:
+    except (BaseSuperseded, LineMoved) as exc:
         log.warning("job %s: %s; requeueing it to rebase", job_id, exc)
         requeued = requeue_run(settings, plan, str(exc))
         return Outcome("requeued" if requeued else "lost", job_id, str(exc), retry_in_s=0.0 if requeued else None,
@@ -124,6 +136,17 @@ def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> O
         return Outcome("lost", job_id, "failed after the lease was lost; the new holder decides")
     finally:
         heartbeat.stop()
+
+
+def _pause_after_commit() -> None:
+    """The test hook of the module docstring: announce the commit, then wait to be killed."""
+    marker = os.environ.get("RFF_TEST_PAUSE_AFTER_COMMIT")
+    if not marker:
+        return
+    with open(marker, "w") as f:
+        f.write(str(os.getpid()))
+    while True:
+        time.sleep(3600)
 
 
 def _succeeded(plan: RunPlan, written: Written) -> Outcome:

@@ -13,6 +13,10 @@ or finishing is left to it) and fixed in one transaction, then re-enqueued after
   again; otherwise it fails as a poison job (``job-lease-expired``), so a job that kills its worker every time
   does not loop forever.
 
+Each sweep then collects the artifact store's garbage (:func:`service.lineage.collect_garbage`): the blobs a
+committed purge doomed whose writer died before deleting them, and every blob no row references that is older
+than ``gc_min_age_s`` (left by a killed or failed write; the age spares writes in flight).
+
 Each sweep first chains the audit events waiting in the outbox (:func:`service.audit_chainer.chain_all`), the
 safety net for events an API process committed and could not chain (it died). Every recovery appends a
 ``job.recovered`` audit event (``reason``: ``message_lost`` | ``lease_expired``), every
@@ -34,9 +38,11 @@ from sqlalchemy import and_, or_, select
 from service.audit_chainer import chain_all
 from service.audit_log import append_event
 from service.db import session_scope
+from service.lineage import collect_garbage
 from service.models import AuditEvent, Job, JobStatus, utcnow
 from service.queue import enqueue_job
 from service.settings import Settings
+from service.storage import ArtifactStore
 from worker.claim import fail_in_session
 from worker.problems import poison_problem
 
@@ -57,6 +63,8 @@ class SweepReport:
     lease_expired: list[str] = field(default_factory=list)
     poisoned: list[str] = field(default_factory=list)
     enqueue_failed: list[str] = field(default_factory=list)
+    blobs_collected: list[str] = field(default_factory=list)
+    """Digests of the unreferenced blobs this sweep deleted from the artifact store."""
 
     def as_dict(self) -> dict[str, Any]:
         counts = {k: len(v) for k, v in asdict(self).items()}
@@ -124,6 +132,12 @@ def sweep(settings: Settings, *, now: datetime | None = None,
         except Exception:  # enqueued_at is already bumped: the next sweep after the grace period tries again
             log.exception("sweeper could not enqueue job %s", job_id)
             report.enqueue_failed.append(job_id)
-    if report.message_lost or report.lease_expired or report.poisoned:
+    try:
+        with session_scope(settings) as session:
+            report.blobs_collected.extend(collect_garbage(session, ArtifactStore(settings.resolved_artifact_root),
+                                                          min_age_s=settings.gc_min_age_s))
+    except Exception:  # the job recovery above is done and committed; the next sweep collects again
+        log.exception("sweeper could not collect the artifact store's garbage")
+    if report.message_lost or report.lease_expired or report.poisoned or report.blobs_collected:
         log.info("sweep: %s", {k: len(v) for k, v in asdict(report).items()})
     return report

@@ -85,9 +85,10 @@ def test_downgrade_refuses_to_drop_unchained_outbox_events(empty_pg: str) -> Non
         conn.execute(text("INSERT INTO audit_outbox (id, tenant_id, created_at, event_type, actor, trajectory_keys, "
                           "payload) VALUES ('e1', 't1', '2026-12-16T00:00:00+00:00', 'test.event', 'key:x', '[]', "
                           "'{}')"))
+        head = conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one()
     with pytest.raises(RuntimeError, match="1 audit events are waiting in audit_outbox"):
         migrate(empty_pg, "0001", downgrade=True)
     with engine.connect() as conn:  # nothing was dropped: the outbox and its row are still there
         assert conn.execute(text("SELECT id FROM audit_outbox")).scalars().all() == ["e1"]
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0002"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == head
     engine.dispose()

@@ -90,7 +90,8 @@ def test_expired_leases_are_requeued_and_poison_jobs_failed(settings, redis_url:
     report = sweep(settings, now=now)
     assert sorted(report.lease_expired) == sorted([ids["crashed"], ids["merged"]])
     assert report.poisoned == [ids["poison"]] and report.message_lost == []
-    assert report.as_dict()["counts"] == {"message_lost": 0, "lease_expired": 2, "poisoned": 1, "enqueue_failed": 0}
+    assert report.as_dict()["counts"] == {"message_lost": 0, "lease_expired": 2, "poisoned": 1, "enqueue_failed": 0,
+                                         "blobs_collected": 0}
     for name in ("crashed", "merged"):
         job = job_row(settings, ids[name])
         assert (job.status, job.phase, job.lease_owner, job.lease_expires_at, job.merged_into_job_id) == (
