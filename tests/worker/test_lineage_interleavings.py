@@ -1,0 +1,223 @@
+"""Models sharing one dataset, unlearned in every order: per-model and "forget everywhere" requests interleaved
+over two and three models, on PostgreSQL and on SQLite, through the real API (intake) and real jobs (the worker's
+runner, in this process: claim → rff_core → result transaction).
+
+After every request the test checks what is true on disk against what the SQL log says: each model's live version
+points at a dataset version whose bundle holds exactly what a reference model of the rules predicts (never a
+trajectory forgotten on that model), the log's membership of that version (by number) equals the bundle's content,
+the dataset's versions form one line, no job fails, and a row is erased only when no model's live version holds it.
+At the end, a per-model request is accepted for every ID some model still holds (and refused for the others), and
+"forget everywhere" leaves no model holding anything that was asked for.
+
+Reference model (service.lineage's docstring): ``line`` is the newest version's content; a job on model ``m``
+forgetting ``x`` sets ``line := line − x`` and ``holds[m] := line`` (its new version sits on the line's head, so it
+also unlearns what left the line since its old version — the catch-up).
+"""
+
+from __future__ import annotations
+
+import itertools
+import uuid
+from typing import Any
+
+import pytest
+from sqlalchemy import select
+from worker_harness import IDS, tiny_dataset, trained_checkpoint, worker_settings
+
+from service.api.app import create_app
+from service.auth import bootstrap
+from service.db import session_scope
+from service.lineage import (
+    dataset_version_members,
+    materialize_dataset_version,
+    newest_model_version,
+    register_dataset_version,
+    register_model_version,
+)
+from service.models import ApiKey, Dataset, DatasetVersion, Job, JobStatus, Model, Trajectory, TrajectoryStatus
+from service.security import trajectory_key
+from service.settings import Settings
+from service.storage import ArtifactStore
+from worker.runner import run_job
+
+POOL = IDS[:3]  # one fresh trajectory per step (a, b, c)
+ALL = "all"
+FAST = {"method_config": {"steps": 1}, "audit": False}  # a real unlearning run (finetune), no audit
+
+
+def _cases(models: int, steps: int) -> list[tuple[int, tuple[Any, ...]]]:
+    targets = [*range(models), ALL]
+    return [(models, seq) for seq in itertools.product(targets, repeat=steps)]
+
+
+CASES = _cases(2, 3) + _cases(3, 2)
+
+
+class World:
+    """A tenant whose ``n`` models are all trained on version 1 of one dataset, with the API in front."""
+
+    def __init__(self, base: Settings, n: int) -> None:
+        import warnings
+
+        with warnings.catch_warnings():
+            from starlette.exceptions import StarletteDeprecationWarning
+
+            warnings.simplefilter("ignore", StarletteDeprecationWarning)
+            from fastapi.testclient import TestClient
+
+        self.settings = worker_settings(base, eval_episodes=0)
+        self.store = ArtifactStore(self.settings.resolved_artifact_root)
+        key = bootstrap(self.settings, f"t-{uuid.uuid4().hex[:8]}")
+        trained = trained_checkpoint()
+        with session_scope(self.settings) as s:
+            tenant_id = s.execute(select(ApiKey.tenant_id).where(ApiKey.prefix == key.split("_")[1])).scalar_one()
+            dataset = Dataset(tenant_id=tenant_id, name="toy")
+            s.add(dataset)
+            s.flush()
+            dv = register_dataset_version(s, self.store, self.settings, tenant_id=tenant_id, dataset=dataset,
+                                          data=tiny_dataset(), source_format="native", parent=None, job_id=None,
+                                          actor="test")
+            self.model_ids = []
+            for i in range(n):
+                model = Model(tenant_id=tenant_id, name=f"m{i}")
+                s.add(model)
+                s.flush()
+                register_model_version(s, self.store, self.settings, tenant_id=tenant_id, model=model,
+                                       checkpoint_dir=trained.path, parent=None, dataset_version=dv, method="train",
+                                       config={"agent": trained.config}, holdout_ids=trained.holdout_ids,
+                                       job_id=None, actor="test")
+                self.model_ids.append(model.id)
+            self.dataset_id = dataset.id
+        self.client = TestClient(create_app(self.settings, enqueue=lambda _s, _j: None),
+                                 raise_server_exceptions=False)
+        self.headers = {"Authorization": f"Bearer {key}"}
+        self.holds = {m: set(IDS) for m in self.model_ids}
+        self.line = set(IDS)
+
+    def request(self, ids: list[str], model: str | None) -> Any:
+        body: dict[str, Any] = {"trajectory_ids": ids, "reason": "GDPR Art. 17", "method": "finetune",
+                                "method_config": FAST}
+        if model is not None:
+            body["model_id"] = model
+        return self.client.post("/v1/deletion-requests", json=body, headers=self.headers)
+
+    def run_pending(self) -> None:
+        """Run every pending job to the end, oldest first, as the worker would; none may fail."""
+        while True:
+            with session_scope(self.settings) as s:
+                job = s.execute(select(Job).where(Job.status == JobStatus.PENDING, Job.merged_into_job_id.is_(None))
+                                .order_by(Job.created_at, Job.id).limit(1)).scalar_one_or_none()
+                job_id = None if job is None else job.id
+            if job_id is None:
+                break
+            outcome = run_job(self.settings, job_id)
+            assert outcome.action in ("succeeded", "completed"), outcome
+        with session_scope(self.settings) as s:
+            failed = s.execute(select(Job.id, Job.error).where(Job.status == JobStatus.FAILED)).all()
+            assert failed == [], failed
+
+    def expect_job(self, model: str, forget: str) -> None:
+        if forget in self.holds[model]:
+            self.line.discard(forget)
+            self.holds[model] = set(self.line)
+
+    def content(self, dv: DatasetVersion) -> set[str]:
+        from rff_core.data import TrajectoryDataset
+
+        with materialize_dataset_version(self.store, dv) as d:
+            return set(TrajectoryDataset.load(d).ids)
+
+    def check(self) -> None:
+        """What the bundles hold == the reference model == the log's membership; one line; erasure only when
+        no model's live version holds a row."""
+        secret = self.settings.secret_key
+        with session_scope(self.settings) as s:
+            versions = s.execute(select(DatasetVersion).where(DatasetVersion.dataset_id == self.dataset_id)
+                                 .order_by(DatasetVersion.version)).scalars().all()
+            assert [v.version for v in versions] == list(range(1, len(versions) + 1))
+            for older, newer in itertools.pairwise(versions):
+                assert newer.parent_version_id == older.id, "the dataset's versions fork"
+            held_anywhere: set[str] = set()
+            for model_id in self.model_ids:
+                dv = s.get(DatasetVersion, newest_model_version(s, model_id).dataset_version_id)
+                actual = self.content(dv)
+                assert actual == self.holds[model_id], (model_id, sorted(actual), sorted(self.holds[model_id]))
+                keys = {t.id_key for t in dataset_version_members(s, dv)}
+                assert keys == {trajectory_key(secret, self.dataset_id, i) for i in actual}
+                held_anywhere |= actual
+            assert self.content(versions[-1]) == self.line
+            for row in s.execute(select(Trajectory).where(Trajectory.dataset_id == self.dataset_id)).scalars():
+                key_of = {trajectory_key(secret, self.dataset_id, i): i for i in IDS}
+                traj = key_of[row.id_key]
+                if traj in held_anywhere:
+                    assert row.status == TrajectoryStatus.ACTIVE and row.external_id == traj
+                else:
+                    assert row.status == TrajectoryStatus.DELETED and row.external_id is None
+
+
+def _interleave(base: Settings, n: int, sequence: tuple[Any, ...]) -> None:
+    world = World(base, n)
+    for step, target in enumerate(sequence):
+        traj = POOL[step]
+        if target == ALL:
+            holders = [m for m in world.model_ids if traj in world.holds[m]]
+            r = world.request([traj], None)
+            assert r.status_code == 202, r.text
+            assert sorted(j["model_id"] for j in r.json()["jobs"]) == sorted(holders)
+            world.run_pending()
+            for m in holders:
+                world.expect_job(m, traj)
+        else:
+            model = world.model_ids[target]
+            r = world.request([traj], model)
+            assert r.status_code == 202, r.text
+            world.run_pending()
+            world.expect_job(model, traj)
+        world.check()
+    # Every ID still held by some model is accepted for that model (and only there); IDs no model holds any more
+    # are refused as erased.
+    for traj in POOL:
+        for model in world.model_ids:
+            r = world.request([traj], model)
+            if traj in world.holds[model]:
+                assert r.status_code == 202, (traj, model, r.text)
+            elif any(traj in h for h in world.holds.values()):
+                assert r.status_code == 422 and r.json()["type"].endswith("no-model-holds-trajectories"), r.text
+            else:
+                assert r.status_code == 409 and r.json()["type"].endswith("already-deleted"), r.text
+    still = [t for t in POOL if any(t in h for h in world.holds.values())]
+    if still:
+        r = world.request(still, None)
+        assert r.status_code == 202, r.text
+    world.run_pending()
+    for model in world.model_ids:
+        for traj in still:
+            world.expect_job(model, traj)
+    world.check()
+    assert not any(set(POOL) & h for h in world.holds.values())
+
+
+@pytest.mark.parametrize(("models", "sequence"), CASES, ids=[f"{n}m-{'-'.join(map(str, s))}" for n, s in CASES])
+def test_interleavings_postgresql(pg_settings: Settings, models: int, sequence: tuple[Any, ...]) -> None:
+    _interleave(pg_settings, models, sequence)
+
+
+@pytest.mark.parametrize(("models", "sequence"), CASES, ids=[f"{n}m-{'-'.join(map(str, s))}" for n, s in CASES])
+def test_interleavings_sqlite(sqlite_settings: Settings, models: int, sequence: tuple[Any, ...]) -> None:
+    _interleave(sqlite_settings, models, sequence)
+
+
+def test_the_reported_fork(pg_settings: Settings) -> None:
+    """The issue's repro: M1, M2 on one version; forget ``a`` on M2 only, ``b`` on M1 only, ``c`` everywhere. No
+    job fails, and ``a`` — which M1's live version still holds — is accepted for M1, then gone everywhere."""
+    a, b, c = POOL
+    world = World(pg_settings, 2)
+    m1, m2 = world.model_ids
+    for ids, model in (([a], m2), ([b], m1), ([c], None)):
+        assert world.request(ids, model).status_code == 202
+        world.run_pending()
+    world.holds = {m1: set(IDS) - {a, b, c}, m2: set(IDS) - {a, b, c}}
+    world.line = set(IDS) - {a, b, c}
+    world.check()  # M1's "b" job caught up on "a": M1 no longer holds it, and its data is purged
+    r = world.request([a], m1)
+    assert r.status_code == 409, r.text
