@@ -179,6 +179,20 @@ def _cmd_chain_audit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_repair_lineage(args: argparse.Namespace) -> int:
+    import json
+
+    from service.erasure.repair import repair_lineage
+
+    settings = get_settings()
+    wait_for_database(settings)
+    reports = repair_lineage(settings, dry_run=args.dry_run)
+    print(json.dumps([r.as_dict() for r in reports if r.status != "ok" or args.all], indent=2))
+    print(f"{len(reports)} dataset(s) checked: " + ", ".join(
+        f"{sum(r.status == s for r in reports)} {s}" for s in ("ok", "repaired", "would-repair", "skipped")))
+    return 1 if any(r.status == "skipped" for r in reports) else 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from service.demo import run_service_demo
 
@@ -186,8 +200,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit`` and
-    ``service-demo``."""
+    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit``,
+    ``repair-lineage`` and ``service-demo``."""
     p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
                                      "server)")
     p.add_argument("--host", default="127.0.0.1")
@@ -211,6 +225,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("chain-audit", help="move the audit events waiting in the outbox into the hash chain (API "
                                            "processes and the sweeper do this on their own)")
     p.set_defaults(func=_cmd_chain_audit)
+    p = sub.add_parser("repair-lineage", help="find dataset lineages forked by older releases (two models deriving "
+                                              "versions from their own bases) and rebuild one line per dataset")
+    p.add_argument("--dry-run", action="store_true", help="report what would be done, write nothing")
+    p.add_argument("--all", action="store_true", help="list every dataset checked, not only those needing repair")
+    p.set_defaults(func=_cmd_repair_lineage)
     p = sub.add_parser("service-demo", help="the whole story through the embedded service (what `make demo` runs)")
     p.add_argument("--out", default="runs/service-demo")
     p.add_argument("--port", type=int, default=8765)
@@ -220,7 +239,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, api, migrate, "
-                                     "create-key, chain-audit, service-demo)")
+                                     "create-key, chain-audit, repair-lineage, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))

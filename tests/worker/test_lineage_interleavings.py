@@ -18,15 +18,17 @@ from __future__ import annotations
 
 import itertools
 import uuid
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from sqlalchemy import select
+from service_support import PG_ADMIN_URL, REDIS_URL, migrate
+from sqlalchemy import create_engine, select, text
 from worker_harness import IDS, tiny_dataset, trained_checkpoint, worker_settings
 
 from service.api.app import create_app
 from service.auth import bootstrap
-from service.db import session_scope
+from service.db import dispose_engines, session_scope
 from service.lineage import (
     dataset_version_members,
     materialize_dataset_version,
@@ -42,6 +44,7 @@ from worker.runner import run_job
 
 POOL = IDS[:3]  # one fresh trajectory per step (a, b, c)
 ALL = "all"
+SECRET = "test-secret-key-of-sufficient-length-000"
 FAST = {"method_config": {"steps": 1}, "audit": False}  # a real unlearning run (finetune), no audit
 
 
@@ -53,18 +56,58 @@ def _cases(models: int, steps: int) -> list[tuple[int, tuple[Any, ...]]]:
 CASES = _cases(2, 3) + _cases(3, 2)
 
 
-class World:
-    """A tenant whose ``n`` models are all trained on version 1 of one dataset, with the API in front."""
+@pytest.fixture(scope="module")
+def pg_db(pg_template: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Settings]:
+    """One PostgreSQL database for the module (each case works in a tenant of its own: cheaper on a busy machine
+    than a database per case)."""
+    name = f"rff_lin_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}" TEMPLATE "{pg_template}"'))
+    root = tmp_path_factory.mktemp("pg")
+    try:
+        yield Settings(env="test", data_dir=root / "svc", database_url=PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name,
+                       broker_url=REDIS_URL, artifact_root=root / "artifacts", secret_key=SECRET)
+    finally:
+        dispose_engines()
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
 
-    def __init__(self, base: Settings, n: int) -> None:
-        import warnings
 
+@pytest.fixture(scope="module")
+def sqlite_db(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Settings]:
+    """One migrated SQLite database (the embedded default) for the module."""
+    settings = Settings(env="test", data_dir=tmp_path_factory.mktemp("sqlite") / "svc", secret_key=SECRET)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    migrate(settings.resolved_database_url)
+    yield settings
+    dispose_engines()
+
+
+_clients: dict[str, Any] = {}
+
+
+def _client(settings: Settings) -> Any:
+    """One API (TestClient) per database; nothing is enqueued (the test runs the jobs itself)."""
+    import warnings
+
+    if settings.resolved_database_url not in _clients:
         with warnings.catch_warnings():
             from starlette.exceptions import StarletteDeprecationWarning
 
             warnings.simplefilter("ignore", StarletteDeprecationWarning)
             from fastapi.testclient import TestClient
 
+        _clients[settings.resolved_database_url] = TestClient(
+            create_app(settings, enqueue=lambda _s, _j: None), raise_server_exceptions=False)
+    return _clients[settings.resolved_database_url]
+
+
+class World:
+    """A fresh tenant whose ``n`` models are all trained on version 1 of one dataset, with the API in front."""
+
+    def __init__(self, base: Settings, n: int) -> None:
         self.settings = worker_settings(base, eval_episodes=0)
         self.store = ArtifactStore(self.settings.resolved_artifact_root)
         key = bootstrap(self.settings, f"t-{uuid.uuid4().hex[:8]}")
@@ -88,8 +131,8 @@ class World:
                                        job_id=None, actor="test")
                 self.model_ids.append(model.id)
             self.dataset_id = dataset.id
-        self.client = TestClient(create_app(self.settings, enqueue=lambda _s, _j: None),
-                                 raise_server_exceptions=False)
+        self.tenant_id = tenant_id
+        self.client = _client(base)
         self.headers = {"Authorization": f"Bearer {key}"}
         self.holds = {m: set(IDS) for m in self.model_ids}
         self.line = set(IDS)
@@ -105,7 +148,8 @@ class World:
         """Run every pending job to the end, oldest first, as the worker would; none may fail."""
         while True:
             with session_scope(self.settings) as s:
-                job = s.execute(select(Job).where(Job.status == JobStatus.PENDING, Job.merged_into_job_id.is_(None))
+                job = s.execute(select(Job).where(Job.tenant_id == self.tenant_id, Job.status == JobStatus.PENDING,
+                                                  Job.merged_into_job_id.is_(None))
                                 .order_by(Job.created_at, Job.id).limit(1)).scalar_one_or_none()
                 job_id = None if job is None else job.id
             if job_id is None:
@@ -113,7 +157,8 @@ class World:
             outcome = run_job(self.settings, job_id)
             assert outcome.action in ("succeeded", "completed"), outcome
         with session_scope(self.settings) as s:
-            failed = s.execute(select(Job.id, Job.error).where(Job.status == JobStatus.FAILED)).all()
+            failed = s.execute(select(Job.id, Job.error).where(Job.tenant_id == self.tenant_id,
+                                                               Job.status == JobStatus.FAILED)).all()
             assert failed == [], failed
 
     def expect_job(self, model: str, forget: str) -> None:
@@ -176,7 +221,8 @@ def _interleave(base: Settings, n: int, sequence: tuple[Any, ...]) -> None:
         world.check()
     # Every ID still held by some model is accepted for that model (and only there); IDs no model holds any more
     # are refused as erased.
-    for traj in POOL:
+    used = POOL[:len(sequence)]
+    for traj in used:
         for model in world.model_ids:
             r = world.request([traj], model)
             if traj in world.holds[model]:
@@ -185,7 +231,7 @@ def _interleave(base: Settings, n: int, sequence: tuple[Any, ...]) -> None:
                 assert r.status_code == 422 and r.json()["type"].endswith("no-model-holds-trajectories"), r.text
             else:
                 assert r.status_code == 409 and r.json()["type"].endswith("already-deleted"), r.text
-    still = [t for t in POOL if any(t in h for h in world.holds.values())]
+    still = [t for t in used if any(t in h for h in world.holds.values())]
     if still:
         r = world.request(still, None)
         assert r.status_code == 202, r.text
@@ -194,24 +240,24 @@ def _interleave(base: Settings, n: int, sequence: tuple[Any, ...]) -> None:
         for traj in still:
             world.expect_job(model, traj)
     world.check()
-    assert not any(set(POOL) & h for h in world.holds.values())
+    assert not any(set(used) & h for h in world.holds.values())
 
 
 @pytest.mark.parametrize(("models", "sequence"), CASES, ids=[f"{n}m-{'-'.join(map(str, s))}" for n, s in CASES])
-def test_interleavings_postgresql(pg_settings: Settings, models: int, sequence: tuple[Any, ...]) -> None:
-    _interleave(pg_settings, models, sequence)
+def test_interleavings_postgresql(pg_db: Settings, models: int, sequence: tuple[Any, ...]) -> None:
+    _interleave(pg_db, models, sequence)
 
 
 @pytest.mark.parametrize(("models", "sequence"), CASES, ids=[f"{n}m-{'-'.join(map(str, s))}" for n, s in CASES])
-def test_interleavings_sqlite(sqlite_settings: Settings, models: int, sequence: tuple[Any, ...]) -> None:
-    _interleave(sqlite_settings, models, sequence)
+def test_interleavings_sqlite(sqlite_db: Settings, models: int, sequence: tuple[Any, ...]) -> None:
+    _interleave(sqlite_db, models, sequence)
 
 
-def test_the_reported_fork(pg_settings: Settings) -> None:
+def test_the_reported_fork(pg_db: Settings) -> None:
     """The issue's repro: M1, M2 on one version; forget ``a`` on M2 only, ``b`` on M1 only, ``c`` everywhere. No
     job fails, and ``a`` — which M1's live version still holds — is accepted for M1, then gone everywhere."""
     a, b, c = POOL
-    world = World(pg_settings, 2)
+    world = World(pg_db, 2)
     m1, m2 = world.model_ids
     for ids, model in (([a], m2), ([b], m1), ([c], None)):
         assert world.request(ids, model).status_code == 202

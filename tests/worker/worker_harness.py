@@ -233,8 +233,11 @@ def settings_env(settings: Settings) -> dict[str, str]:
 class WorkerProcess:
     """A real ``celery worker`` subprocess (prefork, concurrency 1) on both queues; optional embedded beat."""
 
-    def __init__(self, settings: Settings, log_dir: Path, *, name: str = "w", beat: bool = False) -> None:
+    def __init__(self, settings: Settings, log_dir: Path, *, name: str = "w", beat: bool = False,
+                 env: dict[str, str] | None = None) -> None:
         self.settings = settings
+        self.extra_env = dict(env or {})
+        """More environment for the worker (e.g. a test hook such as ``RFF_TEST_PAUSE_AFTER_COMMIT``)."""
         self.name = f"{name}-{uuid.uuid4().hex[:6]}"
         self.log_path = log_dir / f"worker-{self.name}.log"
         self.beat = beat
@@ -243,7 +246,8 @@ class WorkerProcess:
 
     def start(self, *, wait_ready: bool = True) -> WorkerProcess:
         env = {k: v for k, v in os.environ.items() if not k.startswith("RFF_")}
-        env.update(settings_env(self.settings), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        env.update(settings_env(self.settings), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1",
+                   **self.extra_env)
         queues = f"{self.settings.long_queue},{self.settings.short_queue}"
         cmd = [sys.executable, "-m", "celery", "-A", "worker.app", "worker", "--pool", "prefork", "--concurrency",
                "1", "-Q", queues, "-n", f"{self.name}@%h", "--loglevel", "INFO", "--without-gossip",
