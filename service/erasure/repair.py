@@ -21,7 +21,9 @@ The repair trusts the bundles, which are what the models were trained on. For ea
 4. the rows follow the new line: a trajectory some consumer holds is live with its raw ID (restored from the
    bundle if an earlier purge had erased it wrongly) and leaves the line at the first new version without it;
    one no consumer holds is erased; pending jobs follow their model;
-5. the old versions' bundles, which no consumer needs any more, are purged, their blobs deleted after the commit.
+5. the old versions' bundles, which no consumer needs any more, are purged, their blobs deleted after the commit;
+   a forked old version is re-parented onto the version before it, so the whole history reads as one line (its
+   original parent stays in the ``lineage.repaired`` event, ``reparented``).
 
 Datasets with a running job are skipped (run the command again once it is done). Everything a dataset's repair
 changes is one transaction and one ``lineage.repaired`` audit event (keyed hashes only). ``--dry-run`` reports
@@ -89,6 +91,8 @@ class DatasetRepair:
     """Rows an earlier purge had erased although a model still held them: live again."""
     erased_keys: list[str] = field(default_factory=list)
     purged_versions: list[int] = field(default_factory=list)
+    reparented: list[dict[str, Any]] = field(default_factory=list)
+    """Old versions put back on the line: ``{"version", "parent_version_id_was", "parent_version_id"}``."""
     blobs_deleted: int = 0
 
     def as_dict(self) -> dict[str, Any]:
@@ -241,6 +245,11 @@ def _repair_dataset(session: Session, store: ArtifactStore, settings: Settings, 
                                                  Job.status == JobStatus.PENDING)).scalars():
         if job.model_id in moved:
             job.dataset_version_id = moved[job.model_id]
+    for prev, v in itertools.pairwise(versions):
+        if v.parent_version_id != prev.id:
+            report.reparented.append({"version": v.version, "parent_version_id_was": v.parent_version_id,
+                                      "parent_version_id": prev.id})
+            v.parent_version_id = prev.id
     candidates: set[str] = set()
     for v in versions:
         if v.bundle is not None:

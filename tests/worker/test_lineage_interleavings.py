@@ -19,11 +19,12 @@ from __future__ import annotations
 import itertools
 import uuid
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
 from service_support import PG_ADMIN_URL, REDIS_URL, migrate
-from sqlalchemy import create_engine, select, text
+from sqlalchemy import create_engine, func, select, text
 from worker_harness import IDS, tiny_dataset, trained_checkpoint, worker_settings
 
 from service.api.app import create_app
@@ -33,6 +34,7 @@ from service.lineage import (
     dataset_version_members,
     materialize_dataset_version,
     newest_model_version,
+    purge_trajectories,
     register_dataset_version,
     register_model_version,
 )
@@ -267,3 +269,100 @@ def test_the_reported_fork(pg_db: Settings) -> None:
     world.check()  # M1's "b" job caught up on "a": M1 no longer holds it, and its data is purged
     r = world.request([a], m1)
     assert r.status_code == 409, r.text
+
+
+def _fork_like_older_releases(world: World, tmp: Path) -> tuple[str, str]:
+    """The state the per-model derivation left: ``a`` forgotten on M2 only (version 2 = 1 − a), then ``b`` on M1
+    only, derived from M1's own base (version 3 = 1 − b, parent 1), and the purge that followed it (version 1
+    gone, ``a``'s row erased although version 3 — M1's live data — still holds it)."""
+    a, b, _ = POOL
+    m1, m2 = world.model_ids
+    trained = trained_checkpoint()
+    s_ = world.settings
+    with session_scope(s_) as s:
+        dataset = s.get(Dataset, world.dataset_id)
+        v1 = s.execute(select(DatasetVersion).where(DatasetVersion.dataset_id == dataset.id)).scalar_one()
+        rows = {t.external_id: t for t in s.execute(select(Trajectory).where(
+            Trajectory.dataset_id == dataset.id)).scalars()}
+        v2 = register_dataset_version(s, world.store, s_, tenant_id=world.tenant_id, dataset=dataset,
+                                      data=tiny_dataset().without([a]), source_format="native", parent=v1,
+                                      job_id=None, actor="old-release")
+        m2v2 = register_model_version(s, world.store, s_, tenant_id=world.tenant_id, model=s.get(Model, m2),
+                                      checkpoint_dir=trained.path, parent=newest_model_version(s, m2),
+                                      dataset_version=v2, method="finetune", config={}, holdout_ids=(),
+                                      job_id=None, actor="old-release")
+        purge_trajectories(s, world.store, s_, tenant_id=world.tenant_id, dataset=dataset, trajectories=[rows[a]],
+                           new_version=v2, request_id=None, job_id=None, actor="old-release")
+        data3 = tiny_dataset().without([b])
+        v3 = DatasetVersion(tenant_id=world.tenant_id, dataset_id=dataset.id, version=3, parent_version_id=v1.id,
+                            source_format="native", bundle=world.store.put_bundle(data3.save(tmp / "v3")),
+                            fingerprint=data3.fingerprint(), env_id=data3.env_id,
+                            num_trajectories=data3.num_trajectories, num_transitions=data3.num_transitions)
+        s.add(v3)
+        s.flush()
+        register_model_version(s, world.store, s_, tenant_id=world.tenant_id, model=s.get(Model, m1),
+                               checkpoint_dir=trained.path, parent=newest_model_version(s, m1), dataset_version=v3,
+                               method="finetune", config={}, holdout_ids=(), job_id=None, actor="old-release")
+        purge_trajectories(s, world.store, s_, tenant_id=world.tenant_id, dataset=dataset, trajectories=[rows[b]],
+                           new_version=v3, request_id=None, job_id=None, actor="old-release")
+        assert v1.bundle is None and rows[a].status == TrajectoryStatus.DELETED  # the reported damage
+        return m2v2.id, v3.id
+
+
+def test_repair_lineage_rebuilds_one_line_from_a_fork(pg_settings: Settings, tmp_path: Path) -> None:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from worker_harness import ROOT, settings_env
+
+    from service.erasure.repair import repair_lineage
+
+    a, b, c = POOL
+    world = World(pg_settings, 2)  # a database of its own: the command checks every dataset in it
+    m1, m2 = world.model_ids
+    _fork_like_older_releases(world, tmp_path)
+
+    (dry,) = repair_lineage(world.settings, dry_run=True)
+    assert dry.status == "would-repair" and dry.forked_versions == [3]
+    with session_scope(world.settings) as s:  # the dry run wrote nothing
+        assert s.execute(select(func.count()).select_from(DatasetVersion).where(
+            DatasetVersion.dataset_id == world.dataset_id)).scalar_one() == 3
+
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("RFF_")},
+           **settings_env(world.settings)}
+    run = subprocess.run([sys.executable, "-m", "service.serve", "repair-lineage"], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    (report,) = json.loads(run.stdout[:run.stdout.rindex("]") + 1])
+    assert report["status"] == "repaired" and report["forked_versions"] == [3]
+    assert [v["version"] for v in report["new_versions"]] == [4, 5, 6]
+    key_a = trajectory_key(world.settings.secret_key, world.dataset_id, a)
+    assert report["restored_keys"] == [key_a]  # M1 still held it: live again, with its raw ID
+    assert report["purged_versions"] == [2, 3]
+
+    # The reference model now follows the repaired line: one model sits exactly on its content, the other on
+    # the union (it is told it holds more than it does — the safe direction).
+    exact = {r["model_id"]: r["exact"] for r in report["repointed"]}
+    assert sorted(exact.values()) == [False, True]
+    real = {m1: set(IDS) - {b}, m2: set(IDS) - {a}}
+    world.holds = {m: (real[m] if exact[m] else set(IDS)) for m in (m1, m2)}
+    world.line = set(IDS) - {a, b}
+    world.check()
+    assert [r.status for r in repair_lineage(world.settings)] == ["ok"]  # nothing left to repair
+
+    # The issue's continuation works now: "c" everywhere, then "a" on M1 (which really holds it) — no job fails.
+    assert world.request([c], None).status_code == 202
+    world.run_pending()
+    for m in (m1, m2):
+        world.expect_job(m, c)
+    world.check()
+    for traj in (a, b):
+        held_by = [m for m in (m1, m2) if traj in world.holds[m]]
+        for m in held_by:
+            assert world.request([traj], m).status_code == 202
+    world.run_pending()
+    world.holds = {m: set(world.line) for m in (m1, m2)}
+    world.check()
+    assert world.request([a], m1).status_code == 409 and world.request([b], m2).status_code == 409
