@@ -57,7 +57,7 @@ from worker.results import (
 )
 from worker.specs import train_options, unlearn_options
 
-__all__ = ["Outcome", "run_job"]
+__all__ = ["Outcome", "run_claimed", "run_job"]
 
 log = logging.getLogger(__name__)
 
@@ -93,8 +93,13 @@ def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> O
     if claim.action != "run":
         log.info("job %s: %s (%s)", job_id, claim.action, claim.reason)
         return Outcome(claim.action, job_id, claim.reason, retry_in_s=claim.retry_in_s, merged=claim.merged)
-    plan = claim.plan
-    assert plan is not None
+    assert claim.plan is not None
+    return run_claimed(settings, claim.plan)
+
+
+def run_claimed(settings: Settings, plan: RunPlan) -> Outcome:
+    """Run a claimed plan (lease held): compute, write the results or fail, as the module docstring says."""
+    job_id = plan.job_id
     store = ArtifactStore(settings.resolved_artifact_root)
     heartbeat = Heartbeat(settings, plan.group, plan.owner).start()
     recorder = ProgressRecorder(settings, plan.group, plan.owner, heartbeat.lost)

@@ -13,14 +13,13 @@ or finishing is left to it) and fixed in one transaction, then re-enqueued after
   again; otherwise it fails as a poison job (``job-lease-expired``), so a job that kills its worker every time
   does not loop forever.
 
-Each sweep then collects the artifact store's garbage (:func:`service.lineage.collect_garbage`): the blobs a
-committed purge doomed whose writer died before deleting them, and every blob no row references that is older
-than ``gc_min_age_s`` (left by a killed or failed write; the age spares writes in flight).
-
 Each sweep first chains the audit events waiting in the outbox (:func:`service.audit_chainer.chain_all`), the
 safety net for events an API process committed and could not chain (it died). Every recovery appends a
 ``job.recovered`` audit event (``reason``: ``message_lost`` | ``lease_expired``), every
-poisoned job ``job.failed``. :func:`sweep` is a plain function (tests call it directly); ``rff.sweep`` runs it on
+poisoned job ``job.failed``. Last, each sweep collects the artifact store's garbage
+(:func:`service.lineage.collect_garbage`): the blobs a committed purge recorded whose writer died before deleting
+them, and every blob no row references that is older than ``gc_min_age_s`` (left by a killed or failed write; the
+age spares writes in flight). :func:`sweep` is a plain function (tests call it directly); ``rff.sweep`` runs it on
 worker start and on beat's schedule.
 """
 

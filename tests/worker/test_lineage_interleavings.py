@@ -366,3 +366,30 @@ def test_repair_lineage_rebuilds_one_line_from_a_fork(pg_settings: Settings, tmp
     world.holds = {m: set(world.line) for m in (m1, m2)}
     world.check()
     assert world.request([a], m1).status_code == 409 and world.request([b], m2).status_code == 409
+
+
+def test_a_run_whose_line_moved_meanwhile_is_requeued_then_catches_up(sqlite_db: Settings) -> None:
+    """M1's job is claimed on version 1; while it computes, M2's job drops ``b`` (which M1 holds) from the line.
+    M1's result cannot sit on the new head without unlearning ``b``: it writes nothing and is requeued; its next
+    run catches up on ``b``."""
+    from worker.claim import claim_job
+    from worker.runner import run_claimed
+
+    a, b, _ = POOL
+    world = World(sqlite_db, 2)
+    m1, m2 = world.model_ids
+    first = world.request([a], m1).json()["jobs"][0]["id"]
+    second = world.request([b], m2).json()["jobs"][0]["id"]
+    claim = claim_job(world.settings, first, "test-owner")
+    assert claim.action == "run" and claim.plan is not None and set(claim.plan.forget_ids) == {a}
+    assert run_job(world.settings, second).action == "succeeded"
+    world.expect_job(m2, b)
+    outcome = run_claimed(world.settings, claim.plan)
+    assert outcome.action == "requeued" and "left the line" in outcome.reason, outcome
+    with session_scope(world.settings) as s:
+        assert s.get(Job, first).status == JobStatus.PENDING
+    world.check()  # nothing of the stale run was written
+    world.run_pending()
+    world.expect_job(m1, a)
+    assert b not in world.holds[m1]
+    world.check()
