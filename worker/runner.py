@@ -119,9 +119,7 @@ def run_claimed(settings: Settings, plan: RunPlan) -> Outcome:
                 written = write_unlearn_results(settings, store, plan, output, recorder.history)
         _pause_after_commit()
         if written.doomed_blobs:
-            with session_scope(settings) as session:
-                removed = drain_blob_deletions(session, store, job_id=plan.job_id)
-            log.info("job %s: deleted %d purged blob(s) from the artifact store", job_id, len(removed))
+            _delete_purged(settings, store, plan.job_id)
         return _succeeded(plan, written)
     except LeaseLost as exc:
         log.warning("job %s: %s; writing nothing", job_id, exc)
@@ -141,6 +139,17 @@ def run_claimed(settings: Settings, plan: RunPlan) -> Outcome:
         return Outcome("lost", job_id, "failed after the lease was lost; the new holder decides")
     finally:
         heartbeat.stop()
+
+
+def _delete_purged(settings: Settings, store: ArtifactStore, job_id: str) -> None:
+    """Delete the blobs the committed purge recorded; if that fails, the sweeper's next sweep does it."""
+    try:
+        with session_scope(settings) as session:
+            removed = drain_blob_deletions(session, store, job_id=job_id)
+    except Exception:
+        log.exception("job %s: could not delete the purged blobs; the sweeper will", job_id)
+        return
+    log.info("job %s: deleted %d purged blob(s) from the artifact store", job_id, len(removed))
 
 
 def _pause_after_commit() -> None:

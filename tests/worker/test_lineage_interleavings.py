@@ -1,5 +1,6 @@
-"""Models sharing one dataset, unlearned in every order: per-model and "forget everywhere" requests interleaved
-over two and three models, on PostgreSQL and on SQLite, through the real API (intake) and real jobs (the worker's
+"""Models sharing one dataset, unlearned in every order: every sequence of three requests, each per-model or
+"forget everywhere", over two and over three models (up to renaming the models, which start identical), on
+PostgreSQL and on SQLite, through the real API (intake) and real jobs (the worker's
 runner, in this process: claim → rff_core → result transaction).
 
 After every request the test checks what is true on disk against what the SQL log says: each model's live version
@@ -51,11 +52,18 @@ FAST = {"method_config": {"steps": 1}, "audit": False}  # a real unlearning run 
 
 
 def _cases(models: int, steps: int) -> list[tuple[int, tuple[Any, ...]]]:
-    targets = [*range(models), ALL]
-    return [(models, seq) for seq in itertools.product(targets, repeat=steps)]
+    """Every sequence of ``steps`` requests, each to one of the ``models`` or to all, up to renaming the models
+    (they start identical — one checkpoint, one dataset version — so ``(1, 0, all)`` is ``(0, 1, all)``): model
+    ``k`` is asked for only after models ``0 … k−1`` were."""
+    out = []
+    for seq in itertools.product([*range(models), ALL], repeat=steps):
+        named = [t for t in seq if t != ALL]
+        if all(t <= max(named[:i], default=-1) + 1 for i, t in enumerate(named)):
+            out.append((models, seq))
+    return out
 
 
-CASES = _cases(2, 3) + _cases(3, 2)
+CASES = _cases(2, 3) + _cases(3, 3)
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +74,8 @@ def pg_db(pg_template: str, tmp_path_factory: pytest.TempPathFactory) -> Iterato
     admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
     with admin.connect() as conn:
         conn.execute(text(f'CREATE DATABASE "{name}" TEMPLATE "{pg_template}"'))
+        # Many small transactions per case; their durability is not what this module tests.
+        conn.execute(text(f'ALTER DATABASE "{name}" SET synchronous_commit = off'))
     root = tmp_path_factory.mktemp("pg")
     try:
         yield Settings(env="test", data_dir=root / "svc", database_url=PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name,
