@@ -257,15 +257,7 @@ def register_dataset_version(
     extends the line: ``parent`` must be the dataset's newest version and ``data`` a subset of its members (the
     removed ones are purged by the caller). Content equal to the parent's is the parent (nothing new). The digests
     of the blobs stored are added to ``written`` (for the caller's clean-up if its transaction fails)."""
-    with tempfile.TemporaryDirectory(dir=store.root / "tmp") as tmp:
-        if isinstance(data, Path):
-            native_dir, loaded = data, TrajectoryDataset.load(data)
-        else:
-            loaded = data
-            native_dir = _save_native(data, Path(tmp))
-        bundle = store.put_bundle(native_dir)
-    if written is not None:
-        written.update(bundle.values())
+    loaded = TrajectoryDataset.load(data) if isinstance(data, Path) else data
     if parent is not None and parent.dataset_id != dataset.id:
         raise LineageError("the parent version belongs to another dataset")
     if parent is not None:
@@ -275,6 +267,11 @@ def register_dataset_version(
                                f"({getattr(newest, 'version', None)}), not version {parent.version}")
         if parent.fingerprint == loaded.fingerprint() and parent.bundle is not None:
             return parent
+    with tempfile.TemporaryDirectory(dir=store.root / "tmp") as tmp:
+        native_dir = data if isinstance(data, Path) else _save_native(data, Path(tmp))
+        bundle = store.put_bundle(native_dir)
+    if written is not None:
+        written.update(bundle.values())
     number = (session.execute(select(func.max(DatasetVersion.version)).where(
         DatasetVersion.dataset_id == dataset.id)).scalar_one_or_none() or 0) + 1
     version = DatasetVersion(tenant_id=tenant_id, dataset_id=dataset.id, version=number,

@@ -15,11 +15,11 @@ A crash (the child or the whole worker killed) writes nothing either: the lease 
 re-enqueues the job or, after ``max_attempts``, fails it; a crash after the commit leaves the purged blobs to the
 sweeper (``blob_deletions``). A run whose result cannot go on the dataset's line any more (another model's job
 dropped data this model holds, :class:`~service.lineage.LineMoved`) or whose base was superseded is requeued.
+Temporary directories live under the artifact store's ``tmp/`` and are removed on every path that returns.
 
 ``RFF_TEST_PAUSE_AFTER_COMMIT`` (a file path; tests only) makes the child create that file right after a
 successful result commit and wait there, so a test can SIGKILL the worker between the commit and the blob
-deletion. Temporary directories live under the artifact store's
-``tmp/`` and are removed on every path that returns.
+deletion.
 
 Torch is imported here only through ``rff_core.jobs``, inside :func:`_compute_unlearn` / :func:`_compute_train`,
 i.e. in the child that runs the job.

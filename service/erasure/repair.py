@@ -48,6 +48,7 @@ from service.audit_log import append_event
 from service.db import session_scope
 from service.lineage import (
     drain_blob_deletions,
+    is_member,
     materialize_dataset_version,
     referenced_blobs,
     schedule_blob_deletions,
@@ -107,15 +108,14 @@ def _ids(store: ArtifactStore, version: DatasetVersion) -> set[str]:
 def _problems(session: Session, store: ArtifactStore, settings: Settings, versions: list[DatasetVersion]
               ) -> tuple[list[int], list[int]]:
     forked = [v.version for prev, v in itertools.pairwise(versions) if v.parent_version_id != prev.id]
-    numbers = {v.id: v.version for v in versions}
+    numbers = version_numbers(session, versions[0].dataset_id)
     rows = list(session.execute(select(Trajectory).where(Trajectory.dataset_id == versions[0].dataset_id)).scalars())
     mismatched = []
     for v in versions:
         if v.bundle is None:
             continue
         held = {trajectory_key(settings.secret_key, v.dataset_id, i) for i in _ids(store, v)}
-        by_number = {t.id_key for t in rows if numbers[t.added_in_version_id] <= v.version and (
-            t.deleted_in_version_id is None or numbers[t.deleted_in_version_id] > v.version)}
+        by_number = {t.id_key for t in rows if is_member(t, v, numbers)}
         if held != by_number:
             mismatched.append(v.version)
     return forked, mismatched
@@ -194,11 +194,11 @@ def _repair_dataset(session: Session, store: ArtifactStore, settings: Settings, 
 
         # The union, rebuilt from the consumers' bundles in dataset order and checked against the rows.
         episodes = {}
+        hashes = {t.id_key: t.content_sha256 for t in rows}
         for data in loaded.values():
             for traj_id in data.ids:
                 episodes.setdefault(traj_id, data.episode(traj_id))
-                if data.content_hash(traj_id) != next(t.content_sha256 for t in rows
-                                                      if t.id_key == trajectory_key(secret, dataset.id, traj_id)):
+                if data.content_hash(traj_id) != hashes.get(trajectory_key(secret, dataset.id, traj_id)):
                     raise RuntimeError(f"dataset {dataset.id}: a bundle's trajectory does not match its row's "
                                        "content hash; not repairing")
         first = next(iter(loaded.values()))

@@ -179,3 +179,30 @@ def test_registering_trajectories_refreshes_the_planners_statistics(pg_settings,
             "SELECT s.last_analyze, c.reltuples FROM pg_stat_user_tables s JOIN pg_class c ON c.oid = s.relid "
             "WHERE s.relname = 'trajectories'")).one()
     assert analyzed is not None and rows == 6
+
+
+def test_a_derived_version_extends_the_newest_version_only(pg_settings, world) -> None:  # type: ignore[no-untyped-def]
+    """Two derivations from version 1 would fork the line (what per-model derivation did): the second is refused,
+    and content equal to the newest version's is the newest version itself."""
+    store, (tenant_id, ds_id, v1_id) = world
+    full = _dataset().with_name("drives")
+    with session_scope(pg_settings) as s:
+        ds, v1 = s.get(Dataset, ds_id), s.get(lineage.DatasetVersion, v1_id)
+        v2 = lineage.register_dataset_version(s, store, pg_settings, tenant_id=tenant_id, dataset=ds,
+                                              data=full.without(["user-1"]), source_format="derived", parent=v1,
+                                              job_id=None, actor="job:a")
+        with pytest.raises(lineage.LineageError, match=r"extends the line's newest version \(2\), not version 1"):
+            lineage.register_dataset_version(s, store, pg_settings, tenant_id=tenant_id, dataset=ds,
+                                             data=full.without(["user-2"]), source_format="derived", parent=v1,
+                                             job_id=None, actor="job:b")
+        same = lineage.register_dataset_version(s, store, pg_settings, tenant_id=tenant_id, dataset=ds,
+                                                data=full.without(["user-1"]), source_format="derived", parent=v2,
+                                                job_id=None, actor="job:b")
+        assert same.id == v2.id
+        assert lineage.newest_dataset_version(s, ds_id).id == v2.id
+        # the row of user-1 left the line at version 2: a model still on version 1 would have to catch up on it
+        row = next(t for t in lineage.dataset_version_members(s, v1) if t.external_id == "user-1")
+        row.deleted_in_version_id = v2.id
+        s.flush()
+        assert [t.external_id for t in lineage.left_line(s, v1)] == ["user-1"]
+        assert lineage.left_line(s, v2) == []

@@ -147,7 +147,9 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert s.get(ModelVersion, v1.id).bundle == {}
             live_blobs = set(dv2.bundle.values()) | set(v2.bundle.values())
             purged_blobs = (old_dataset_blobs | old_model_blobs) - live_blobs
-            assert purged_blobs and not purged_blobs & store_blobs(settings)
+            # deleted right after the commit, by the same delivery (which may still be at it)
+            assert purged_blobs and wait_for(lambda: not purged_blobs & store_blobs(settings), timeout=30,
+                                             what="the purged blobs to be deleted", on_timeout=worker.log_tail)
             assert live_blobs <= store_blobs(settings)
             assert store_blobs(settings) - blobs_before <= live_blobs
             # evidence
