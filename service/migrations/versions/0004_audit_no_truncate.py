@@ -11,7 +11,7 @@ optimisation", which SQLite skips on a table with a DELETE trigger, so 0001's ro
 (tests/service/test_audit_guards.py proves both).
 
 Revision ID: 0004
-Revises: 0002
+Revises: 0003
 Create Date: 2026-12-22 05:00:00.000000
 """
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 from alembic import op
 
 revision = '0004'
-down_revision = '0002'
+down_revision = '0003'
 branch_labels = None
 depends_on = None
 
