@@ -17,8 +17,16 @@ import numpy as np
 import torch
 
 from rff_core.agents.checkpoint import checkpoint_config, checkpoint_step, load_agent
-from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig, grad_norm_for
-from rff_core.agents.training import CHECKPOINT_DIR, RUN_FILE, TrainingResult, build_agent, train, truncate_jsonl
+from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig
+from rff_core.agents.training import (
+    CHECKPOINT_DIR,
+    RUN_FILE,
+    TrainingResult,
+    build_agent,
+    reference_config,
+    train,
+    truncate_jsonl,
+)
 from rff_core.data.dataset import HoldoutStrategy, TrajectoryDataset
 from rff_core.envs import TaskReturnRange, get_suite
 from rff_core.evaluation import EvaluationResult, evaluate_policy
@@ -77,11 +85,8 @@ def parse_overrides(pairs: list[str]) -> tuple[tuple[str, Any], ...]:
 
 def config_for_dataset(dataset: TrajectoryDataset, overrides: tuple[tuple[str, Any], ...] = ()) -> DiffusionQLConfig:
     """Diffusion-QL config sized for ``dataset`` with the reference's per-task gradient clip."""
-    suite = get_suite(dataset.env_id)
-    kind = str(dataset.metadata.get("kind", "medium-expert"))
-    config = DiffusionQLConfig(
-        state_dim=dataset.obs_dim, action_dim=dataset.act_dim, grad_norm=grad_norm_for(suite.name, kind)
-    )
+    get_suite(dataset.env_id)  # an unknown env fails here, loudly
+    config = reference_config(dataset)
     known = set(config.to_dict())
     bad = [k for k, _ in overrides if k not in known]
     if bad:

@@ -24,12 +24,13 @@ import torch
 from tqdm.auto import tqdm
 
 from rff_core.agents.checkpoint import load_agent, save_agent
-from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig, UpdateMetrics
+from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig, UpdateMetrics, grad_norm_for
 from rff_core.data.dataset import TrajectoryDataset
 from rff_core.data.normalizer import ObservationNormalizer
 from rff_core.data.sampler import TransitionSampler
+from rff_core.envs import get_suite
 
-__all__ = ["TrainingResult", "build_agent", "train", "truncate_jsonl"]
+__all__ = ["TrainingResult", "build_agent", "reference_config", "train", "truncate_jsonl"]
 
 CHECKPOINT_DIR = "checkpoint"
 METRICS_FILE = "metrics.jsonl"
@@ -48,6 +49,25 @@ class TrainingResult:
     final_metrics: dict[str, float]
 
 
+def reference_config(dataset: TrajectoryDataset, **overrides: Any) -> DiffusionQLConfig:
+    """The config the reference would use for ``dataset``: sized for it, with the per-task gradient clip.
+
+    The clip comes from :func:`grad_norm_for` (suite, dataset ``kind`` in the metadata, default
+    ``medium-expert``); every other locomotion value of the reference's table (lr 3e-4, η 1, no
+    max-Q backup, no reward tuning) is already the class default. A dataset of an env that is not one of
+    our suites (toy data in tests) keeps the class default clip. ``overrides`` win.
+    """
+    values: dict[str, Any] = {}
+    try:
+        suite = get_suite(dataset.env_id)
+    except ValueError:
+        suite = None
+    if suite is not None:
+        values["grad_norm"] = grad_norm_for(suite.name, str(dataset.metadata.get("kind", "medium-expert")))
+    values.update(overrides)
+    return DiffusionQLConfig(state_dim=dataset.obs_dim, action_dim=dataset.act_dim, **values)
+
+
 def build_agent(
     dataset: TrajectoryDataset,
     config: DiffusionQLConfig | None = None,
@@ -56,9 +76,12 @@ def build_agent(
     device: str | torch.device | None = "auto",
     **overrides: Any,
 ) -> DiffusionQL:
-    """A fresh agent sized for ``dataset``, with its observation normaliser fitted on it if configured."""
+    """A fresh agent sized for ``dataset``, with its observation normaliser fitted on it if configured.
+
+    Without ``config`` it gets :func:`reference_config` (the task's gradient clip), as ``rff train`` does.
+    """
     if config is None:
-        config = DiffusionQLConfig(state_dim=dataset.obs_dim, action_dim=dataset.act_dim, **overrides)
+        config = reference_config(dataset, **overrides)
     elif overrides:
         config = replace(config, **overrides)
     if (config.state_dim, config.action_dim) != (dataset.obs_dim, dataset.act_dim):
