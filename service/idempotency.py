@@ -43,8 +43,8 @@ from service.problems import PROBLEM_JSON, ProblemError
 from service.security import canonical_json
 from service.settings import Settings
 
-__all__ = ["HEADER", "MAX_KEY_LENGTH", "STALE_CLAIM_S", "StoredResponse", "claim", "claim_many", "fingerprint",
-           "parse_key", "record", "record_many_statement", "release"]
+__all__ = ["HEADER", "KEY_SCHEMA", "MAX_KEY_LENGTH", "STALE_CLAIM_S", "StoredResponse", "claim", "claim_many",
+           "fingerprint", "parse_key", "record", "record_many_statement", "release"]
 
 HEADER = "Idempotency-Key"
 MAX_KEY_LENGTH = 255
@@ -65,6 +65,8 @@ class StoredResponse:
 
 
 _VISIBLE_ASCII = re.compile(r"[\x21-\x7e]+")
+KEY_SCHEMA = {"type": "string", "minLength": 1, "maxLength": MAX_KEY_LENGTH, "pattern": r"^[\x21-\x7e]+$"}
+"""The header's JSON schema: 1 to 255 visible ASCII characters (what :func:`parse_key` accepts, unquoted)."""
 
 
 def parse_key(raw: str | None) -> str | None:

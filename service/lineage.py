@@ -29,13 +29,16 @@ import contextlib
 import functools
 import io
 import json
+import lzma
 import os
 import shutil
 import struct
 import tarfile
 import tempfile
 import threading
+import tokenize
 import zipfile
+import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,7 +194,11 @@ def import_dataset_file(path: Path, fmt: str, name: str, *, max_bytes: int = 1 <
             return _import_minari(root, name)
     except LineageError as exc:
         raise DatasetImportError(str(exc)) from exc
-    except (DatasetError, OSError, KeyError, ValueError, TypeError) as exc:
+    except (DatasetError, OSError, KeyError, ValueError, TypeError, EOFError, NotImplementedError, RuntimeError,
+            zipfile.BadZipFile, zlib.error, lzma.LZMAError, struct.error, tokenize.TokenError) as exc:
+        # A corrupt file fails in its container's own way: zipfile (an .npz is a zip; a mangled header names a
+        # compression it does not implement, or an encrypted member: RuntimeError), zlib / lzma (its members are
+        # compressed), a truncated stream (EOFError, struct), a mangled .npy header (numpy tokenizes it).
         raise DatasetImportError(f"cannot read the upload as {fmt}: {exc}") from exc
 
 

@@ -8,12 +8,15 @@ Plain HTTP errors without a more specific meaning (an unknown route, a wrong met
 with the status phrase as title, as RFC 9457 §4.2.1 says.
 
 Route code raises :class:`ProblemError`; the handlers installed by :func:`install_problem_handlers` turn it,
-Starlette's ``HTTPException``, FastAPI's validation errors and any unhandled exception into problems.
+Starlette's ``HTTPException``, FastAPI's validation errors (and its 400 for a body it could not parse), a
+database outage and a storage that refuses writes (503), and any unhandled exception into problems.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 import uuid
 from collections.abc import Mapping, Sequence
 from http import HTTPStatus
@@ -78,6 +81,9 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "certificate-not-issued": ("Certificate not issued yet",
                                "The deletion certificate is written when the request's job succeeds."),
     "service-unavailable": ("Service unavailable", "A dependency (database or broker) is not reachable."),
+    "storage-unavailable": ("Artifact store unavailable",
+                            "The artifact store refused a write (read-only, full, or not permitted); nothing of the "
+                            "request was stored or recorded. Retry later."),
     "internal-error": ("Internal server error",
                        "An unexpected error; it was logged under 'request_id'. Retrying may help."),
     # What a job can end with (stored in the job's ``error`` by the worker, served by GET /v1/jobs/{id}).
@@ -168,10 +174,11 @@ def validation_problem(errors: Sequence[Mapping[str, Any]], instance: str) -> JS
     json_errors = [e for e in errors if e.get("type") == "json_invalid"]
     if json_errors:
         err = json_errors[0]
-        pos = err.get("loc", ("body", "?"))[-1]
+        loc = tuple(err.get("loc", ("body",)))
         reason = (err.get("ctx") or {}).get("error", "invalid JSON")
+        where = f" at character {loc[-1]}" if len(loc) > 1 else ""
         return problem_response(400, type_=problem_type_uri("malformed-json"), title=PROBLEM_TYPES["malformed-json"][0],
-                                detail=f"The request body is not valid JSON: {reason} at character {pos}.",
+                                detail=f"The request body is not valid JSON: {reason}{where}.",
                                 instance=instance, errors=described)
     parts = [f"{d['field'] or d['location']}: {d['message']}" for d in described]
     noun = "field is" if len(described) == 1 else "fields are"
@@ -191,8 +198,37 @@ async def _problem_error_handler(request: Request, exc: Exception) -> JSONRespon
                         headers=exc.headers)
 
 
+_BODY_PARSE_FAILED = "There was an error parsing the body"  # FastAPI's 400 for a JSON body json.loads raised on
+
+
+def _unparsable_reason(cause: BaseException | None) -> str:
+    if isinstance(cause, RecursionError):
+        return "it nests arrays and objects too deeply"
+    if isinstance(cause, UnicodeDecodeError):
+        return f"it is not UTF-8 ({cause.reason})"
+    return "it cannot be parsed"
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app answers on this path (Starlette's 405 names only the first route's)."""
+    methods: set[str] = set()
+    routes = [*getattr(request.app.state, "problem_routes", ()), *request.app.router.routes]
+    for route in routes:
+        regex, route_methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
+        if regex is not None and route_methods and regex.match(request.url.path):
+            methods |= set(route_methods)
+    return sorted(methods)
+
+
 async def _http_exception_handler(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 400 and exc.detail == _BODY_PARSE_FAILED:
+        reason = _unparsable_reason(exc.__cause__)
+        return problem_response(400, type_=problem_type_uri("malformed-json"),
+                                title=PROBLEM_TYPES["malformed-json"][0],
+                                detail=f"The request body is not valid JSON: {reason}.", instance=_instance(request),
+                                errors=[{"location": ["body"], "field": "", "message": reason,
+                                         "type": "json_invalid"}])
     if isinstance(exc, ContentTooLarge):
         return problem_response(413, type_=problem_type_uri("content-too-large"),
                                 title=PROBLEM_TYPES["content-too-large"][0], detail=str(exc.detail),
@@ -203,7 +239,8 @@ async def _http_exception_handler(request: Request, exc: Exception) -> JSONRespo
     if status == 404:
         detail = detail or f"No route matches {request.method} {request.url.path}."
     elif status == 405:
-        allowed = (exc.headers or {}).get("Allow", "")
+        allowed = ", ".join(_allowed_methods(request)) or (exc.headers or {}).get("Allow", "")
+        exc.headers = {**(exc.headers or {}), "Allow": allowed}
         detail = detail or f"{request.method} is not allowed on {request.url.path}" + (
             f"; allowed: {allowed}." if allowed else ".")
     elif status == 413:
@@ -225,6 +262,24 @@ async def _database_unavailable_handler(request: Request, exc: Exception) -> JSO
                             headers={"Retry-After": "5"})
 
 
+_STORAGE_REFUSALS = frozenset({errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT})
+"""The errnos of a filesystem that refuses to store (not of a bug, such as a missing file)."""
+
+
+async def _os_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    # The API writes files only to the artifact store (uploads staged there, bundles stored there); every write
+    # is before the database commit, so a refused write leaves nothing behind but what the GC collects.
+    assert isinstance(exc, OSError)
+    if exc.errno not in _STORAGE_REFUSALS:
+        return await _unhandled_handler(request, exc)
+    log.error("artifact store refused a write on %s %s: %s", request.method, request.url.path, exc)
+    return problem_response(503, type_=problem_type_uri("storage-unavailable"),
+                            title=PROBLEM_TYPES["storage-unavailable"][0],
+                            detail=f"The artifact store cannot be written ({os.strerror(exc.errno or 0)}); nothing "
+                                   "of this request was stored. Retry later.",
+                            instance=_instance(request), headers={"Retry-After": "30"})
+
+
 async def _unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
     request_id = str(uuid.uuid4())
     log.error("unhandled error %s on %s %s", request_id, request.method, request.url.path, exc_info=exc)
@@ -234,10 +289,15 @@ async def _unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
                             instance=_instance(request), request_id=request_id)
 
 
-def install_problem_handlers(app: FastAPI) -> None:
-    """Route every error class through problem+json (the ``Exception`` handler also covers Starlette's 500)."""
+def install_problem_handlers(app: FastAPI, routes: Sequence[Any] = ()) -> None:
+    """Route every error class through problem+json (the ``Exception`` handler also covers Starlette's 500).
+
+    ``routes``: the app's routes with their full paths (FastAPI nests included routers), for a 405's ``Allow``.
+    """
+    app.state.problem_routes = list(routes)
     app.add_exception_handler(ProblemError, _problem_error_handler)
     app.add_exception_handler(StarletteHTTPException, _http_exception_handler)
     app.add_exception_handler(RequestValidationError, _validation_handler)
     app.add_exception_handler(OperationalError, _database_unavailable_handler)
+    app.add_exception_handler(OSError, _os_error_handler)
     app.add_exception_handler(Exception, _unhandled_handler)

@@ -32,15 +32,17 @@ from fastapi.dependencies.models import Dependant
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 
+from service import idempotency
 from service.api.auth_cache import AuthCache
-from service.api.common import enqueue_committed
+from service.api.common import ERROR_DESCRIPTIONS, enqueue_committed
 from service.api.deps import SECURITY_SCHEMES, AppState
 from service.api.gc_tuning import tune_gc
 from service.api.intake import Accepted, Intake, accept_batch, newly_accepted
 from service.api.json_body import openapi_request_body
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
-from service.api.pagination import PageTokenCodec
+from service.api.pagination import MAX_PAGE_TOKEN_CHARS, PAGE_TOKEN_PATTERN, PageTokenCodec
 from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
+from service.api.url_text import UrlTextMiddleware
 from service.audit_chainer import AuditChainer
 from service.batching import BatchRunner
 from service.db import dispose_engines
@@ -82,6 +84,7 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     _declare_security(doc)
     _declare_json_bodies(doc)
+    _declare_error_responses(doc)
     problem_ref = {"$ref": "#/components/schemas/ProblemDetails"}
     for operations in doc.get("paths", {}).values():
         for operation in operations.values():
@@ -139,6 +142,39 @@ def _declare_json_bodies(doc: dict[str, Any]) -> None:
                 operation["requestBody"] = body
 
 
+def _error_codes(operation: dict[str, Any]) -> set[int]:
+    """The error statuses any operation of this shape can answer, whatever its route declares."""
+    parameters = operation.get("parameters", [])
+    codes: set[int] = set()
+    if parameters or "requestBody" in operation:
+        codes.add(422)  # a field or parameter out of its schema (a NUL in a path or query parameter too)
+    if "requestBody" in operation:
+        codes |= {400, 413}  # a body that is not JSON (or not multipart); a body past the limit
+    if any(p.get("in") == "header" or p.get("name") == "page_token" for p in parameters):
+        codes.add(400)  # a malformed Idempotency-Key; a page token not issued by the service
+    if "security" in operation:
+        codes |= {401, 403, 503}  # the key is checked against the database
+    return codes
+
+
+def _declare_error_responses(doc: dict[str, Any]) -> None:
+    """Every error status an operation can answer in its ``responses`` (beside what its route declares), and the
+    shapes the routes check by hand: the ``Idempotency-Key`` header's (:func:`service.idempotency.parse_key`) and a
+    page token's (:class:`service.api.pagination.PageTokenCodec`; 400 when it is not one, so not FastAPI's 422)."""
+    for operations in doc.get("paths", {}).values():
+        for operation in operations.values():
+            responses = operation.setdefault("responses", {})
+            for code in _error_codes(operation):
+                responses.setdefault(str(code), {"description": ERROR_DESCRIPTIONS[code]})
+            operation["responses"] = dict(sorted(responses.items()))
+            for parameter in operation.get("parameters", []):
+                if parameter.get("in") == "header" and parameter.get("name") == idempotency.HEADER:
+                    parameter["schema"] = dict(idempotency.KEY_SCHEMA)
+                elif parameter.get("in") == "query" and parameter.get("name") == "page_token":
+                    parameter["schema"] = {"type": "string", "maxLength": MAX_PAGE_TOKEN_CHARS,
+                                           "pattern": PAGE_TOKEN_PATTERN}
+
+
 def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = None) -> FastAPI:
     """A new app for ``settings`` (default: the environment's), sending jobs with ``enqueue``."""
     settings = settings or get_settings()
@@ -188,12 +224,13 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
     state = app.state.rff = AppState(settings=settings, enqueue=send, metrics=metrics,
                                      codec=PageTokenCodec(settings.secret_key), intake=intake,
                                      auth_cache=AuthCache(settings.auth_cache_s))
-    install_problem_handlers(app)
+    install_problem_handlers(app, _api_routes())
 
     for router in _ROUTERS:
         app.include_router(router)
 
     # Added inner to outer: metrics sees every answer, the 413s of the body limit included.
+    app.add_middleware(UrlTextMiddleware, routes=_api_routes())
     app.add_middleware(BodyLimitMiddleware, default_limit=settings.max_request_bytes,
                        upload_limit=settings.max_upload_bytes + MULTIPART_OVERHEAD, upload_routes=UPLOAD_ROUTES)
     app.add_middleware(MetricsMiddleware, metrics=metrics)

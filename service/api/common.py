@@ -37,6 +37,7 @@ from service.models import (
 from service.problems import ProblemError
 
 __all__ = [
+    "ERROR_DESCRIPTIONS",
     "JobRow",
     "dataset_out",
     "dataset_version_out",
@@ -54,7 +55,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 Row = TypeVar("Row")
 
-_DESCRIPTIONS = {
+ERROR_DESCRIPTIONS = {
     400: "Malformed request (bad JSON, bad header or page token)",
     401: "Missing, malformed, unknown or revoked API key",
     403: "The API key lacks the required scope",
@@ -63,13 +64,13 @@ _DESCRIPTIONS = {
     410: "The resource was deleted",
     413: "Request body too large",
     422: "Validation failed (the problem lists each field)",
-    503: "A dependency is unavailable",
+    503: "A dependency is unavailable (the database, the broker, or the artifact store for writes)",
 }
 
 
 def problems(*codes: int) -> dict[int | str, dict[str, Any]]:
     """``responses=`` entries documenting problem+json answers (the media type is fixed up in app.openapi)."""
-    return {code: {"model": ProblemDetails, "description": _DESCRIPTIONS.get(code, "Error")} for code in codes}
+    return {code: {"model": ProblemDetails, "description": ERROR_DESCRIPTIONS.get(code, "Error")} for code in codes}
 
 
 def get_owned(session: Session, model: type[Row], row_id: str, tenant_id: str, what: str) -> Row:

@@ -7,7 +7,8 @@ validates the bytes with pydantic's JSON parser in one call (``model_validate_js
 ``RequestValidationError`` FastAPI would raise, so the answer is the same problem detail:
 
 * no body: ``missing`` at ``("body",)``;
-* a body that is not JSON: ``json_invalid`` at ``("body", <character position>)``, with ``json``'s reason;
+* a body that is not JSON: ``json_invalid`` at ``("body", <character position>)``, with ``json``'s reason (not
+  UTF-8, or nested too deeply for the parser: a 400 too, not the ``RecursionError`` ``json.loads`` raises);
 * each invalid field at ``("body", <field>, ...)``, its message in JSON's words where pydantic's JSON mode has
   its own ("Input should be a valid array", where the dict's validation says "list").
 
@@ -71,9 +72,19 @@ async def json_body(request: Request, model: type[M]) -> M:
     try:
         parsed = json.loads(raw)
     except json.JSONDecodeError as exc:
-        raise RequestValidationError([{"type": "json_invalid", "loc": ("body", exc.pos), "msg": "JSON decode error",
-                                       "input": {}, "ctx": {"error": exc.msg}}], body=raw) from None
+        raise _not_json(exc.msg, exc.pos, raw) from None
+    except UnicodeDecodeError as exc:
+        raise _not_json(f"it is not UTF-8 ({exc.reason})", exc.start, raw) from None
+    except RecursionError:
+        raise _not_json("it nests arrays and objects too deeply", None, raw) from None
     return _validated(model, parsed, raw)
+
+
+def _not_json(reason: str, pos: int | None, raw: bytes) -> RequestValidationError:
+    """FastAPI's error for a body that is not JSON (``pos`` None: no one character is at fault)."""
+    loc = ("body",) if pos is None else ("body", pos)
+    return RequestValidationError([{"type": "json_invalid", "loc": loc, "msg": "JSON decode error", "input": {},
+                                    "ctx": {"error": reason}}], body=raw)
 
 
 def _validated(model: type[M], value: Any, raw: bytes) -> M:

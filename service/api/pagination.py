@@ -26,7 +26,7 @@ from service.problems import ProblemError
 from service.security import canonical_json
 from service.settings import Settings
 
-__all__ = ["Page", "PageTokenCodec", "effective_page_size", "paginate"]
+__all__ = ["MAX_PAGE_TOKEN_CHARS", "PAGE_TOKEN_PATTERN", "Page", "PageTokenCodec", "effective_page_size", "paginate"]
 
 T = TypeVar("T")
 _SIG_BYTES = 16
@@ -38,6 +38,12 @@ def _b64(data: bytes) -> str:
 
 def _unb64(text: str) -> bytes:
     return base64.urlsafe_b64decode(text + "=" * (-len(text) % 4))
+
+
+MAX_PAGE_TOKEN_CHARS = 2048
+PAGE_TOKEN_PATTERN = r"^([A-Za-z0-9_-]+\.[A-Za-z0-9_-]+)?$"
+"""The shape of a page token (payload and signature, base64url, joined by a dot; empty: the first page). A token
+of this shape is still refused (400) unless this service signed it for this listing."""
 
 
 def _encode_value(value: Any) -> Any:
@@ -77,7 +83,7 @@ class PageTokenCodec:
 
     def decode(self, scope: Sequence[Any], token: str, arity: int) -> list[Any]:
         """The sort key in ``token``; raises a 400 problem when it is malformed, forged or from another listing."""
-        if len(token) > 2048 or token.count(".") != 1:
+        if len(token) > MAX_PAGE_TOKEN_CHARS or token.count(".") != 1:
             raise _invalid("not a token issued by this service")
         body, sig = token.split(".")
         try:

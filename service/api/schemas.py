@@ -6,14 +6,28 @@ string, list and free-form object. Deleted trajectories appear only by their key
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
-from typing import Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    GetCoreSchemaHandler,
+    GetJsonSchemaHandler,
+    StringConstraints,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+from pydantic.json_schema import JsonSchemaValue
+from pydantic_core import CoreSchema, core_schema
 
 from service.security import SCOPES, canonical_json
 
 __all__ = [
+    "STORABLE_PATTERN",
     "UNLEARNING_METHODS",
     "AliasMoveIn",
     "AliasMoveOut",
@@ -46,8 +60,10 @@ __all__ = [
     "ProblemDetails",
     "ProblemTypeOut",
     "Selector",
+    "StoredStr",
     "TrainRequest",
     "TrajectoryOut",
+    "unstorable",
 ]
 
 T = TypeVar("T")
@@ -63,6 +79,53 @@ MAX_CONFIG_BYTES = 16 * 1024
 MAX_CONFIG_DEPTH = 6
 MAX_REASON_CHARS = 2000
 MAX_TRAJECTORY_ID_CHARS = 500  # the width of trajectories.external_id
+MAX_TASK_INDEX = 2**31 - 1  # trajectories.task is a 32-bit INTEGER
+
+STORABLE_PATTERN = r"^[^\x00]*$"
+"""What every text field the service stores matches: no NUL (PostgreSQL text cannot hold one). Nor may it hold
+an unpaired UTF-16 surrogate (``"\\ud800"`` is valid JSON but not Unicode, and cannot be encoded to UTF-8); a JSON
+schema string is Unicode by definition, so the pattern need not say so."""
+_UNSTORABLE = re.compile("[\x00\ud800-\udfff]")
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
+def unstorable(value: str, *, nul_allowed: bool = False) -> str | None:
+    """Why ``value`` cannot be stored as text (``"a NUL character at position 3"``), or None if it can
+    (``nul_allowed``: inside a JSON column, where a NUL is stored escaped)."""
+    found = (_SURROGATE if nul_allowed else _UNSTORABLE).search(value)
+    if found is None:
+        return None
+    what = "a NUL character" if found.group() == "\x00" else "an unpaired surrogate code point"
+    return f"{what} at position {found.start()}"
+
+
+def _storable(value: str) -> str:
+    reason = unstorable(value)
+    if reason is not None:
+        raise ValueError(f"must not contain {reason}")
+    return value
+
+
+class _Storable:
+    """``Annotated`` marker: the string must be storable text (:data:`STORABLE_PATTERN`), checked with a message
+    naming the character, and declared as that pattern in the JSON schema (unless the field has its own)."""
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> CoreSchema:
+        return core_schema.no_info_after_validator_function(_storable, handler(source))
+
+    def __get_pydantic_json_schema__(self, schema: CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        out = handler(schema)
+        out.setdefault("pattern", STORABLE_PATTERN)
+        return out
+
+
+StoredStr = Annotated[str, _Storable()]
+"""A request string that is stored or compared in the database: no NUL, no unpaired surrogate."""
+TrajectoryId = Annotated[str, StringConstraints(min_length=1, max_length=MAX_TRAJECTORY_ID_CHARS), _Storable()]
+TaskIndex = Annotated[int, WithJsonSchema({"type": "integer", "minimum": 0, "maximum": MAX_TASK_INDEX})]
+"""A task index (range checked by :class:`Selector`, whose message names it, rather than per union member)."""
+_TASK_LIST_SCHEMA = {"type": "array", "minItems": 1, "maxItems": 1000,
+                     "items": {"type": "integer", "minimum": 0, "maximum": MAX_TASK_INDEX}}
 
 
 def _depth(value: Any) -> int:
@@ -73,17 +136,38 @@ def _depth(value: Any) -> int:
     return 0
 
 
+def _unstorable_text(value: Any, path: str) -> str | None:
+    """Where a free-form JSON value holds a string (or key) that is not Unicode text, and why."""
+    if isinstance(value, str):
+        reason = unstorable(value, nul_allowed=True)
+        return None if reason is None else f"{path}: {reason}"
+    if isinstance(value, dict):
+        for key, item in value.items():
+            found = _unstorable_text(key, f"{path} (a key)") or _unstorable_text(item, f"{path}.{key}")
+            if found:
+                return found
+    if isinstance(value, list):
+        for i, item in enumerate(value):
+            found = _unstorable_text(item, f"{path}[{i}]")
+            if found:
+                return found
+    return None
+
+
 def _bounded_object(value: dict[str, Any] | None, what: str) -> dict[str, Any] | None:
     if value is None:
         return None
+    if _depth(value) > MAX_CONFIG_DEPTH:
+        raise ValueError(f"{what} nests deeper than {MAX_CONFIG_DEPTH} levels")
+    bad = _unstorable_text(value, what)
+    if bad is not None:
+        raise ValueError(f"text must not contain unpaired surrogates; {bad}")
     try:
         size = len(canonical_json(value))
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{what} must be plain JSON (finite numbers, strings, lists, objects)") from exc
     if size > MAX_CONFIG_BYTES:
         raise ValueError(f"{what} is {size} bytes of JSON; the maximum is {MAX_CONFIG_BYTES}")
-    if _depth(value) > MAX_CONFIG_DEPTH:
-        raise ValueError(f"{what} nests deeper than {MAX_CONFIG_DEPTH} levels")
     return value
 
 
@@ -127,7 +211,7 @@ class Health(BaseModel):
 
 # ---------------------------------------------------------------------------------------------- api keys
 class ApiKeyCreate(_Strict):
-    name: str = Field(min_length=1, max_length=200)
+    name: StoredStr = Field(min_length=1, max_length=200)
     scopes: list[Scope] = Field(min_length=1, max_length=len(SCOPES))
 
 
@@ -238,7 +322,7 @@ class ModelDetail(ModelOut):
 
 
 class TrainRequest(_Strict):
-    dataset_version_id: str = Field(min_length=1, max_length=36)
+    dataset_version_id: StoredStr = Field(min_length=1, max_length=36)
     steps: int = Field(ge=1, le=10_000_000, description="Gradient steps of Diffusion-QL.")
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     agent_overrides: dict[str, Any] = Field(default_factory=dict,
@@ -251,7 +335,7 @@ class TrainRequest(_Strict):
 
 
 class AliasMoveIn(_Strict):
-    version_id: str = Field(min_length=1, max_length=36)
+    version_id: StoredStr = Field(min_length=1, max_length=36)
 
 
 class AliasOut(BaseModel):
@@ -279,13 +363,17 @@ class AliasesOut(BaseModel):
 class Selector(_Strict):
     """Behaviour to forget instead of named IDs: every live trajectory of these tasks."""
 
-    task: int | list[int] = Field(description="A task index, or a list of them (any of).")
+    task: TaskIndex | Annotated[list[int], WithJsonSchema(_TASK_LIST_SCHEMA)] = Field(
+        description="A task index, or a list of them (any of).")
 
     @field_validator("task")
     @classmethod
     def _tasks(cls, value: int | list[int]) -> int | list[int]:
         if isinstance(value, list) and not 1 <= len(value) <= 1000:
             raise ValueError("task lists must hold 1 to 1000 task indices")
+        bad = [t for t in (value if isinstance(value, list) else [value]) if not 0 <= t <= MAX_TASK_INDEX]
+        if bad:
+            raise ValueError(f"task indices must be 0 to {MAX_TASK_INDEX}; got {bad[:5]}")
         return value
 
     def tasks(self) -> list[int]:
@@ -293,28 +381,25 @@ class Selector(_Strict):
 
 
 class DeletionRequestCreate(_Strict):
-    trajectory_ids: list[str] | None = Field(default=None, min_length=1,
-                                             description="IDs to forget (exactly one of trajectory_ids, selector).")
+    # Exactly one of trajectory_ids and selector (absent and null are the same), as the schema says too.
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"oneOf": [
+        {"required": ["trajectory_ids"], "properties": {"trajectory_ids": {"type": "array"}}},
+        {"required": ["selector"], "properties": {"selector": {"type": "object"}}},
+    ]})
+
+    trajectory_ids: list[TrajectoryId] | None = Field(
+        default=None, min_length=1, description="IDs to forget (exactly one of trajectory_ids, selector).")
     selector: Selector | None = None
-    reason: str = Field(min_length=1, max_length=MAX_REASON_CHARS,
-                        description="Why (e.g. the legal basis); kept in the request row, hashed in the audit log.")
-    model_id: str | None = Field(default=None, min_length=1, max_length=36,
-                                 description="Only this model; default: every current model version holding them.")
-    dataset_id: str | None = Field(default=None, min_length=1, max_length=36,
-                                   description="Look the IDs up in this dataset only.")
+    reason: StoredStr = Field(
+        min_length=1, max_length=MAX_REASON_CHARS,
+        description="Why (e.g. the legal basis); kept in the request row, hashed in the audit log.")
+    model_id: StoredStr | None = Field(
+        default=None, min_length=1, max_length=36,
+        description="Only this model; default: every current model version holding them.")
+    dataset_id: StoredStr | None = Field(default=None, min_length=1, max_length=36,
+                                         description="Look the IDs up in this dataset only.")
     method: UnlearningMethod = "rff"
     method_config: dict[str, Any] | None = Field(default=None, description="Overrides of the method's config.")
-
-    @field_validator("trajectory_ids")
-    @classmethod
-    def _ids(cls, value: list[str] | None) -> list[str] | None:
-        if value is None:
-            return None
-        bad = [i for i, v in enumerate(value) if not v or len(v) > MAX_TRAJECTORY_ID_CHARS]
-        if bad:
-            raise ValueError(f"trajectory IDs must be 1 to {MAX_TRAJECTORY_ID_CHARS} characters; offending "
-                             f"positions: {bad[:20]}")
-        return value
 
     @field_validator("reason")
     @classmethod

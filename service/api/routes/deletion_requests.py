@@ -53,7 +53,7 @@ _requester = require("requester")
 
 _IDEMPOTENCY_KEY_PARAMETER = {
     "name": "Idempotency-Key", "in": "header", "required": False,
-    "schema": {"type": "string", "maxLength": idempotency.MAX_KEY_LENGTH},
+    "schema": idempotency.KEY_SCHEMA,
     "description": "Makes retries safe (≤ 255 characters); the same key with another body answers 422."}
 
 

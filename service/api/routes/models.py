@@ -43,6 +43,7 @@ from service.api.schemas import (
     ModelVersionDetail,
     ModelVersionOut,
     PageOf,
+    StoredStr,
     TrainRequest,
 )
 from service.api.uploads import staged_upload
@@ -154,7 +155,7 @@ def upload_version(
     model_id: str, principal: Operator, session: SessionDep, state: StateDep, response: Response,
     file: Annotated[UploadFile, File(description="A .zip or .tar of a checkpoint directory written by `rff train` "
                                                  "(weights.safetensors, training.safetensors, state.json).")],
-    dataset_version_id: Annotated[str, Form(min_length=1, max_length=36,
+    dataset_version_id: Annotated[StoredStr, Form(min_length=1, max_length=36,
                                             description="The dataset version it was trained on.")],
 ) -> ModelVersionDetail:
     model = get_owned(session, Model, model_id, principal.tenant_id, "model")
