@@ -42,6 +42,7 @@ from service.api.json_body import openapi_request_body
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import MAX_PAGE_TOKEN_CHARS, PAGE_TOKEN_PATTERN, PageTokenCodec
 from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
+from service.api.schemas import STORABLE_PATTERN
 from service.api.url_text import UrlTextMiddleware
 from service.audit_chainer import AuditChainer
 from service.batching import BatchRunner
@@ -173,6 +174,16 @@ def _declare_error_responses(doc: dict[str, Any]) -> None:
                 elif parameter.get("in") == "query" and parameter.get("name") == "page_token":
                     parameter["schema"] = {"type": "string", "maxLength": MAX_PAGE_TOKEN_CHARS,
                                            "pattern": PAGE_TOKEN_PATTERN}
+                elif parameter.get("in") in ("path", "query"):
+                    _forbid_nul(parameter.get("schema", {}))
+
+
+def _forbid_nul(schema: dict[str, Any]) -> None:
+    """A path or query string parameter's schema says what :mod:`service.api.url_text` refuses: a NUL."""
+    if schema.get("type") == "string" and "pattern" not in schema and "enum" not in schema:
+        schema["pattern"] = STORABLE_PATTERN
+    for branch in schema.get("anyOf", []):
+        _forbid_nul(branch)
 
 
 def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = None) -> FastAPI:

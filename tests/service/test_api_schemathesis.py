@@ -1,25 +1,30 @@
 """schemathesis against the app's own OpenAPI document, on PostgreSQL + Redis, with an admin API key and without one.
 
-Every operation of the document gets generated requests (schemathesis' examples, coverage and fuzzing phases; a
-bounded number of examples, so both runs take about a minute on two slow cores), each answered by the real app
-(the same in-process app as the other API tests, on a database of its own holding a dataset, a model with a
-version and a pending job, whose IDs replace the generated ones in every other request so the routes' logic is
-reached, not only their 404s). Each answer must:
+Every operation of the document gets generated requests (schemathesis' examples, coverage and fuzzing phases, one
+test per operation and key), and sequences of calls follow the links schemathesis infers (the stateful tests);
+the numbers of examples are bounded so the module takes about a minute of CPU. Each request is answered by the
+real app (the same in-process app as the other API tests, on a database of its own holding a dataset, a model with
+a version and a pending job, whose IDs replace the generated ones in about half the requests so the routes' logic
+is reached, not only their 404s). Each answer must:
 
 * not be a server error (5xx), have a documented status code, content type and headers, and match the response
   schema of its status (``not_a_server_error``, ``status_code_conformance``, ``content_type_conformance``,
   ``response_headers_conformance``, ``response_schema_conformance``);
-* for a request that is valid by the schema, not be refused (``positive_data_acceptance``), except for what a
-  schema cannot say: a page token the service did not sign (400 ``invalid-page-token``), a body field naming a
-  resource that does not exist (422 ``unknown_reference``), an upload whose *content* is not a dataset or
-  checkpoint (422 ``invalid-upload``), and a job that is no longer pending (409; schemathesis allows 409).
+* for a request that is valid by the schema, not be refused (``positive_data_acceptance``), except for the state a
+  schema cannot express, each a precise problem type: a page token the service did not sign (400
+  ``invalid-page-token``), a body field naming a resource that does not exist (422 ``unknown_reference``) or
+  trajectory IDs no dataset or model holds, an upload whose *content* is not a dataset or checkpoint (422
+  ``invalid-upload``), an ``Idempotency-Key`` sent before with another body (422), and a job that is no longer
+  pending (409, which schemathesis allows).
 
-The servers must be there: the fixtures fail (never skip) without PostgreSQL or Redis.
+The module's teardown prints the tally (cases, server errors, undocumented statuses, rejected valid requests). The
+servers must be there: the fixtures fail (never skip) without PostgreSQL or Redis.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import tempfile
 import uuid
@@ -54,8 +59,10 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
     from fastapi.testclient import TestClient
 
-MAX_EXAMPLES = 8
+MAX_EXAMPLES = 5
 """Fuzzed examples per operation and key (the coverage phase adds its deterministic cases on top)."""
+STATEFUL_EXAMPLES = 15
+"""Call sequences (of up to 4 calls) per key."""
 
 # What a schema cannot express: the state a valid-looking request refers to. Each is a precise problem type.
 _STATE_DEPENDENT = {
@@ -79,7 +86,11 @@ _CONFIG = Settings(env="test", data_dir=_DATA_DIR / "svc", database_url=PG_ADMIN
                    broker_url=REDIS_URL, artifact_root=_DATA_DIR / "artifacts",
                    secret_key="test-secret-key-of-sufficient-length-000", api_audit_chainer=False)
 _APP = create_app(_CONFIG, enqueue=Recorder())
-schema = schemathesis.openapi.from_asgi("/openapi.json", _APP)
+# The document as the app serves it, taken without a request (which would start the app's lifespan during
+# collection); schemathesis then calls the app over ASGI, starting its lifespan for each test and ending it after.
+schema = schemathesis.openapi.from_dict(json.loads(json.dumps(_APP.openapi())))
+schema.app = _APP
+schema.location = "/openapi.json"
 
 
 class Api:
@@ -153,7 +164,10 @@ def _state_dependent(response: Any) -> bool:
 
 def _run(case: Any, api: Api, headers: dict[str, str]) -> None:
     _use_existing_ids(case, api)
-    response = case.call(headers=headers)
+    _check(case, case.call(headers=headers), headers)
+
+
+def _check(case: Any, response: Any, headers: dict[str, str]) -> None:
     STATS["cases"] += 1
     if response.status_code >= 500:
         STATS["server_errors"] += 1
@@ -185,6 +199,23 @@ def test_with_an_admin_key(case: Any, api: Api) -> None:
 @_SETTINGS
 def test_without_a_key(case: Any, api: Api) -> None:
     _run(case, api, {})
+
+
+@pytest.mark.parametrize("scope", ["admin", None])
+def test_stateful_sequences(api: Api, scope: str | None) -> None:
+    """Sequences of calls along the links schemathesis infers (a created resource's ID used by the next call)."""
+    headers = api.tenant.headers(scope) if scope else {}
+
+    class Workflow(schema.as_state_machine()):  # type: ignore[misc]
+        def call(self, case: Any, **kwargs: Any) -> Any:
+            _use_existing_ids(case, api)
+            return case.call(headers=headers, **kwargs)
+
+        def validate_response(self, response: Any, case: Any, additional_checks: Any = None, **kwargs: Any) -> None:
+            _check(case, response, headers)
+
+    Workflow.run(settings=settings(max_examples=STATEFUL_EXAMPLES, stateful_step_count=4, deadline=None,
+                                   derandomize=True, database=None, suppress_health_check=list(HealthCheck)))
 
 
 def test_the_document_covers_every_route() -> None:
