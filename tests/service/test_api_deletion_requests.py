@@ -263,7 +263,7 @@ def test_selector_names_behaviour_instead_of_ids(env) -> None:  # type: ignore[n
     ({"reason": "r"}, "body", "give exactly one of trajectory_ids and selector"),
     ({"trajectory_ids": ["a"], "selector": {"task": 1}, "reason": "r"}, "body", "exactly one"),
     ({"selector": {"source": "x"}, "reason": "r"}, "selector.source", "Extra inputs"),
-    ({"trajectory_ids": ["a", ""], "reason": "r"}, "trajectory_ids", "positions: [1]"),
+    ({"trajectory_ids": ["a", ""], "reason": "r"}, "trajectory_ids.1", "at least 1"),
     ({"trajectory_ids": ["a"], "reason": "r", "method_config": {"x": "y" * 17000}}, "method_config", "bytes"),
     ({"trajectory_ids": ["a"], "reason": "r", "method_config": {"a": {"b": {"c": {"d": {"e": {"f": {}}}}}}}},
      "method_config", "deeper"),
