@@ -222,7 +222,8 @@ def _allowed_methods(request: Request) -> list[str]:
 
 async def _http_exception_handler(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
-    if exc.status_code == 400 and exc.detail == _BODY_PARSE_FAILED:
+    content_type = request.headers.get("content-type", "").partition(";")[0].strip().lower()
+    if exc.status_code == 400 and exc.detail == _BODY_PARSE_FAILED and content_type.endswith("json"):
         reason = _unparsable_reason(exc.__cause__)
         return problem_response(400, type_=problem_type_uri("malformed-json"),
                                 title=PROBLEM_TYPES["malformed-json"][0],
