@@ -86,10 +86,26 @@ _CONFIG = Settings(env="test", data_dir=_DATA_DIR / "svc", database_url=PG_ADMIN
                    broker_url=REDIS_URL, artifact_root=_DATA_DIR / "artifacts",
                    secret_key="test-secret-key-of-sufficient-length-000", api_audit_chainer=False)
 _APP = create_app(_CONFIG, enqueue=Recorder())
-# The document as the app serves it, taken without a request (which would start the app's lifespan during
-# collection); schemathesis then calls the app over ASGI, starting its lifespan for each test and ending it after.
+
+
+async def _without_lifespan(scope: Any, receive: Any, send: Any) -> None:
+    """The app, its lifespan left to ``api`` (which runs it once for the module: schemathesis would start and end
+    it around each test, and an app's lifespan, like a server's, runs once)."""
+    if scope["type"] != "lifespan":
+        await _APP(scope, receive, send)
+        return
+    while True:
+        message = await receive()
+        if message["type"] == "lifespan.startup":
+            await send({"type": "lifespan.startup.complete"})
+        elif message["type"] == "lifespan.shutdown":
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+
+
+# The document as the app serves it, taken without a request (which would start the app during collection).
 schema = schemathesis.openapi.from_dict(json.loads(json.dumps(_APP.openapi())))
-schema.app = _APP
+schema.app = _without_lifespan
 schema.location = "/openapi.json"
 
 
@@ -101,7 +117,8 @@ class Api:
 @pytest.fixture(scope="module")
 def api(pg_template: str) -> Iterator[Api]:
     """The app's database (a copy of the migrated template) with a tenant, a dataset, a model with a version and
-    a pending training job. Fails if PostgreSQL (``pg_template``) or Redis is not reachable."""
+    a pending training job, and the app's lifespan for the whole module. Fails if PostgreSQL (``pg_template``) or
+    Redis is not reachable."""
     import redis
 
     try:
@@ -110,19 +127,8 @@ def api(pg_template: str) -> Iterator[Api]:
         pytest.fail(f"Redis is required at {REDIS_URL} and is not reachable: {exc}")
     _admin_execute(f'CREATE DATABASE "{_DB_NAME}" TEMPLATE "{pg_template}"')
     try:
-        client = TestClient(_APP, raise_server_exceptions=False)
-        tenant = make_tenant(_CONFIG)
-        r = client.post("/v1/datasets", headers=tenant.headers("operator"), data={"format": "npz", "name": "st"},
-                        files={"file": ("st.npz", npz_bytes(_DATA_DIR, ["st/a", "st/b", "st/c"], tasks=[0, 1, 1]))})
-        assert r.status_code == 201, r.text
-        dataset = r.json()
-        model_id, version_id = add_model(_CONFIG, tenant, "st-model", dataset["latest_version"]["id"], _DATA_DIR)
-        r = client.post(f"/v1/models/{model_id}/train", headers=tenant.headers("operator"),
-                        json={"dataset_version_id": dataset["latest_version"]["id"], "steps": 1})
-        assert r.status_code == 202, r.text
-        ids = {"dataset_id": dataset["id"], "model_id": model_id, "version_id": version_id, "job_id": r.json()["id"],
-               "trajectory_ids": ["st/a", "st/b", "st/c"]}
-        yield Api(client, tenant, ids)
+        with TestClient(_APP, raise_server_exceptions=False) as client:  # the app's lifespan, for the module
+            yield _seeded(client)
         print(f"\nschemathesis: {STATS['cases']} cases, {STATS['server_errors']} server errors, "
               f"{STATS['undocumented']} undocumented status codes, {STATS['rejected_valid']} valid requests "
               f"rejected, {STATS['state_dependent']} refused for state the schema cannot express")
@@ -130,6 +136,22 @@ def api(pg_template: str) -> Iterator[Api]:
         dispose_engines()
         _admin_execute(f'DROP DATABASE IF EXISTS "{_DB_NAME}" WITH (FORCE)')
         shutil.rmtree(_DATA_DIR, ignore_errors=True)
+
+
+def _seeded(client: TestClient) -> Api:
+    """A tenant, a dataset, a model with a version and a pending training job, through the app."""
+    tenant = make_tenant(_CONFIG)
+    r = client.post("/v1/datasets", headers=tenant.headers("operator"), data={"format": "npz", "name": "st"},
+                    files={"file": ("st.npz", npz_bytes(_DATA_DIR, ["st/a", "st/b", "st/c"], tasks=[0, 1, 1]))})
+    assert r.status_code == 201, r.text
+    dataset = r.json()
+    model_id, version_id = add_model(_CONFIG, tenant, "st-model", dataset["latest_version"]["id"], _DATA_DIR)
+    r = client.post(f"/v1/models/{model_id}/train", headers=tenant.headers("operator"),
+                    json={"dataset_version_id": dataset["latest_version"]["id"], "steps": 1})
+    assert r.status_code == 202, r.text
+    ids = {"dataset_id": dataset["id"], "model_id": model_id, "version_id": version_id, "job_id": r.json()["id"],
+           "trajectory_ids": ["st/a", "st/b", "st/c"]}
+    return Api(client, tenant, ids)
 
 
 def _use_existing_ids(case: Any, api: Api) -> None:
