@@ -28,7 +28,12 @@ __all__ = ["mish_forward", "mish_forward_derivative", "native_kernels_available"
 
 _LOG = logging.getLogger(__name__)
 _SOURCE = Path(__file__).with_name("kernels") / "mish.c"
-_FLAGS = ["-O3", "-ffast-math", "-march=native", "-fopenmp", "-fPIC", "-shared", "-std=c11"]
+_FLAGS = ["-O3", "-ffast-math", "-march=native", "-fopenmp", "-fPIC", "-std=c11"]
+"""Compile flags. ``-ffast-math`` is for code generation only: passed when *linking*, GCC adds crtfastmath.o, whose
+constructor sets the CPU's flush-to-zero / denormals-are-zero modes for the whole process on load (every float
+below 2⁻¹²⁶ becomes 0 in numpy, torch and Python from then on). So the object is compiled with it and linked
+without it."""
+_LINK_FLAGS = ["-shared", "-fopenmp"]
 
 
 def _cache_dir() -> Path:
@@ -38,9 +43,11 @@ def _cache_dir() -> Path:
 def _compile(compiler: str, target: Path) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-        out = Path(tmp) / target.name
-        subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", str(out), "-lm"], check=True,
-                       capture_output=True, timeout=120)
+        out, obj = Path(tmp) / target.name, Path(tmp) / "kernels.o"
+        subprocess.run([compiler, *_FLAGS, "-c", str(_SOURCE), "-o", str(obj)], check=True, capture_output=True,
+                       timeout=120)
+        subprocess.run([compiler, *_LINK_FLAGS, str(obj), "-o", str(out), "-lm"], check=True, capture_output=True,
+                       timeout=120)
         os.replace(out, target)  # atomic: concurrent first uses never load a half-written library
 
 
@@ -57,7 +64,7 @@ def _library() -> ctypes.CDLL | None:
     except OSError as exc:  # an install that left the kernel source out: slower, same maths
         _LOG.warning("native kernel source unreadable (%s): using the pure-torch Mish", exc)
         return None
-    key = hashlib.sha256(source + " ".join([*_FLAGS, platform.machine(), platform.node()]).encode())
+    key = hashlib.sha256(source + " ".join([*_FLAGS, *_LINK_FLAGS, platform.machine(), platform.node()]).encode())
     target = _cache_dir() / f"rff_kernels_{key.hexdigest()[:16]}.so"
     try:
         if not target.exists():

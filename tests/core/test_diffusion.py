@@ -198,6 +198,20 @@ def test_native_and_torch_mish_paths_agree_with_f_mish() -> None:
     torch.set_num_threads(1)
 
 
+def test_loading_the_native_kernel_keeps_subnormal_floats(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The kernel is compiled with -ffast-math but linked without it: crtfastmath's constructor would turn on
+    flush-to-zero for the whole process on load, making every float below 2⁻¹²⁶ zero in numpy, torch and Python."""
+    import subprocess
+    import sys
+
+    probe = ("import sys, numpy as np, torch; from rff_core.nn import native; "
+             "assert native.native_kernels_available(); "
+             "print(sys.float_info.min / 2 > 0, float(np.float32(1e-39)) > 0, float(torch.tensor(1e-39)) > 0)")
+    env = {**__import__("os").environ, "RFF_KERNEL_CACHE": str(tmp_path / "cache"), "RFF_NATIVE_KERNELS": "1"}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True", "True"], out.stderr
+
+
 def test_mish_without_the_kernel_source_falls_back_to_torch(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """An install that lost ``kernels/mish.c`` (package data) still trains: the pure-torch path, same values."""
     from rff_core.nn import native

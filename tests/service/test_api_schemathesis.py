@@ -26,7 +26,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import sys
 import tempfile
 import uuid
 import warnings
@@ -113,21 +112,6 @@ schema.location = "/openapi.json"
 class Api:
     def __init__(self, client: TestClient, tenant: Tenant, ids: dict[str, Any]) -> None:
         self.client, self.tenant, self.ids = client, tenant, ids
-
-
-@pytest.fixture(scope="module", autouse=True)
-def ieee_subnormals() -> Iterator[None]:
-    """Hypothesis draws floats only where subnormals exist. Loading rff_core's native kernel (linked with
-    -ffast-math, so with crtfastmath) earlier in the same test process flushes them to zero in this thread; turn that
-    off for the module (torch's switch, the only one at hand) and back on after."""
-    flushed = sys.float_info.min / 2 == 0.0
-    if flushed:
-        import torch
-
-        assert torch.set_flush_denormal(False), "cannot turn off flush-to-zero on this CPU"
-    yield
-    if flushed:
-        torch.set_flush_denormal(True)
 
 
 @pytest.fixture(scope="module")
