@@ -73,6 +73,12 @@ links, external storage or virtual datasets.
 """
 
 
+def _env_id_enum(schema: dict) -> None:
+    """The accepted values in the OpenAPI document, computed when the document is (the registry imports
+    gymnasium, which the API does not load at start-up)."""
+    schema["enum"] = list(lineage.known_env_ids())
+
+
 def _env_id_problem(exc: lineage.UploadEnvError, env_id: str | None) -> ProblemError:
     extra: dict[str, object] = {"valid_values": exc.valid}
     if exc.file_env_id is not None:
@@ -93,7 +99,7 @@ def upload_dataset(
     format: Annotated[DatasetFormat, Form(description="How to read the file.")],
     name: Annotated[str, Form(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
                               description="Dataset name, unique per tenant; prefixes generated trajectory IDs.")],
-    env_id: Annotated[str | None, Form(min_length=1, max_length=100,
+    env_id: Annotated[str | None, Form(min_length=1, max_length=100, json_schema_extra=_env_id_enum,
                                        description="The task suite the data comes from: a short name (hopper, "
                                                    "halfcheetah, walker2d, ant, cheetah-dir, cheetah-vel, ant-dir) "
                                                    "or its gym id (e.g. HalfCheetah-v5). Required when the file "
