@@ -450,8 +450,10 @@ def fail_run(settings: Settings, plan: RunPlan, error: dict[str, Any]) -> bool:
 
 
 def requeue_run(settings: Settings, plan: RunPlan, reason: str) -> bool:
-    """Give the run's jobs back as pending (lease released, merges undone), e.g. after :class:`BaseSuperseded`;
-    the caller re-enqueues them. False if the lease was already gone."""
+    """Give the run's jobs back as pending (lease released, merges undone), e.g. after :class:`BaseSuperseded` or
+    :class:`~service.lineage.LineMoved`; the caller re-enqueues them. The claim's attempt is given back too: a rebase
+    is not a crash, and counting it let jobs of a busy model reach ``max_attempts`` and fail as poison jobs (seen
+    under load with two models on one dataset). False if the lease was already gone."""
     now = utcnow()
     with session_scope(settings) as session:
         try:
@@ -461,6 +463,7 @@ def requeue_run(settings: Settings, plan: RunPlan, reason: str) -> bool:
         for job in jobs:
             job.status, job.phase, job.lease_expires_at, job.lease_owner = JobStatus.PENDING, "requeued", None, None
             job.merged_into_job_id, job.enqueued_at, job.eta_s = None, now, None
+            job.attempts = max(0, job.attempts - 1)
             append_event(session, tenant_id=job.tenant_id, event_type="job.requeued", actor=job_actor(job.id),
                          model_id=job.model_id, request_id=job.deletion_request_id, job_id=job.id,
                          payload={"reason": reason, "attempts": job.attempts})

@@ -397,7 +397,8 @@ def test_a_run_whose_line_moved_meanwhile_is_requeued_then_catches_up(sqlite_db:
     outcome = run_claimed(world.settings, claim.plan)
     assert outcome.action == "requeued" and "left the line" in outcome.reason, outcome
     with session_scope(world.settings) as s:
-        assert s.get(Job, first).status == JobStatus.PENDING
+        # pending again, and the rebase did not use up one of its attempts (only crashes count)
+        assert s.get(Job, first).status == JobStatus.PENDING and s.get(Job, first).attempts == 0
     world.check()  # nothing of the stale run was written
     world.run_pending()
     world.expect_job(m1, a)
