@@ -20,7 +20,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ __all__ = [
     "checkpoint_config",
     "checkpoint_step",
     "load_agent",
+    "load_agent_set",
     "read_extra",
     "save_agent",
     "save_agent_set",
@@ -233,3 +234,28 @@ def save_agent_set(path: str | Path, agents: Sequence[DiffusionQL], names: Seque
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
+
+
+def load_agent_set(
+    path: str | Path, manifest_name: str, expected_format: str, *, names_key: str, fingerprints_key: str,
+    fingerprint: Callable[[DiffusionQL], str], error: type[Exception], what: str, agents: bool = True,
+    device: str | torch.device | None = "auto",
+) -> tuple[dict[str, Any], list[DiffusionQL]]:
+    """Read a set written by :func:`save_agent_set`: its manifest and (``agents=True``) every agent, each checked
+    against the fingerprint the manifest recorded for it. ``error`` (the set's own mismatch error) is raised on a
+    foreign format or a fingerprint mismatch; ``what`` names the set in messages ("reference set")."""
+    root = Path(path)
+    manifest_path = root / manifest_name
+    if not manifest_path.is_file():
+        raise FileNotFoundError(f"{root} is not a {what}: {manifest_name} is missing")
+    manifest = json.loads(manifest_path.read_text())
+    if manifest.get("format") != expected_format:
+        raise error(f"{root}: unsupported {what} format {manifest.get('format')!r}")
+    loaded: list[DiffusionQL] = []
+    if agents:
+        for name, expected in zip(manifest[names_key], manifest[fingerprints_key], strict=True):
+            agent, _, _ = load_agent(root / name, device=device)
+            if fingerprint(agent) != expected:
+                raise error(f"{root / name}: weights differ from the {what}'s recorded fingerprint")
+            loaded.append(agent)
+    return manifest, loaded

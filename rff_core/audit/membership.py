@@ -97,7 +97,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rff_core.agents.checkpoint import load_agent, save_agent_set
+from rff_core.agents.checkpoint import load_agent_set, save_agent_set
 from rff_core.agents.diffusion_ql import DiffusionQL, DiffusionQLConfig
 from rff_core.agents.training import build_agent
 from rff_core.audit.draws import sample_ids, stream_generator, stream_seed
@@ -442,20 +442,10 @@ class ReferenceSet:
     def load(cls, path: str | os.PathLike[str], *, agents: bool = True,
              device: str | torch.device | None = "auto") -> ReferenceSet:
         """Read a set written by :meth:`save` (``agents=False`` reads only the manifest: enough for audits)."""
-        root = Path(path)
-        manifest_path = root / _MANIFEST
-        if not manifest_path.is_file():
-            raise FileNotFoundError(f"{root} is not a reference set: {_MANIFEST} is missing")
-        manifest = json.loads(manifest_path.read_text())
-        if manifest.get("format") != REFERENCE_SET_FORMAT:
-            raise ReferenceMismatchError(f"{root}: unsupported reference set format {manifest.get('format')!r}")
-        loaded = []
-        if agents:
-            for name, expected in zip(manifest["references"], manifest["reference_fingerprints"], strict=True):
-                agent, _, _ = load_agent(root / name, device=device)
-                if agent_fingerprint(agent) != expected:
-                    raise ReferenceMismatchError(f"{root / name}: weights differ from the recorded fingerprint")
-                loaded.append(agent)
+        manifest, loaded = load_agent_set(
+            path, _MANIFEST, REFERENCE_SET_FORMAT, names_key="references", fingerprints_key="reference_fingerprints",
+            fingerprint=agent_fingerprint, error=ReferenceMismatchError, what="reference set", agents=agents,
+            device=device)
         return cls(
             config=ReferenceConfig.from_dict(manifest["config"]),
             agent_config=manifest["agent_config"],

@@ -47,7 +47,7 @@ from typing import Any
 
 import torch
 
-from rff_core.agents.checkpoint import load_agent, save_agent_set
+from rff_core.agents.checkpoint import load_agent_set, save_agent_set
 from rff_core.agents.diffusion_ql import DiffusionQL
 from rff_core.audit.fingerprint import agent_fingerprint
 from rff_core.data.dataset import TrajectoryDataset
@@ -224,19 +224,9 @@ class ShadowSet:
     @classmethod
     def load(cls, path: str | os.PathLike[str], *, device: str | torch.device | None = "auto") -> ShadowSet:
         """Read a set written by :meth:`save`; every shadow must match its recorded fingerprint."""
-        root = Path(path)
-        manifest_path = root / _MANIFEST
-        if not manifest_path.is_file():
-            raise FileNotFoundError(f"{root} is not a shadow set: {_MANIFEST} is missing")
-        manifest = json.loads(manifest_path.read_text())
-        if manifest.get("format") != SHADOW_SET_FORMAT:
-            raise ShadowMismatchError(f"{root}: unsupported shadow set format {manifest.get('format')!r}")
-        agents = []
-        for name, expected in zip(manifest["members"], manifest["shadow_fingerprints"], strict=True):
-            agent, _, _ = load_agent(root / name, device=device)
-            if agent_fingerprint(agent) != expected:
-                raise ShadowMismatchError(f"{root / name}: weights differ from the recorded shadow fingerprint")
-            agents.append(agent)
+        manifest, agents = load_agent_set(
+            path, _MANIFEST, SHADOW_SET_FORMAT, names_key="members", fingerprints_key="shadow_fingerprints",
+            fingerprint=agent_fingerprint, error=ShadowMismatchError, what="shadow set", device=device)
         return cls(
             agents=tuple(agents),
             config=ShadowConfig(**manifest["config"]),
