@@ -1,6 +1,8 @@
 """The ``rff`` command line.
 
     rff data collect --suite halfcheetah --profile small --out DIR     behaviour data (rff_core.collect)
+    rff data export-policies --collect-dir DIR --out reproduction/policies/S-P   commit-size behaviour policies
+    rff data regenerate --suite hopper --profile bench --out DIR       the dataset from the committed policies
     rff data info DIR                                                  summary of a native dataset
     rff train --data DIR --out RUN --steps N                            train / resume Diffusion-QL
     rff eval --run RUN --episodes 10                                    seeded evaluation
@@ -93,9 +95,11 @@ def _add_core_commands(sub: argparse._SubParsersAction) -> None:
 
     data = sub.add_parser("data", help="behaviour datasets")
     data_sub = data.add_subparsers(dest="data_command", required=True)
-    from rff_core.collect.cli import add_collect_command
+    from rff_core.collect.cli import add_collect_command, add_export_command, add_regenerate_command
 
     add_collect_command(data_sub)
+    add_export_command(data_sub)
+    add_regenerate_command(data_sub)
     info = data_sub.add_parser("info", help="summarise a native dataset directory")
     info.add_argument("path")
     info.set_defaults(func=_cmd_data_info)

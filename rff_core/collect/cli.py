@@ -1,9 +1,15 @@
-"""Command line of dataset collection: ``rff data collect`` and ``python -m rff_core.collect``.
+"""Command line of dataset collection: ``rff data collect``, ``export-policies``, ``regenerate``.
 
 ``add_collect_command`` plugs ``collect`` into the ``rff data`` sub-commands of the project CLI;
-``main`` is the same command standalone. ``run_collect`` runs the pipeline, prints a short table
-(transitions, episodes, mean return per source and per task, the medium step, wall times) and
-writes it as JSON to ``<out>/summary.json`` beside the dataset.
+``main`` is the same command standalone (``python -m rff_core.collect``). ``run_collect`` runs the
+pipeline, prints a short table (transitions, episodes, mean return per source and per task, the medium
+step, wall times) and writes it as JSON to ``<out>/summary.json`` beside the dataset.
+
+``rff data export-policies --collect-dir runs/collect/hopper-bench --out reproduction/policies/hopper-bench``
+writes a finished collection's behaviour policies into the committed ``reproduction/`` folder and its
+manifest; ``rff data regenerate --suite hopper --profile bench --out DIR`` makes ``DIR/dataset`` from them
+without training SAC, and fails unless it matches the manifest (:mod:`rff_core.collect.reproduction`).
+``collect`` itself always trains when its SAC stage is missing: regenerate is the path that skips it.
 """
 
 from __future__ import annotations
@@ -22,7 +28,17 @@ from rff_core.collect.profiles import PROFILES
 from rff_core.data import TrajectoryDataset
 from rff_core.envs import suite_names
 
-__all__ = ["add_collect_arguments", "add_collect_command", "main", "run_collect", "summarize"]
+__all__ = [
+    "add_collect_arguments",
+    "add_collect_command",
+    "add_export_command",
+    "add_regenerate_command",
+    "main",
+    "run_collect",
+    "run_export",
+    "run_regenerate",
+    "summarize",
+]
 
 
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -50,6 +66,75 @@ def add_collect_command(subparsers: Any) -> argparse.ArgumentParser:
     add_collect_arguments(parser)
     parser.set_defaults(func=run_collect)
     return parser
+
+
+def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``export-policies`` on ``subparsers`` (the sub-commands of ``rff data``)."""
+    parser = subparsers.add_parser(
+        "export-policies", help="export a collection's behaviour policies into reproduction/ (+ MANIFEST)",
+        description="Write the medium and expert SAC actors of a finished collection as safetensors + JSON, "
+                    "record their SHA-256 in the manifest, regenerate the dataset from them and record its hashes.",
+    )
+    parser.add_argument("--collect-dir", required=True, type=Path, help="a collection's --out directory")
+    parser.add_argument("--out", required=True, type=Path, help="reproduction/policies/<suite>-<profile>")
+    parser.add_argument("--root", type=Path, default=None,
+                        help="folder of MANIFEST.json (default: the grandparent of --out)")
+    parser.add_argument("--dataset-out", type=Path, default=None,
+                        help="keep the regenerated dataset in DIR/dataset (default: a temporary directory)")
+    parser.set_defaults(func=run_export)
+    return parser
+
+
+def add_regenerate_command(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``regenerate`` on ``subparsers`` (the sub-commands of ``rff data``)."""
+    parser = subparsers.add_parser(
+        "regenerate", help="roll a dataset out from the committed behaviour policies (no SAC training)",
+        description="Check the committed policy files against reproduction/MANIFEST.json, roll the dataset out "
+                    "with the float64 actor into OUT/dataset, and fail unless its content hash matches.",
+    )
+    parser.add_argument("--suite", required=True, choices=suite_names())
+    parser.add_argument("--profile", required=True, choices=sorted(PROFILES))
+    parser.add_argument("--out", required=True, type=Path, help="output directory (the dataset goes in OUT/dataset)")
+    parser.add_argument("--reproduction", type=Path, default=None,
+                        help="the reproduction folder (default: the source tree's reproduction/)")
+    parser.set_defaults(func=run_regenerate)
+    return parser
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """``rff data export-policies``: print the recorded dataset entry; exit code 0."""
+    from rff_core.collect.reproduction import export_policies
+
+    entry = export_policies(args.collect_dir, args.out, root=args.root, dataset_out=args.dataset_out)
+    print(f"exported {entry['suite']}-{entry['profile']} to {args.out}: {entry['num_trajectories']} trajectories, "
+          f"{entry['num_transitions']} transitions")
+    print(f"  fingerprint {entry['fingerprint']}\n  content_sha256 {entry['content_sha256']}")
+    print(f"  collection's own dataset: {entry['collected']}")
+    return 0
+
+
+def run_regenerate(args: argparse.Namespace) -> int:
+    """``rff data regenerate``: regenerate, verify, print the summary table; exit code 0 (an error otherwise)."""
+    import time
+
+    from rff_core.collect.reproduction import dataset_content_hash, regenerate_dataset
+
+    t = time.perf_counter()
+    dataset = regenerate_dataset(args.suite, args.profile, args.out, root=args.reproduction)
+    summary = summarize(dataset, Path(args.out) / "dataset")
+    summary.update(dataset_content_hash(dataset), verified=True, regenerate_wall_s=time.perf_counter() - t)
+    _print_table(summary)
+    print(f"  verified against the manifest: content_sha256 {summary['content_sha256']}")
+    _write_summary(Path(args.out) / "summary.json", summary)
+    return 0
+
+
+def _write_summary(path: Path, summary: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+    print(f"  summary: {path}")
 
 
 def summarize(dataset: TrajectoryDataset, dataset_path: Path) -> dict[str, Any]:
@@ -110,11 +195,7 @@ def run_collect(args: argparse.Namespace) -> int:
                               progress=not args.no_progress, threads=args.threads)
     summary = summarize(dataset, Path(args.out) / "dataset")
     _print_table(summary)
-    path = Path(args.out) / "summary.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-    print(f"  summary: {path}")
+    _write_summary(Path(args.out) / "summary.json", summary)
     return 0
 
 

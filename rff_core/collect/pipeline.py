@@ -10,7 +10,9 @@ b. ``selection.json`` — the **medium** checkpoint (:func:`select_medium`): the
    to the final one (D4RL: "medium" is a policy at about a third of the expert's return). The
    **expert** is the final policy.
 c. ``rollouts/sac-medium``, ``rollouts/sac-expert`` — the episodes of each level, stored in the
-   native dataset format (no pickle).
+   native dataset format (no pickle). The checkpoint is exported in memory to the float64 actor of
+   :mod:`rff_core.collect.policy64` and rolled out with it (:func:`rollout_part`), exactly as
+   ``rff data regenerate`` does from the committed export, so both give the same bits on any CPU.
 d. ``dataset/`` — the :class:`~rff_core.data.TrajectoryDataset` named ``f"{suite}-{kind}"``
    (generated IDs ``f"{name}/{index:05d}"``; medium episodes first), with the metadata recorded
    in :func:`collect_dataset`.
@@ -20,6 +22,11 @@ Without one, single-task suites default to ``"medium-expert"`` and multi-task su
 ``"expert"`` (Prompt-DT's default ``dataset_mode``). ``collect.json`` records the run's arguments;
 resuming a directory with other arguments is refused instead of mixing two runs' data (only the SAC
 budget may grow, see :mod:`rff_core.collect.sac`).
+
+This pipeline always trains SAC when its ``sac/`` stage is missing. To make a dataset without training,
+from the behaviour policies committed under ``reproduction/``, use ``rff data regenerate``
+(:mod:`rff_core.collect.reproduction`); it shares :func:`rollout_part` and :func:`assemble_dataset` with
+this module, so the two paths cannot drift apart.
 """
 
 from __future__ import annotations
@@ -34,13 +41,13 @@ from typing import Any
 import numpy as np
 
 from rff_core.collect.kinds import KINDS, default_kind
+from rff_core.collect.policy64 import INFERENCE, Float64Actor
 from rff_core.collect.profiles import CollectProfile, get_profile
 from rff_core.collect.rollout import SOURCES, rollout_episodes
-from rff_core.collect.sac import SACRun, train_sac
 from rff_core.data import TrajectoryDataset
 from rff_core.envs import get_suite
 
-__all__ = ["collect_dataset", "select_medium"]
+__all__ = ["assemble_dataset", "collect_dataset", "episode_count", "eval_summary", "rollout_part", "select_medium"]
 
 
 def select_medium(evals: Sequence[dict[str, Any]], fraction: float) -> dict[str, Any]:
@@ -74,15 +81,67 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _episode_count(profile: CollectProfile, suite: str, level: str) -> int:
+def episode_count(profile: CollectProfile, suite: str, level: str) -> int:
+    """Episodes of ``level`` the profile asks for (per task on a multi-task suite)."""
     if get_suite(suite).multi_task:
         return profile.episodes_per_task
     return profile.medium_episodes if level == "medium" else profile.expert_episodes
 
 
-def _eval_summary(evals: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def eval_summary(evals: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The SAC evaluation history as recorded in the dataset metadata (step, mean and std of the return)."""
     return [{"step": int(e["step"]), "mean_return": float(e["mean_return"]),
              "std_return": float(e["std_return"])} for e in evals]
+
+
+def rollout_part(actor: Float64Actor, suite: str, level: str, profile: CollectProfile, *, seed: int,
+                 step: int) -> TrajectoryDataset:
+    """The episodes of one policy level as a dataset ``f"{suite}-{source}"`` (collection stage c)."""
+    spec = get_suite(suite)
+    episodes = rollout_episodes(
+        actor, spec.name, level=level, n_episodes=episode_count(profile, spec.name, level), seed=seed,
+        stochastic=profile.stochastic_rollouts, max_episode_steps=profile.max_episode_steps,
+        n_envs=profile.n_rollout_envs, policy_step=step,
+    )
+    return TrajectoryDataset.from_episodes(f"{spec.name}-{SOURCES[level][0]}", spec.gym_id, episodes,
+                                           metadata={"policy_step": step, "level": level})
+
+
+def assemble_dataset(
+    suite: str, kind: str, profile: CollectProfile, *, seed: int, parts: Sequence[TrajectoryDataset],
+    sac_steps: int, sac_evals: Sequence[dict[str, Any]], selection: dict[str, Any], wall_s: dict[str, float],
+) -> TrajectoryDataset:
+    """The dataset ``f"{suite}-{kind}"`` from its rollout parts (collection stage d).
+
+    Everything in its metadata except ``wall_s`` is a function of the arguments, so a dataset assembled
+    from regenerated parts equals the collected one but for the wall times.
+    """
+    spec = get_suite(suite)
+    name = f"{spec.name}-{kind}"
+    episodes = [ep.replace(id=None) for part in parts for ep in part.episodes()]
+    by_source: dict[str, list[float]] = {}
+    for ep in episodes:
+        by_source.setdefault(ep.source, []).append(ep.episode_return)
+    metadata = {
+        "suite": spec.name, "kind": kind, "seed": seed, "profile": profile.to_dict(),
+        "behaviour_policy": "stable-baselines3 SAC (MlpPolicy)"
+                            + (", task-conditioned on task_parameters" if spec.multi_task else ""),
+        "rollout_inference": INFERENCE,
+        "budgets": {
+            "sac_steps": int(sac_steps),
+            "episodes": {SOURCES[lv][0]: episode_count(profile, suite, lv) for lv in KINDS[kind]},
+            "episodes_are_per_task": spec.multi_task,
+            "transitions": int(sum(len(ep) for ep in episodes)),
+        },
+        "sac_evals": list(sac_evals),
+        "medium_checkpoint": selection["medium"],
+        "expert_checkpoint": selection["expert"],
+        "source_returns": {s: {"mean": float(np.mean(r)), "std": float(np.std(r)), "episodes": len(r)}
+                           for s, r in by_source.items()},
+        "stochastic_rollouts": profile.stochastic_rollouts,
+        "wall_s": dict(wall_s),
+    }
+    return TrajectoryDataset.from_episodes(name, spec.gym_id, episodes, metadata=metadata)
 
 
 def collect_dataset(
@@ -124,8 +183,11 @@ def collect_dataset(
     stages_path = out_dir / "stages.json"
     stages: dict[str, float] = json.loads(stages_path.read_text()) if stages_path.exists() else {}
 
-    # (a) behaviour SAC
-    run: SACRun = train_sac(spec.name, profile, out_dir / "sac", seed=seed, progress=progress, threads=threads)
+    # (a) behaviour SAC (torch and stable-baselines3 are imported only here)
+    from rff_core.collect.export import actor_from_sb3
+    from rff_core.collect.sac import train_sac
+
+    run = train_sac(spec.name, profile, out_dir / "sac", seed=seed, progress=progress, threads=threads)
     stages["sac"] = run.wall_s
     _write_json(stages_path, stages)
 
@@ -142,56 +204,29 @@ def collect_dataset(
         stages["select"] = time.perf_counter() - t
         _write_json(stages_path, stages)
 
-    # (c) rollouts per level
+    # (c) rollouts per level, by the float64 export of each checkpoint
     parts: list[TrajectoryDataset] = []
     for level in KINDS[kind]:
-        source = SOURCES[level][0]
-        part_path = out_dir / "rollouts" / source
+        part_path = out_dir / "rollouts" / SOURCES[level][0]
         if not part_path.exists():
             t = time.perf_counter()
             step = int(selection[level]["step"])
-            episodes = rollout_episodes(
-                run.policy_path(step), spec.name, level=level,
-                n_episodes=_episode_count(profile, suite, level), seed=seed,
-                stochastic=profile.stochastic_rollouts, max_episode_steps=profile.max_episode_steps,
-                n_envs=profile.n_rollout_envs, policy_step=step,
-            )
-            part = TrajectoryDataset.from_episodes(f"{spec.name}-{source}", spec.gym_id, episodes,
-                                                   metadata={"policy_step": step, "level": level})
+            checkpoint = run.policy_path(step)
+            actor = actor_from_sb3(checkpoint, spec.name, level=level, policy_step=step,
+                                   source=checkpoint.relative_to(out_dir))
+            part = rollout_part(actor, spec.name, level, profile, seed=seed, step=step)
             part_path.parent.mkdir(parents=True, exist_ok=True)
             part.save(part_path)
             stages[f"rollout-{level}"] = time.perf_counter() - t
             _write_json(stages_path, stages)
         parts.append(TrajectoryDataset.load(part_path))
 
-    # (d) the dataset
+    # (d) the dataset; its own wall time is the assembly's (saving is not included)
     t = time.perf_counter()
-    name = f"{spec.name}-{kind}"
-    episodes = [ep.replace(id=None) for part in parts for ep in part.episodes()]
-    by_source: dict[str, list[float]] = {}
-    for ep in episodes:
-        by_source.setdefault(ep.source, []).append(ep.episode_return)
-    metadata = {
-        "suite": spec.name, "kind": kind, "seed": seed, "profile": profile.to_dict(),
-        "behaviour_policy": "stable-baselines3 SAC (MlpPolicy)"
-                            + (", task-conditioned on task_parameters" if spec.multi_task else ""),
-        "budgets": {
-            "sac_steps": run.num_timesteps,
-            "episodes": {SOURCES[lv][0]: _episode_count(profile, suite, lv) for lv in KINDS[kind]},
-            "episodes_are_per_task": spec.multi_task,
-            "transitions": int(sum(len(ep) for ep in episodes)),
-        },
-        "sac_evals": _eval_summary(run.evals),
-        "medium_checkpoint": selection["medium"],
-        "expert_checkpoint": selection["expert"],
-        "source_returns": {s: {"mean": float(np.mean(r)), "std": float(np.std(r)), "episodes": len(r)}
-                           for s, r in by_source.items()},
-        "stochastic_rollouts": profile.stochastic_rollouts,
-    }
-    # The dataset stage's own time covers assembly up to here (building and saving are not included).
+    dataset = assemble_dataset(spec.name, kind, profile, seed=seed, parts=parts, sac_steps=run.num_timesteps,
+                               sac_evals=eval_summary(run.evals), selection=selection, wall_s={})
     stages["dataset"] = time.perf_counter() - t
-    metadata["wall_s"] = dict(stages)
-    dataset = TrajectoryDataset.from_episodes(name, spec.gym_id, episodes, metadata=metadata)
+    dataset = dataset.with_metadata({**dataset.metadata, "wall_s": dict(stages)})
     dataset.save(dataset_path)
     _write_json(stages_path, stages)
     return dataset

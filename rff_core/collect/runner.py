@@ -10,6 +10,11 @@ Choices:
   read the actor's mean and log-std and squash ``mean + std·ε`` with ε from the episode's
   generator, then rescale to the action bounds exactly as SB3 does (tanh → [low, high]). The
   deterministic path takes ``tanh(mean)``, i.e. SB3's ``predict(deterministic=True)``.
+* **Two ways to compute the actor.** A :class:`~rff_core.collect.policy64.Float64Actor` (the
+  exported policy, float64 with a fixed operation order: bit-identical on every CPU and for any
+  batch composition) is what dataset rollouts use. An SB3 ``SAC`` model is run by torch in float32
+  (ε cast to float32): fast, and what SAC training's evaluations use, but its bits depend on the
+  CPU's BLAS kernels, so no dataset is made that way.
 * **Lockstep batching.** ``n_envs`` episodes are stepped together so the actor runs on a batch;
   a finished slot takes the next pending episode. The policy runs under ``torch.no_grad``.
 * **Semantics.** ``terminals`` = the env reported ``terminated``; ``timeouts`` = ``truncated``
@@ -25,17 +30,22 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import gymnasium as gym
 import numpy as np
-import torch
-from stable_baselines3 import SAC
 
+from rff_core.collect.policy64 import rescale
 from rff_core.collect.task_conditioning import TaskConditionedEnv
 from rff_core.envs import get_suite, make_env
 
+if TYPE_CHECKING:
+    from stable_baselines3 import SAC
+
 __all__ = [
+    "BatchActor",
     "RawEpisode",
+    "as_batch_actor",
     "episode_seed_sequence",
     "load_policy",
     "make_policy_env",
@@ -79,7 +89,41 @@ def episode_seed_sequence(seed: int, source: str, task: int | None, index: int) 
 
 def load_policy(path: str | Path) -> SAC:
     """Load an SB3 SAC checkpoint (a private cache written by :mod:`rff_core.collect.sac`)."""
+    from stable_baselines3 import SAC
+
     return SAC.load(str(path), device="cpu")
+
+
+class BatchActor(Protocol):
+    """What the runner steps: a batch of observations (and noise) → squashed actions in [−1, 1]."""
+
+    @property
+    def obs_dim(self) -> int: ...
+
+    def squashed_actions(self, obs: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
+        """``tanh(mean)`` or ``tanh(mean + exp(log_std)·noise)`` for ``obs`` ``[B, obs_dim]`` (float32)."""
+        ...
+
+
+class _TorchActor:
+    """An SB3 SAC model's actor run by torch in float32 (evaluation during SAC training)."""
+
+    def __init__(self, model: SAC) -> None:
+        self.model = model
+        self.obs_dim = int(np.prod(model.observation_space.shape))
+
+    def squashed_actions(self, obs: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            mean, log_std, _ = self.model.actor.get_action_dist_params(torch.as_tensor(obs, dtype=torch.float32))
+            pre = mean if noise is None else mean + log_std.exp() * torch.as_tensor(noise, dtype=torch.float32)
+            return torch.tanh(pre).numpy().astype(np.float64)
+
+
+def as_batch_actor(policy: SAC | BatchActor) -> BatchActor:
+    """``policy`` itself when it is a :class:`BatchActor`, else the torch runner of an SB3 model."""
+    return policy if hasattr(policy, "squashed_actions") else _TorchActor(policy)  # type: ignore[arg-type]
 
 
 def make_policy_env(suite: str, max_episode_steps: int | None, *, seed: int | None = None) -> gym.Env:
@@ -102,19 +146,8 @@ class _Slot:
     steps: list[tuple[np.ndarray, np.ndarray, float, np.ndarray, bool, bool]]
 
 
-def _actions(
-    model: SAC, obs: np.ndarray, noise: np.ndarray | None, low: np.ndarray, high: np.ndarray
-) -> np.ndarray:
-    """Squashed-Gaussian SAC actions for a batch, rescaled to the action bounds."""
-    with torch.no_grad():
-        mean, log_std, _ = model.actor.get_action_dist_params(torch.as_tensor(obs, dtype=torch.float32))
-        pre = mean if noise is None else mean + log_std.exp() * torch.as_tensor(noise)
-        squashed = torch.tanh(pre).numpy().astype(np.float64)
-    return (low + 0.5 * (squashed + 1.0) * (high - low)).astype(np.float32)
-
-
 def run_episodes(
-    model: SAC,
+    policy: SAC | BatchActor,
     suite: str,
     specs: Sequence[tuple[int | None, np.random.SeedSequence]],
     *,
@@ -123,11 +156,12 @@ def run_episodes(
     n_envs: int = 1,
 ) -> list[RawEpisode]:
     """Run one episode per ``(task, seed_sequence)`` spec; results in the order of ``specs``."""
+    actor = as_batch_actor(policy)
     multi_task = get_suite(suite).multi_task
     n_envs = max(1, min(n_envs, len(specs)))
     envs = [make_policy_env(suite, max_episode_steps) for _ in range(n_envs)]
     try:
-        policy_dim = int(np.prod(model.observation_space.shape))
+        policy_dim = actor.obs_dim
         env_dim = int(np.prod(envs[0].observation_space.shape))
         if policy_dim != env_dim:
             raise ValueError(
@@ -160,8 +194,7 @@ def run_episodes(
             noise = None
             if stochastic:
                 noise = np.stack([slots[i].noise.standard_normal(act_dim) for i in active])  # type: ignore[union-attr]
-                noise = noise.astype(np.float32)
-            actions = _actions(model, batch, noise, low, high)
+            actions = rescale(actor.squashed_actions(batch, noise), low, high)
             for row, i in enumerate(active):
                 slot = slots[i]
                 assert slot is not None
@@ -197,7 +230,7 @@ def _finish(slot: _Slot, logged_dim: int) -> RawEpisode:
 
 
 def run_policy(
-    policy: SAC | str | Path,
+    policy: SAC | BatchActor | str | Path,
     suite: str,
     *,
     n_episodes: int,
@@ -213,7 +246,7 @@ def run_policy(
     ``tasks`` defaults to every task of a multi-task suite and must be None on a single-task
     env. Episodes come task-major: all episodes of the first task, then the next.
     """
-    model = policy if isinstance(policy, SAC) else load_policy(policy)
+    model = load_policy(policy) if isinstance(policy, str | Path) else policy
     spec = get_suite(suite)
     if spec.multi_task:
         task_list: list[int | None] = list(range(spec.n_tasks) if tasks is None else tasks)

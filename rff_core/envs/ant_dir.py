@@ -52,6 +52,7 @@ Choices and departures:
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
@@ -132,8 +133,10 @@ class AntDirEnv(TaskSelectionMixin, AntEnv):
     @classmethod
     def task_parameters(cls, task: int) -> np.ndarray:
         """``[cos θ, sin θ]`` of ``task``'s goal angle."""
-        theta = ANT_DIR_GOAL_ANGLES[validate_task(task, cls.n_tasks)]
-        return np.array([np.cos(theta), np.sin(theta)], dtype=np.float64)
+        # math (glibc), not np.cos/np.sin: NumPy has AVX-512 variants of those that may round differently on
+        # another CPU, and this vector is in the reward and in the behaviour policy's input (reproducible data).
+        theta = float(ANT_DIR_GOAL_ANGLES[validate_task(task, cls.n_tasks)])
+        return np.array([math.cos(theta), math.sin(theta)], dtype=np.float64)
 
     @property
     def goal_angle(self) -> float:
@@ -148,7 +151,9 @@ class AntDirEnv(TaskSelectionMixin, AntEnv):
         xy_before = torso.xpos[:2].copy()
         self.do_simulation(action, self.frame_skip)
         xy_velocity = (torso.xpos[:2] - xy_before) / self.dt
-        forward_velocity = float(xy_velocity @ self.task_parameters(self._task))
+        direction = self.task_parameters(self._task)
+        # Two products and one sum in a fixed order (``@`` goes through BLAS, whose kernel depends on the CPU).
+        forward_velocity = float(xy_velocity[0] * direction[0] + xy_velocity[1] * direction[1])
         ctrl_cost = float(self.control_cost(action))
         contact_cost = float(self.contact_cost)
         reward = forward_velocity - ctrl_cost - contact_cost + ANT_DIR_SURVIVE_REWARD
