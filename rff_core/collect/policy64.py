@@ -28,7 +28,9 @@ Why each step is the same on every CPU:
    vector width the ufunc's CPU variant uses, and two separate ufuncs cannot be fused into an FMA. No
    ``np.matmul`` / ``np.dot`` / ``@`` / ``einsum`` (OpenBLAS and NumPy's SIMD reductions choose the summation
    order per CPU). A consequence: each row is computed on its own, so an episode's actions do not depend on
-   how many episodes share the batch.
+   how many episodes share the batch. The same loop in C (:mod:`rff_core.collect.native64`, compiled with
+   ``-ffp-contract=off``, no fast-math, no ``-march``) gives the same bits without the Python overhead; the
+   NumPy loop (:func:`affine64_numpy`) is the definition and the fallback.
 2. **ReLU and clip** are comparisons (``np.maximum`` / ``np.minimum``): exact.
 3. **exp and tanh** are evaluated per element by Python's :mod:`math` (glibc's ``exp`` / ``tanh``), never by
    NumPy's ``np.exp`` / ``np.tanh``, which have AVX-512 variants (``numpy.lib.introspect.opt_func_info``
@@ -39,7 +41,7 @@ Why each step is the same on every CPU:
 
 Weights are stored as SB3 trained them (float32, exact) and widened to float64 on load, so a policy
 exported in memory during collection and one read back from its committed file compute the same bits.
-The batched cost is ``Σ_l n_{l-1}`` pairs of ufunc calls per step (≈ 530 for Hopper's 256×256 actor).
+The NumPy loop costs ``Σ_l n_{l-1}`` pairs of ufunc calls per step (≈ 530 for Hopper's 256×256 actor).
 """
 
 from __future__ import annotations
@@ -51,7 +53,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["INFERENCE", "LOG_STD_MAX", "LOG_STD_MIN", "Float64Actor", "affine64", "rescale"]
+from rff_core.collect.native64 import native_affine64
+
+__all__ = ["INFERENCE", "LOG_STD_MAX", "LOG_STD_MIN", "Float64Actor", "affine64", "affine64_numpy", "rescale"]
 
 LOG_STD_MIN = -20.0
 """SB3's lower clamp of the actor's log standard deviation."""
@@ -62,11 +66,12 @@ INFERENCE = "float64-fixed-order-v1"
 """Name of this inference scheme, recorded in exported policies and in the datasets they roll out."""
 
 
-def affine64(x: np.ndarray, wt: np.ndarray, b: np.ndarray) -> np.ndarray:
+def affine64_numpy(x: np.ndarray, wt: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``b + Σ_i x[:, i] · wt[i]`` in float64, accumulated over ``i`` in ascending order (module docstring, 1).
 
     ``x`` is ``[B, n_in]``, ``wt`` ``[n_in, n_out]`` (the transpose of torch's ``Linear.weight``), ``b``
-    ``[n_out]``; all float64.
+    ``[n_out]``; all float64. The reference definition: :func:`affine64` computes the same bits, faster when
+    the C loop of :mod:`rff_core.collect.native64` is available.
     """
     n_in = wt.shape[0]
     if x.shape[1] != n_in:
@@ -79,6 +84,14 @@ def affine64(x: np.ndarray, wt: np.ndarray, b: np.ndarray) -> np.ndarray:
         np.multiply(columns[i], wt[i], out=term)
         np.add(y, term, out=y)
     return y
+
+
+def affine64(x: np.ndarray, wt: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`affine64_numpy`'s result, by the C loop when it is available (same operations, same order)."""
+    if x.shape[1] != wt.shape[0]:
+        raise ValueError(f"input has {x.shape[1]} features, the layer expects {wt.shape[0]}")
+    y = native_affine64(x, wt, b)
+    return affine64_numpy(x, wt, b) if y is None else y
 
 
 def _map_math(fn: Any, values: np.ndarray) -> np.ndarray:

@@ -17,7 +17,9 @@ from stable_baselines3 import SAC
 from rff_core.cli import main as rff_main
 from rff_core.collect import collect_dataset, get_profile, make_policy_env
 from rff_core.collect.export import actor_from_sb3, file_sha256, load_actor, save_actor
-from rff_core.collect.policy64 import INFERENCE, Float64Actor, affine64
+from rff_core.collect import policy64
+from rff_core.collect.native64 import native_affine64
+from rff_core.collect.policy64 import INFERENCE, Float64Actor, affine64, affine64_numpy
 from rff_core.collect.reproduction import (
     ReproductionError,
     dataset_content_hash,
@@ -72,9 +74,26 @@ def test_affine64_sums_bias_first_then_inputs_in_ascending_order() -> None:
                 out[r, j] = y
         return out
 
+    np.testing.assert_array_equal(affine64_numpy(x, wt, b), python_sum(range(n_in)))
     np.testing.assert_array_equal(affine64(x, wt, b), python_sum(range(n_in)))
     # The order is what fixes the bits: the same sum taken backwards rounds differently somewhere.
-    assert not np.array_equal(affine64(x, wt, b), python_sum(range(n_in - 1, -1, -1)))
+    assert not np.array_equal(affine64_numpy(x, wt, b), python_sum(range(n_in - 1, -1, -1)))
+
+
+@pytest.mark.parametrize("shape", [(50, 256, 256), (7, 29, 64), (3, 64, 16), (1, 1, 1)])
+def test_the_c_loop_gives_the_numpy_loops_bits(shape: tuple[int, int, int]) -> None:
+    rows, n_in, n_out = shape
+    rng = np.random.default_rng(n_in)
+    x = rng.standard_normal((rows, n_in)) * np.exp(rng.uniform(-30, 30, (rows, n_in)))  # wide exponent range
+    x[:, ::3] = 0.0  # ReLU zeros, as hidden activations have
+    x[:, 1::7] = -0.0
+    wt = rng.standard_normal((n_in, n_out)).astype(np.float32).astype(np.float64)
+    b = rng.standard_normal(n_out)
+    native = native_affine64(x, wt, b)
+    if native is None:
+        pytest.skip("no C compiler here: the NumPy loop is the only path")
+    reference = affine64_numpy(x, wt, b)
+    assert native.tobytes() == reference.tobytes()  # bit for bit, signs of zeros included
 
 
 def test_each_row_is_computed_on_its_own() -> None:
@@ -145,7 +164,15 @@ def test_actor_rejects_inconsistent_tensors() -> None:
 
 # --- the cross-CPU check -------------------------------------------------------------------------------------------
 
-def test_fixed_weight_hopper_policy_reproduces_its_committed_hashes() -> None:
+@pytest.fixture(params=["native", "numpy"])
+def affine_path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a test with the C loop (when it builds) and again with the NumPy loop alone."""
+    if request.param == "numpy":
+        monkeypatch.setattr(policy64, "native_affine64", lambda *args: None)
+    return str(request.param)
+
+
+def test_fixed_weight_hopper_policy_reproduces_its_committed_hashes(affine_path: str) -> None:
     """The float64 actions and a short Hopper rollout of a committed fixed-weight policy against committed SHA-256s.
 
     Bit-identical run to run (twice here, and with 1 and 3 envs in lockstep). The committed hashes are what catches a
@@ -166,7 +193,7 @@ def test_fixed_weight_hopper_policy_reproduces_its_committed_hashes() -> None:
     assert fingerprints == [HOPPER_FIXTURE_ROLLOUT_FINGERPRINT] * 3
 
 
-def test_fixed_weight_ant_dir_policy_reproduces_its_committed_hash() -> None:
+def test_fixed_weight_ant_dir_policy_reproduces_its_committed_hash(affine_path: str) -> None:
     """A task-conditioned (Ant-Dir) fixed-weight policy on three tasks against a committed fingerprint.
 
     Covers the task-parameter input and Ant-Dir's direction reward (cos/sin of the goal angle): the committed hash
