@@ -4,7 +4,8 @@ Measured in one process with the bench profile's actor (256×256) and its 50 env
 shapes (default HalfCheetah, |S| = 17, |A| = 6; Hopper's 11 / 3 cost the same to within the first layer):
 
 * ``float64 actor`` — :meth:`Float64Actor.squashed_actions` on a ``[50, |S|]`` batch with noise: what one lockstep
-  step of a dataset rollout spends in the policy;
+  step of a dataset rollout spends in the policy (the C loop when it builds; ``RFF_NATIVE_KERNELS=0`` measures
+  the NumPy loop);
 * ``torch float32`` — the same actor in SB3/torch (one thread), the path rollouts took before;
 * ``rollout`` — :func:`rff_core.collect.rollout.rollout_episodes` end to end (policy + env stepping +
   bookkeeping), stochastic: 50 episodes of ``--episode-steps`` (HalfCheetah never terminates), i.e. exactly
@@ -20,6 +21,7 @@ up to 1000 steps) is ≈ 20k lockstep steps: multiply the per-1000 figures by 20
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from pathlib import Path
@@ -30,6 +32,7 @@ from stable_baselines3 import SAC
 
 from rff_core.collect import make_policy_env
 from rff_core.collect.export import actor_from_sb3
+from rff_core.collect.native64 import native_affine64
 from rff_core.collect.rollout import rollout_episodes
 from rff_core.reporting import format_table, write_json
 
@@ -80,10 +83,13 @@ def main() -> None:
         {"path": f"rollout ({env_steps} env steps)", "ms / lockstep step": per_1000_lockstep,
          "s / 1000 lockstep steps": per_1000_lockstep},
     ]
-    print(format_table(rows, title=f"{args.suite}, 256×256 actor, {N_ENVS} envs in lockstep"))
+    kernel = "C loop" if native_affine64(obs.astype(np.float64), np.zeros((obs_dim, 1)), np.zeros(1)) is not None \
+        else "NumPy loop"
+    print(format_table(rows, title=f"{args.suite}, 256×256 actor ({kernel}), {N_ENVS} envs in lockstep"))
     write_json(Path(__file__).parent / "results" / "rollout64.json", {
         "machine": {"processor": platform.processor(), "machine": platform.machine()},
-        "suite": args.suite, "n_envs": N_ENVS, "rows": rows, "env_steps": env_steps, "rollout_wall_s": wall,
+        "suite": args.suite, "affine_kernel": kernel, "n_envs": N_ENVS, "rows": rows, "env_steps": env_steps,
+        "rollout_wall_s": wall, "load_average_1min": os.getloadavg()[0],
     })
 
 
