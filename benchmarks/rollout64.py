@@ -56,12 +56,13 @@ def main() -> None:
     obs = rng.standard_normal((N_ENVS, obs_dim)).astype(np.float32)
     noise = rng.standard_normal((N_ENVS, act_dim))
 
-    def per_call(fn: object) -> float:
+    def per_call(fn: object) -> tuple[float, float]:
+        """(wall, CPU) seconds per call; CPU time is what a loaded machine distorts least."""
         fn()  # type: ignore[operator]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(args.steps):
             fn()  # type: ignore[operator]
-        return (time.perf_counter() - t) / args.steps
+        return (time.perf_counter() - t) / args.steps, (time.process_time() - c) / args.steps
 
     def torch_call() -> None:
         with torch.no_grad():
@@ -70,18 +71,18 @@ def main() -> None:
 
     f64 = per_call(lambda: actor.squashed_actions(obs, noise))
     f32 = per_call(torch_call)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     episodes = rollout_episodes(actor, args.suite, level="expert", n_episodes=N_ENVS, seed=0, n_envs=N_ENVS,
                                 max_episode_steps=args.episode_steps)
-    wall = time.perf_counter() - t
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
     env_steps = sum(len(ep) for ep in episodes)
-    per_1000_lockstep = wall / env_steps * N_ENVS * 1000
+    scale = N_ENVS * 1000 / env_steps  # → per 1000 lockstep steps of 50 envs
 
     rows = [
-        {"path": "float64 actor", "ms / lockstep step": 1e3 * f64, "s / 1000 lockstep steps": f64 * 1000},
-        {"path": "torch float32", "ms / lockstep step": 1e3 * f32, "s / 1000 lockstep steps": f32 * 1000},
-        {"path": f"rollout ({env_steps} env steps)", "ms / lockstep step": per_1000_lockstep,
-         "s / 1000 lockstep steps": per_1000_lockstep},
+        {"path": "float64 actor", "wall s / 1000 lockstep steps": f64[0] * 1000, "CPU s / 1000": f64[1] * 1000},
+        {"path": "torch float32", "wall s / 1000 lockstep steps": f32[0] * 1000, "CPU s / 1000": f32[1] * 1000},
+        {"path": f"rollout ({env_steps} env steps)", "wall s / 1000 lockstep steps": wall * scale,
+         "CPU s / 1000": cpu * scale},
     ]
     kernel = "C loop" if native_affine64(obs.astype(np.float64), np.zeros((obs_dim, 1)), np.zeros(1)) is not None \
         else "NumPy loop"
@@ -89,7 +90,7 @@ def main() -> None:
     write_json(Path(__file__).parent / "results" / "rollout64.json", {
         "machine": {"processor": platform.processor(), "machine": platform.machine()},
         "suite": args.suite, "affine_kernel": kernel, "n_envs": N_ENVS, "rows": rows, "env_steps": env_steps,
-        "rollout_wall_s": wall, "load_average_1min": os.getloadavg()[0],
+        "rollout_wall_s": wall, "rollout_cpu_s": cpu, "load_average_1min": os.getloadavg()[0],
     })
 
 
