@@ -15,9 +15,8 @@ from safetensors.numpy import load_file, save_file
 from stable_baselines3 import SAC
 
 from rff_core.cli import main as rff_main
-from rff_core.collect import collect_dataset, get_profile, make_policy_env
+from rff_core.collect import collect_dataset, get_profile, make_policy_env, policy64
 from rff_core.collect.export import actor_from_sb3, file_sha256, load_actor, save_actor
-from rff_core.collect import policy64
 from rff_core.collect.native64 import native_affine64
 from rff_core.collect.policy64 import INFERENCE, Float64Actor, affine64, affine64_numpy
 from rff_core.collect.reproduction import (
@@ -32,8 +31,10 @@ from rff_core.data import TrajectoryDataset
 
 FIXTURES = Path(__file__).parent / "fixtures" / "behaviour"
 
-# Committed expected hashes of the fixed-weight fixtures below. They were computed on an AMD EPYC (AVX2);
-# a machine whose CPU makes the float64 actor, MuJoCo or the env round differently fails these tests.
+# Committed expected hashes of the fixed-weight fixtures below, computed on an AMD EPYC (Zen 3, AVX2) with
+# mujoco 4.2.0 and gymnasium 1.4.0. A machine whose CPU makes the float64 actor, NumPy's generator, MuJoCo or
+# the env round differently fails these tests; so does an upgrade of mujoco/gymnasium that changes the physics
+# (then the datasets in reproduction/MANIFEST.json no longer regenerate either, and must be re-exported).
 HOPPER_FIXTURE_INFERENCE_SHA256 = "477d30699253143deaa3e00ff562cf17787d0c94abf303b4cdadb605273965a6"
 HOPPER_FIXTURE_ROLLOUT_FINGERPRINT = "3634bc1fbaa2299e1dcb6e19fe8aeb32a3c55f55b5f8ae53d1d7cbc3319b0a23"
 ANT_DIR_FIXTURE_ROLLOUT_FINGERPRINT = "41d91b38ce4a4d821393c939177f80ef1897081fbdfa8d6a5ba43e8bc0a0762d"
