@@ -9,7 +9,8 @@ step, wall times) and writes it as JSON to ``<out>/summary.json`` beside the dat
 writes a finished collection's behaviour policies into the committed ``reproduction/`` folder and its
 manifest; ``rff data regenerate --suite hopper --profile bench --out DIR`` makes ``DIR/dataset`` from them
 without training SAC, and fails unless it matches the manifest (:mod:`rff_core.collect.reproduction`).
-``collect`` itself always trains when its SAC stage is missing: regenerate is the path that skips it.
+``collect`` itself regenerates from those committed policies instead of training SAC when they were exported
+from a collection with exactly its arguments (``--train`` trains anyway).
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--out", required=True, type=Path, help="work and output directory (resumable)")
     parser.add_argument("--seed", type=int, default=0, help="seed of SAC, envs and rollouts")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    parser.add_argument("--train", action="store_true",
+                        help="train SAC even when reproduction/ holds the policies of this exact collection "
+                             "(by default the dataset is then regenerated from them)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads of the SAC training (default 1: leaves a core to a second process)")
     return parser
@@ -192,7 +196,7 @@ def run_collect(args: argparse.Namespace) -> int:
     from rff_core.collect.pipeline import collect_dataset  # torch and stable-baselines3: only when collecting
 
     dataset = collect_dataset(args.suite, args.profile, out_dir=args.out, seed=args.seed, kind=args.kind,
-                              progress=not args.no_progress, threads=args.threads)
+                              progress=not args.no_progress, threads=args.threads, use_reproduction=not args.train)
     summary = summarize(dataset, Path(args.out) / "dataset")
     _print_table(summary)
     _write_summary(Path(args.out) / "summary.json", summary)

@@ -23,10 +23,12 @@ Without one, single-task suites default to ``"medium-expert"`` and multi-task su
 resuming a directory with other arguments is refused instead of mixing two runs' data (only the SAC
 budget may grow, see :mod:`rff_core.collect.sac`).
 
-This pipeline always trains SAC when its ``sac/`` stage is missing. To make a dataset without training,
-from the behaviour policies committed under ``reproduction/``, use ``rff data regenerate``
-(:mod:`rff_core.collect.reproduction`); it shares :func:`rollout_part` and :func:`assemble_dataset` with
-this module, so the two paths cannot drift apart.
+Committed policies instead of training: when ``out_dir`` has no ``sac/`` stage yet and ``reproduction/``
+holds the policies exported from a collection with exactly these arguments (suite, seed, kind and every
+profile field; :func:`~rff_core.collect.reproduction.find_reproduction`), the dataset is regenerated from
+them (``rff data regenerate``, verified against the manifest's hashes) and SAC is not trained. Pass
+``use_reproduction=False`` (``rff data collect --train``) to train anyway. Both paths share
+:func:`rollout_part` and :func:`assemble_dataset`, so they cannot drift apart.
 """
 
 from __future__ import annotations
@@ -153,11 +155,15 @@ def collect_dataset(
     kind: str | None = None,
     progress: bool = True,
     threads: int = 1,
+    use_reproduction: bool = True,
+    reproduction_root: str | Path | None = None,
 ) -> TrajectoryDataset:
     """Run (or resume) the collection pipeline and return the dataset saved in ``out_dir/"dataset"``.
 
     ``kind=None`` means :func:`default_kind`. See the module docstring for the stages. ``threads``: torch
-    intra-op threads of the SAC training (see :func:`~rff_core.collect.sac.train_sac`).
+    intra-op threads of the SAC training (see :func:`~rff_core.collect.sac.train_sac`). ``use_reproduction``:
+    regenerate from matching committed policies (in ``reproduction_root``, default the source tree's
+    ``reproduction/``) instead of training, when this directory has not started training.
     """
     spec = get_suite(suite)
     profile = get_profile(profile)
@@ -179,6 +185,12 @@ def collect_dataset(
     dataset_path = out_dir / "dataset"
     if dataset_path.exists():
         return TrajectoryDataset.load(dataset_path)
+
+    if use_reproduction and not (out_dir / "sac").exists():
+        from rff_core.collect.reproduction import find_reproduction, regenerate_dataset
+
+        if find_reproduction(run_args, reproduction_root) is not None:
+            return regenerate_dataset(spec.name, profile.name, out_dir, root=reproduction_root)
 
     stages_path = out_dir / "stages.json"
     stages: dict[str, float] = json.loads(stages_path.read_text()) if stages_path.exists() else {}

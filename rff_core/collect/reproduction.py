@@ -66,6 +66,7 @@ __all__ = [
     "dataset_content_hash",
     "default_reproduction_dir",
     "export_policies",
+    "find_reproduction",
     "load_manifest",
     "regenerate_dataset",
     "verify_file",
@@ -198,6 +199,26 @@ def _check(dataset: TrajectoryDataset, entry: dict[str, Any], where: str) -> Non
         raise ReproductionError(
             f"{where}: arrays match but labels or metadata differ: content_sha256 {got['content_sha256']} != "
             f"manifest {entry['content_sha256']}")
+
+
+def find_reproduction(run_args: dict[str, Any], root: str | Path | None = None) -> str | None:
+    """The manifest key of committed policies made by exactly this collection, or None.
+
+    ``run_args`` is a collection's ``collect.json`` (suite, seed, kind, the full profile dict). A match needs the
+    manifest's dataset entry and a ``collection.json`` (checked against the manifest) with the same four values,
+    so a profile changed since the export is never taken for the committed one.
+    """
+    root = Path(default_reproduction_dir() if root is None else root)
+    if not (root / MANIFEST_NAME).exists():
+        return None
+    manifest = load_manifest(root)
+    key = f"{run_args['suite']}-{run_args['profile']['name']}"
+    entry = manifest["datasets"].get(key)
+    if entry is None or (entry["seed"], entry["kind"]) != (run_args["seed"], run_args["kind"]):
+        return None
+    collection = json.loads(verify_file(root, manifest, f"policies/{key}/collection.json").read_text())
+    wanted = {k: run_args[k] for k in ("suite", "seed", "kind", "profile")}
+    return key if {k: collection.get(k) for k in wanted} == wanted else None
 
 
 def regenerate_dataset(

@@ -23,6 +23,7 @@ from rff_core.collect.reproduction import (
     ReproductionError,
     dataset_content_hash,
     export_policies,
+    find_reproduction,
     load_manifest,
     regenerate_dataset,
 )
@@ -343,3 +344,21 @@ def test_export_refuses_an_unfinished_collection_or_a_misnamed_folder(
     (collect / "selection.json").unlink()
     with pytest.raises(ReproductionError, match="has not finished"):
         export_policies(collect, tmp_path / "reproduction" / "policies" / "halfcheetah-tiny")
+
+
+def test_collect_regenerates_from_matching_committed_policies_instead_of_training(
+    exported: tuple[Path, Path, dict], tmp_path: Path
+) -> None:
+    collect, root, entry = exported
+    out = tmp_path / "fresh"
+    ds = collect_dataset("halfcheetah", "tiny", out_dir=out, seed=0, progress=False, reproduction_root=root)
+    assert not (out / "sac").exists()  # no SAC training
+    assert dataset_content_hash(ds) == {k: entry[k] for k in ("fingerprint", "content_sha256")}
+    assert TrajectoryDataset.load(out / "dataset").fingerprint() == entry["fingerprint"]
+
+    run_args = json.loads((collect / "collect.json").read_text())
+    assert find_reproduction(run_args, root) == "halfcheetah-tiny"
+    assert find_reproduction({**run_args, "seed": 1}, root) is None
+    changed = {**run_args, "profile": {**run_args["profile"], "expert_episodes": 3}}
+    assert find_reproduction(changed, root) is None  # a profile changed since the export is not the committed one
+    assert find_reproduction(run_args, tmp_path / "nowhere") is None
