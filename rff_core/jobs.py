@@ -379,17 +379,10 @@ def _membership(agent_before: Any, agent_after: Any, population: TrajectoryDatas
 
 def _utility(evaluations: list[dict[str, Any]], options: Mapping[str, Any]) -> dict[str, Any] | None:
     """The utility gate on the before/after evaluations (normalised returns where the suite has them)."""
-    from rff_core.audit.verdict import utility_gate
+    from rff_core.audit.verdict import utility_from_metrics
 
     by_subject = {e["subject"]: e["metrics"] for e in evaluations}
-    if "before" not in by_subject or "after" not in by_subject:
-        return None
-    key = "episode_normalized" if by_subject["before"].get("episode_normalized") is not None else "episode_returns"
-    before, after = by_subject["before"].get(key), by_subject["after"].get(key)
-    if not before or not after:
-        return None
-    gate = utility_gate(before, after, _verdict_config(options))
-    return {"scale": "normalized" if key == "episode_normalized" else "raw", **gate.to_dict()}
+    return utility_from_metrics(by_subject.get("before"), by_subject.get("after"), _verdict_config(options))
 
 
 def _trajauditor_config(options: Mapping[str, Any]) -> TrajAuditorConfig:

@@ -79,6 +79,7 @@ from service.models import (
     ModelVersion,
     Trajectory,
     TrajectoryStatus,
+    VersionStatus,
     utcnow,
 )
 from service.security import trajectory_key
@@ -103,9 +104,11 @@ __all__ = [
     "current_versions_holding_rows_many",
     "dataset_version_members",
     "derive_dataset_version",
+    "discard_model_version",
     "drain_blob_deletions",
     "extract_archive",
     "forget_ids_for_job",
+    "held_model_version",
     "holdout_ids_for_version",
     "import_dataset_file",
     "is_member",
@@ -117,11 +120,13 @@ __all__ = [
     "needed_dataset_versions",
     "newest_dataset_version",
     "newest_model_version",
+    "newest_versions_subquery",
     "purge_trajectories",
     "referenced_blobs",
     "register_dataset_version",
     "register_model_version",
     "register_uploaded_checkpoint",
+    "release_model_version",
     "resolve_trajectories",
     "resolve_trajectories_many",
     "schedule_blob_deletions",
@@ -469,19 +474,20 @@ def left_line(session: Session, version: DatasetVersion) -> list[Trajectory]:
 
 def derive_dataset_version(
     session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, dataset: Dataset,
-    base: DatasetVersion, retained: Path, forget_ids: Sequence[str], job_id: str | None, actor: str,
+    base: DatasetVersion, retained: Path | None, forget_ids: Sequence[str], job_id: str | None, actor: str,
     written: set[str] | None = None,
 ) -> DatasetVersion:
     """The line's next version after an unlearning run on ``base`` that forgot ``forget_ids`` (``retained``:
     ``base`` without them, as the run wrote it): ``newest − forget_ids``, under the dataset row's lock.
 
-    When ``base`` is the newest version, ``retained`` is that content. Otherwise the newest version's data is
-    read and the forgotten trajectories dropped from it; if the line dropped a trajectory that ``base`` holds
+    When ``base`` is the newest version, ``retained`` is that content. Otherwise (or when ``retained`` is None:
+    an accepted held run, whose files are gone) the newest version's data is read and the forgotten trajectories
+    dropped from it; if the line dropped a trajectory that ``base`` holds
     and the run did not forget (another model's job, while this one computed), the model's new weights would
     still hold it under a version that says otherwise: :class:`LineMoved`."""
     newest = newest_dataset_version(session, dataset.id, lock=True)
     assert newest is not None  # base is one of its versions
-    if newest.id == base.id:
+    if newest.id == base.id and retained is not None:
         return register_dataset_version(session, store, settings, tenant_id=tenant_id, dataset=dataset,
                                         data=retained, source_format="native", parent=newest, job_id=job_id,
                                         actor=actor, written=written)
@@ -571,12 +577,18 @@ def _rows_by_key(postgresql: bool) -> Select[Any]:
                                     in_list(Trajectory.id_key, "keys", postgresql=postgresql))
 
 
+def newest_versions_subquery() -> Any:
+    """``(model_id, v)``: each model's newest ``ready`` version number — its current version. A ``held`` version
+    (awaiting an operator's decision) or a ``discarded`` one is never a model's current version."""
+    return (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
+            .where(ModelVersion.status == VersionStatus.READY).group_by(ModelVersion.model_id).subquery())
+
+
 @functools.cache
 def _holding_query(by_model: bool, postgresql: bool) -> Select[Any]:
     """Every version of the datasets ``:dataset_ids``, each outer-joined with the newest version of the tenant's
     models (``:tenant_id``; with ``by_model``, of ``:model_id`` only) trained on it."""
-    newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
-              .group_by(ModelVersion.model_id).subquery())
+    newest = newest_versions_subquery()
     current = (select(ModelVersion.id).join(newest, (ModelVersion.model_id == newest.c.model_id)
                                             & (ModelVersion.version == newest.c.v))
                .join(Model, Model.id == ModelVersion.model_id).where(Model.tenant_id == bindparam("tenant_id")))
@@ -628,7 +640,17 @@ def resolve_trajectories_many(session: Session, settings: Settings, *, tenant_id
 
 # ------------------------------------------------------------------------------------------------- models
 def newest_model_version(session: Session, model_id: str) -> ModelVersion | None:
-    return session.execute(select(ModelVersion).where(ModelVersion.model_id == model_id).order_by(
+    """The model's current version: its newest ``ready`` one (held and discarded versions are not on its line)."""
+    return session.execute(select(ModelVersion).where(
+        ModelVersion.model_id == model_id, ModelVersion.status == VersionStatus.READY).order_by(
+        ModelVersion.version.desc()).limit(1)).scalar_one_or_none()
+
+
+def held_model_version(session: Session, model_id: str) -> ModelVersion | None:
+    """The model's version awaiting an operator's decision, if any (at most one: the model's jobs wait while it
+    exists, so no second run can produce another)."""
+    return session.execute(select(ModelVersion).where(
+        ModelVersion.model_id == model_id, ModelVersion.status == VersionStatus.HELD).order_by(
         ModelVersion.version.desc()).limit(1)).scalar_one_or_none()
 
 
@@ -735,10 +757,14 @@ def register_model_version(
     session: Session, store: ArtifactStore, settings: Settings, *, tenant_id: str, model: Model,
     checkpoint_dir: Path, parent: ModelVersion | None, dataset_version: DatasetVersion | None, method: str,
     config: dict[str, Any], holdout_ids: Iterable[str], job_id: str | None, actor: str,
-    written: set[str] | None = None,
+    written: set[str] | None = None, held: bool = False,
 ) -> ModelVersion:
     """Store a checkpoint as the model's next version; aliases that pointed at ``parent`` move to it (the first
-    version gets ``production``). The digests of the blobs stored are added to ``written``."""
+    version gets ``production``). The digests of the blobs stored are added to ``written``.
+
+    With ``held`` the version is registered ``held`` (:class:`~service.models.VersionStatus`): no alias moves and it
+    sits on no dataset version yet (``dataset_version`` only names the dataset its held-out IDs belong to);
+    :func:`release_model_version` puts it on the line, :func:`discard_model_version` removes it."""
     validate_checkpoint_dir(checkpoint_dir)
     session.execute(select(Model.id).where(Model.id == model.id).with_for_update())  # serialise version numbers
     number = (session.execute(select(func.max(ModelVersion.version)).where(
@@ -750,16 +776,27 @@ def register_model_version(
         if dataset_version is not None else []
     version = ModelVersion(tenant_id=tenant_id, model_id=model.id, version=number,
                            parent_version_id=None if parent is None else parent.id,
-                           dataset_version_id=None if dataset_version is None else dataset_version.id,
+                           dataset_version_id=None if dataset_version is None or held else dataset_version.id,
                            method=method, config=config, holdout_ids_sha=keys, bundle=bundle,
-                           weights_sha256=bundle["weights.safetensors"], created_by_job_id=job_id)
+                           weights_sha256=bundle["weights.safetensors"], created_by_job_id=job_id,
+                           status=VersionStatus.HELD if held else VersionStatus.READY)
     session.add(version)
     session.flush()
     append_event(session, tenant_id=tenant_id, event_type="model.version_created", actor=actor, job_id=job_id,
                  model_id=model.id, model_version_id=version.id,
                  payload={"version": number, "parent_version_id": version.parent_version_id, "method": method,
-                          "dataset_version_id": version.dataset_version_id, "weights_sha256": version.weights_sha256})
+                          "dataset_version_id": version.dataset_version_id, "weights_sha256": version.weights_sha256,
+                          "status": version.status})
     moved_by = f"job:{job_id}" if job_id else actor
+    if held:
+        return version
+    _move_parent_aliases(session, tenant_id=tenant_id, model=model, parent=parent, version=version,
+                         moved_by=moved_by, job_id=job_id)
+    return version
+
+
+def _move_parent_aliases(session: Session, *, tenant_id: str, model: Model, parent: ModelVersion | None,
+                         version: ModelVersion, moved_by: str, job_id: str | None) -> None:
     if parent is None:
         move_alias(session, tenant_id=tenant_id, model=model, alias=DEFAULT_ALIAS, version=version, moved_by=moved_by,
                    job_id=job_id)
@@ -769,7 +806,40 @@ def register_model_version(
         for alias in list(pointing):
             move_alias(session, tenant_id=tenant_id, model=model, alias=alias.alias, version=version,
                        moved_by=moved_by, job_id=job_id)
-    return version
+
+
+def release_model_version(session: Session, *, model: Model, version: ModelVersion, dataset_version: DatasetVersion,
+                          actor: str, job_id: str | None) -> None:
+    """A ``held`` version becomes the model's current one, exactly as if it had been registered normally: it sits
+    on ``dataset_version`` and the aliases that point at its parent move to it (moved by ``actor``)."""
+    if version.status != VersionStatus.HELD:
+        raise LineageError(f"model version {version.id} is {version.status}, not held")
+    parent = session.get(ModelVersion, version.parent_version_id) if version.parent_version_id else None
+    version.status, version.dataset_version_id = VersionStatus.READY, dataset_version.id
+    session.flush()
+    append_event(session, tenant_id=version.tenant_id, event_type="model.version_released", actor=actor,
+                 job_id=job_id, model_id=model.id, model_version_id=version.id,
+                 payload={"version": version.version, "parent_version_id": version.parent_version_id,
+                          "dataset_version_id": dataset_version.id, "weights_sha256": version.weights_sha256})
+    _move_parent_aliases(session, tenant_id=version.tenant_id, model=model, parent=parent, version=version,
+                         moved_by=actor, job_id=job_id)
+
+
+def discard_model_version(session: Session, version: ModelVersion, *, actor: str, job_id: str | None,
+                          reason: str) -> list[str]:
+    """A ``held`` version is given up: ``discarded``, its weights emptied. Returns the blob digests no row
+    references any more; the caller records them with :func:`schedule_blob_deletions` (deleted after commit)."""
+    if version.status != VersionStatus.HELD:
+        raise LineageError(f"model version {version.id} is {version.status}, not held")
+    candidates = set((version.bundle or {}).values()) | set((version.reference_bundle or {}).values())
+    version.status, version.bundle, version.reference_bundle, version.purged_at = (
+        VersionStatus.DISCARDED, {}, None, utcnow())
+    session.flush()
+    doomed = sorted(candidates - referenced_blobs(session))
+    append_event(session, tenant_id=version.tenant_id, event_type="model.version_discarded", actor=actor,
+                 job_id=job_id, model_id=version.model_id, model_version_id=version.id,
+                 payload={"version": version.version, "reason": reason, "blobs_deleted": len(doomed)})
+    return doomed
 
 
 def register_uploaded_checkpoint(
@@ -862,11 +932,13 @@ def needed_dataset_versions(session: Session, dataset_id: str, *, finishing_jobs
     from service.models import JobStatus
 
     versions = set(session.execute(select(DatasetVersion.id).where(DatasetVersion.dataset_id == dataset_id)).scalars())
-    newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
-              .group_by(ModelVersion.model_id).subquery())
+    newest = newest_versions_subquery()
     needed = set(session.execute(select(ModelVersion.dataset_version_id).join(
         newest, (ModelVersion.model_id == newest.c.model_id) & (ModelVersion.version == newest.c.v))).scalars())
-    jobs = select(Job.dataset_version_id).where(Job.status.in_((JobStatus.PENDING, JobStatus.RUNNING)))
+    # a job waiting for a person (its held version is built on its base's data) needs that data as much as one
+    # that runs: accepting it derives the next version from it
+    jobs = select(Job.dataset_version_id).where(Job.status.in_((JobStatus.PENDING, JobStatus.RUNNING,
+                                                                JobStatus.NEEDS_ATTENTION)))
     if finishing_jobs:
         jobs = jobs.where(Job.id.not_in(list(finishing_jobs)))
     needed.update(session.execute(jobs).scalars())

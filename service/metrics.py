@@ -58,7 +58,7 @@ from service.settings import Settings
 __all__ = ["JOB_DURATION_BUCKETS", "PHASE_BUCKETS", "UNMATCHED_ROUTE", "Metrics", "MetricsMiddleware"]
 
 UNMATCHED_ROUTE = "<unmatched>"
-_JOB_STATUSES = (JobStatus.PENDING, JobStatus.RUNNING, JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
+_JOB_STATUSES = JobStatus.ALL
 _KINDS = ("unlearn", "train")
 JOB_DURATION_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0, 21600.0)
 """Upper bounds (seconds) of ``rff_job_duration_seconds``: a tiny test job to the 6 h default time limit."""

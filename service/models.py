@@ -71,6 +71,7 @@ __all__ = [
     "Tenant",
     "Trajectory",
     "TrajectoryStatus",
+    "VersionStatus",
     "new_id",
     "utcnow",
 ]
@@ -125,14 +126,34 @@ class Base(DeclarativeBase):
 
 class JobStatus:
     """Job states (strings in the DB). ``pending`` → ``running`` → ``succeeded`` | ``failed``; ``cancelled``
-    only from ``pending``."""
+    only from ``pending``.
+
+    ``running`` → ``needs_attention`` when a run ended in a state a person must act on (``Job.attention`` says
+    why: ``{"reason": "utility_loss", ...}``, what was kept and which decisions ``POST /v1/jobs/{id}/decision``
+    accepts). It is not finished: the job's request stays open. A decision moves it on: ``accept`` →
+    ``pending`` (phase ``accepted``; the worker applies it) → ``succeeded``; ``retry`` → ``retried`` (finished;
+    ``result.retried_as_job_id`` names the job that replaces it, which the request then waits for)."""
 
     PENDING = "pending"
     RUNNING = "running"
     SUCCEEDED = "succeeded"
     FAILED = "failed"
     CANCELLED = "cancelled"
-    FINISHED = (SUCCEEDED, FAILED, CANCELLED)
+    NEEDS_ATTENTION = "needs_attention"
+    RETRIED = "retried"
+    FINISHED = (SUCCEEDED, FAILED, CANCELLED, RETRIED)
+    ALL = (PENDING, RUNNING, SUCCEEDED, FAILED, CANCELLED, NEEDS_ATTENTION, RETRIED)
+
+
+class VersionStatus:
+    """Model-version states. ``ready``: on the model's line (servable; the newest ready version is the model's
+    current version, the base of its next job). ``held``: registered by a run whose utility gate flagged a loss;
+    no alias points at it and no job starts from it until a person decides (``accept`` → ``ready``; ``retry`` →
+    ``discarded``: its weights are removed from the store)."""
+
+    READY = "ready"
+    HELD = "held"
+    DISCARDED = "discarded"
 
 
 class TrajectoryStatus:
@@ -243,7 +264,10 @@ class ModelVersion(Base):
     """The membership audit's reference set for this version (``service.reference_sets``: a flattened directory
     of ``{name: sha256}``); None until built. Agents trained on the data: purged with it."""
     purged_at: Mapped[datetime | None] = mapped_column(default=None)
-    """When the weights were removed from the store (an unlearned descendant superseded this version)."""
+    """When the weights were removed from the store (an unlearned descendant superseded this version, or a held
+    version was discarded)."""
+    status: Mapped[str] = mapped_column(String(16), default=VersionStatus.READY, server_default=VersionStatus.READY)
+    """:class:`VersionStatus`: ``ready`` | ``held`` | ``discarded``."""
     created_by_job_id: Mapped[str | None] = mapped_column(String(36), default=None)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
@@ -338,6 +362,9 @@ class Job(Base):
     finished_at: Mapped[datetime | None] = mapped_column(default=None)
     error: Mapped[dict[str, Any] | None] = mapped_column(default=None)
     result: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    attention: Mapped[dict[str, Any] | None] = mapped_column(default=None)
+    """Why the job needs (or needed) a person, and the decision taken: ``{"reason": ..., "detail": ...,
+    "actions": [...], "decision": {...}}`` (see :class:`JobStatus`); None for a job that never did."""
 
 
 class FisherStat(Base):

@@ -207,6 +207,12 @@ class Settings(BaseSettings):
     """Gradient steps of each reference agent (a reduced budget: they calibrate scores, they need not solve the
     task)."""
 
+    utility_share: float = Field(default=0.9, ge=0.0, le=1.0)
+    """The utility gate's share s (``RFF_UTILITY_SHARE``): a run whose return after unlearning is significantly
+    below s × the return before (its base) — or below s × the return of the model's original, trained version
+    when that version's evaluation is recorded — is held for an operator's decision instead of going live
+    (``worker.gate``). A job's ``audit_overrides.utility_share`` overrides it for that job."""
+
     device: str = "auto"
     """Device of the worker's torch computations (``auto`` picks CUDA when present)."""
 

@@ -15,6 +15,12 @@ In order, under row locks (the model row first, then the job rows: the order eve
    (``merged_into_job_id``); one computation over the union of their forget IDs serves them all;
 5. lease: ``running``, owner, expiry, ``attempts += 1``, ``job.started`` / ``job.merged`` audit events.
 
+While the model has a version ``held`` by the utility gate (:mod:`worker.gate`), every other job of the model
+waits (``defer``, as for a busy model): no run may start from the held version (it is not live) nor from its base
+(the held version would then be a fork if accepted). A pending job carrying an operator's ``accept`` decision is
+answered ``accept``: the runner applies it (:func:`worker.results.write_accepted`), no computation.
+A job in ``needs_attention`` is skipped (a person decides, not a redelivery).
+
 A job whose request names no trajectory the model's data still holds (another job already removed them) is
 completed right here without computation; a job that cannot run (no model version, purged training data, bad
 config) fails here with a problem. Either way nothing is leased.
@@ -35,6 +41,7 @@ from service.audit_log import append_event
 from service.db import session_scope
 from service.lineage import (
     forget_ids_for_job,
+    held_model_version,
     holdout_ids_for_version,
     is_member,
     left_line,
@@ -88,8 +95,9 @@ class RunPlan:
 
 @dataclass(frozen=True)
 class Claim:
-    """The decision: ``run`` (with a plan), ``skip`` (nothing to do), ``defer`` (model busy: retry later),
-    ``failed`` (failed at claim time) or ``completed`` (nothing left to compute)."""
+    """The decision: ``run`` (with a plan), ``skip`` (nothing to do), ``defer`` (model busy or a version held for
+    a decision: retry later), ``failed`` (failed at claim time), ``completed`` (nothing left to compute) or
+    ``accept`` (apply an operator's acceptance of a held run)."""
 
     action: str
     job_id: str
@@ -144,6 +152,8 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
             return Claim("skip", job_id, f"job is already {job.status}")
         if job.merged_into_job_id is not None:
             return Claim("skip", job_id, f"job is merged into job {job.merged_into_job_id}")
+        if job.status == JobStatus.NEEDS_ATTENTION:
+            return Claim("skip", job_id, "job waits for an operator's decision")
         if lease.is_live(job, now):
             return Claim("skip", job_id, f"job is running under a live lease held by {job.lease_owner}")
         if job.status == JobStatus.RUNNING and job.attempts >= settings.max_attempts:
@@ -159,6 +169,15 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
             job.enqueued_at = now  # the re-enqueue below is this job's message now: the sweeper must not add one
             return Claim("defer", job_id, f"model {job.model_id} is busy with job {busy}",
                          retry_in_s=defer_delay_s(settings))
+        if job.status == JobStatus.PENDING and ((job.attention or {}).get("decision") or {}).get("action") == "accept":
+            return Claim("accept", job_id, "an operator accepted the run's held version")
+        held = held_model_version(session, job.model_id)
+        if held is not None:
+            # Nothing starts from the held version nor from its base while a person decides (either would fork
+            # the model's line): the job waits; the decision re-enqueues the model's waiting jobs at once.
+            job.enqueued_at = now
+            return Claim("defer", job_id, f"model {job.model_id} has version {held.version} held for an "
+                                          "operator's decision (utility gate)", retry_in_s=defer_delay_s(settings))
         if job.kind == UNLEARN:
             return _claim_unlearn(session, settings, job, owner, now)
         if job.kind == TRAIN:
@@ -183,7 +202,7 @@ def _mergeable(session: Session, job: Job) -> list[Job]:
         Job.model_id == job.model_id, Job.kind == UNLEARN, Job.status == JobStatus.PENDING,
         Job.merged_into_job_id.is_(None), Job.id != job.id, Job.method == job.method,
     ).order_by(Job.created_at, Job.id).with_for_update(skip_locked=True)).scalars().all()
-    return [j for j in rows if canonical_json(j.config or {}) == key]
+    return [j for j in rows if canonical_json(j.config or {}) == key and not j.attention]
 
 
 def _previous_members(session: Session, job: Job) -> list[Job]:

@@ -37,12 +37,14 @@ from sqlalchemy.orm import Session
 from service.audit_log import append_event
 from service.db import autocommit_connection, session_scope
 from service.lineage import (
+    LineMoved,
     derive_dataset_version,
     left_line,
     newest_model_version,
     purge_trajectories,
     referenced_blobs,
     register_model_version,
+    release_model_version,
     schedule_blob_deletions,
 )
 from service.models import (
@@ -60,10 +62,12 @@ from service.models import (
     ModelVersion,
     Trajectory,
     TrajectoryStatus,
+    VersionStatus,
     new_id,
     utcnow,
 )
 from service.reference_sets import put_reference_set
+from service.security import trajectory_key
 from service.settings import Settings
 from service.storage import ArtifactStore
 from worker.certificate import (
@@ -75,15 +79,21 @@ from worker.certificate import (
     normalise,
 )
 from worker.claim import RunPlan, fail_in_session, job_actor, lock_jobs
+from worker.gate import GateDecision, judge
 from worker.lease import LeaseLost
+from worker.specs import unlearn_options
 
 __all__ = [
+    "ATTENTION_UTILITY_LOSS",
+    "AcceptanceFailed",
     "BaseSuperseded",
     "Written",
+    "acceptance_failed",
     "complete_unchanged",
     "discard_written",
     "fail_run",
     "requeue_run",
+    "write_accepted",
     "write_train_results",
     "write_unlearn_results",
 ]
@@ -258,13 +268,45 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
     assert model is not None and base is not None and dv_before is not None
     dataset = session.get(Dataset, dv_before.dataset_id)
     assert dataset is not None
-    forget = set(plan.forget_ids)
+    per_job = _per_job(session, jobs, dataset.id, set(plan.forget_ids))  # before the purge nulls the raw IDs
+    options = unlearn_options(plan.config, settings)
+    gate = judge(session, base, output.evaluations,
+                 share=float(options.audit_overrides.get("utility_share", settings.utility_share)),
+                 alpha=options.audit_overrides.get("verdict_alpha"))
 
-    # Who asked for what, captured before the purge nulls the raw IDs.
+    options_config = dict(base.config or {})
+    config = {"agent": options_config.get("agent", options_config),
+              "unlearning": {"method": output.method, "config": output.method_config,
+                             "base_version_id": base.id, "job_id": primary.id,
+                             "forget_count": len(plan.forget_ids)}}
+    if gate.hold:
+        return _hold(session, settings, store, plan, output, phases, written, jobs=jobs, model=model, base=base,
+                     dv_before=dv_before, config=config, gate=gate, now=now)
+    caught_up = [t.id_key for t in left_line(session, dv_before) if t.external_id in set(plan.forget_ids)]
+    dv_after = derive_dataset_version(session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
+                                      base=dv_before, retained=output.retained_dataset_dir,
+                                      forget_ids=plan.forget_ids, job_id=primary.id, actor=actor,
+                                      written=written)
+    superseded = _ancestors_on(session, base, dataset.id)
+    after = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
+                                   checkpoint_dir=output.checkpoint_dir, parent=base, dataset_version=dv_after,
+                                   method=output.method, config=normalise(config),
+                                   holdout_ids=plan.holdout_ids, job_id=primary.id, actor=actor,
+                                   written=written)
+    _evidence_rows(session, plan.tenant_id, primary.id, base, after, output)
+    run = _run_record(plan, output, phases, gate)
+    return _finish(session, store, settings, jobs=jobs, model=model, dataset=dataset, base=base, after=after,
+                   dv_before=dv_before, dv_after=dv_after, per_job=per_job, superseded=superseded, run=run,
+                   caught_up=caught_up, now=now, acceptance=None)
+
+
+def _per_job(session: Session, jobs: Sequence[Job], dataset_id: str, forget: set[str]) -> dict[str, dict[str, Any]]:
+    """Who asked for what: every keyed hash a job's request names, those this run erases, those erased earlier,
+    and the rows this job's purge takes (each row once over the run)."""
     per_job: dict[str, dict[str, Any]] = {}
     assigned: set[str] = set()
     for job in jobs:
-        rows = _request_rows(session, job, dataset.id)
+        rows = _request_rows(session, job, dataset_id)
         live = [r for r in rows if r.status == TrajectoryStatus.ACTIVE and r.external_id in forget]
         per_job[job.id] = {
             "all": [r.id_key for r in rows],
@@ -273,23 +315,58 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
             "purge": [r for r in live if r.id not in assigned],
         }
         assigned.update(r.id for r in live)
+    return per_job
 
-    caught_up = [t.id_key for t in left_line(session, dv_before) if t.external_id in forget]
-    dv_after = derive_dataset_version(session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
-                                      base=dv_before, retained=output.retained_dataset_dir,
-                                      forget_ids=plan.forget_ids, job_id=primary.id, actor=actor,
-                                      written=written)
-    options_config = dict(base.config or {})
-    config = {"agent": options_config.get("agent", options_config),
-              "unlearning": {"method": output.method, "config": output.method_config,
-                             "base_version_id": base.id, "job_id": primary.id,
-                             "forget_count": len(plan.forget_ids)}}
-    superseded = _ancestors_on(session, base, dataset.id)
-    after = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
-                                   checkpoint_dir=output.checkpoint_dir, parent=base, dataset_version=dv_after,
-                                   method=output.method, config=normalise(config),
-                                   holdout_ids=plan.holdout_ids, job_id=primary.id, actor=actor,
-                                   written=written)
+
+def _evidence_rows(session: Session, tenant_id: str, job_id: str, base: ModelVersion, after: ModelVersion,
+                   output: Any) -> None:
+    for layer in output.fisher_layers:
+        session.add(FisherStat(tenant_id=tenant_id, job_id=job_id, model_version_id=after.id,
+                               layer=str(layer["layer"])[:200], stats=normalise(layer.get("stats", {}))))
+    subject_version = {"before": base.id, "after": after.id}
+    for audit in output.audits:
+        session.add(AuditorReport(tenant_id=tenant_id, job_id=job_id,
+                                  model_version_id=subject_version[audit["subject"]],
+                                  auditor=str(audit["auditor"]), subject=str(audit["subject"]),
+                                  positive_rate=audit.get("positive_rate"), auc=audit.get("auc"),
+                                  report=normalise(audit.get("report", {}))))
+    for evaluation in output.evaluations:
+        session.add(Evaluation(tenant_id=tenant_id, job_id=job_id,
+                               model_version_id=subject_version[evaluation["subject"]],
+                               subject=str(evaluation["subject"]), metrics=normalise(evaluation["metrics"])))
+
+
+def _run_record(plan: RunPlan, output: Any, phases: list[dict[str, Any]], gate: GateDecision) -> dict[str, Any]:
+    """Everything about the computation that the certificate and the job result say, as JSON: kept on the
+    primary job of a held run, so an acceptance certifies exactly what was computed."""
+    result = output.result
+    verdict = {**(result.get("verdict") or {"membership": None, "reason": "not audited"}),
+               "utility_gate": gate.to_dict()}
+    evidence = {"fisher": fisher_summary(output.fisher_layers), "auditors": auditor_summary(output.audits),
+                "evaluations": evaluation_summary(output.evaluations), "verdict": verdict}
+    return normalise({
+        "method": output.method, "method_config": output.method_config,
+        "unlearning": {"gradient_steps": result.get("gradient_steps"), "wall_time_s": output.wall_time_s,
+                       "skipped": bool(result.get("unlearning_skipped")),
+                       "adjustments": result.get("adjustments", []), "forget_count": len(plan.forget_ids)},
+        "evidence": evidence,
+        "job_result": {"weights_sha256_before": output.weights_sha256_before,
+                       "weights_sha256_after": output.weights_sha256_after,
+                       "gradient_steps": result.get("gradient_steps"),
+                       "unlearning_skipped": bool(result.get("unlearning_skipped")),
+                       "wall_time_s": output.wall_time_s, "phases": phases, "verdict": verdict},
+    })
+
+
+def _finish(session: Session, store: ArtifactStore, settings: Settings, *, jobs: Sequence[Job], model: Model,
+            dataset: Dataset, base: ModelVersion,
+            after: ModelVersion, dv_before: DatasetVersion, dv_after: DatasetVersion,
+            per_job: dict[str, dict[str, Any]], superseded: Sequence[ModelVersion], run: dict[str, Any],
+            caught_up: Sequence[str], now: datetime, acceptance: dict[str, Any] | None) -> Written:
+    """The live version is registered: purge (once per request of the run), one certificate per job, the jobs
+    succeeded, the doomed blobs recorded — the same for a run that passed the gate and a held run accepted."""
+    primary = jobs[0]
+    actor = job_actor(primary.id)
     holding = list(session.execute(select(DatasetVersion).where(
         DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < dv_after.version,
         DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars())
@@ -299,7 +376,7 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
         if index > 0 and not per_job[job.id]["purge"]:
             continue
         doomed.update(purge_trajectories(
-            session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
+            session, store, settings, tenant_id=primary.tenant_id, dataset=dataset,
             trajectories=per_job[job.id]["purge"], new_version=dv_after, request_id=job.deletion_request_id,
             job_id=job.id, actor=actor, superseded_models=superseded if index == 0 else (),
             finishing_jobs=finishing))
@@ -309,56 +386,190 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
         "retained_dataset_version_ids": [dv.id for dv in holding if dv.bundle is not None],
         "purged_model_version_ids": [m.id for m in superseded if not m.bundle],
     }
-
-    for layer in output.fisher_layers:
-        session.add(FisherStat(tenant_id=plan.tenant_id, job_id=primary.id, model_version_id=after.id,
-                               layer=str(layer["layer"])[:200], stats=normalise(layer.get("stats", {}))))
-    subject_version = {"before": base.id, "after": after.id}
-    for audit in output.audits:
-        session.add(AuditorReport(tenant_id=plan.tenant_id, job_id=primary.id,
-                                  model_version_id=subject_version[audit["subject"]],
-                                  auditor=str(audit["auditor"]), subject=str(audit["subject"]),
-                                  positive_rate=audit.get("positive_rate"), auc=audit.get("auc"),
-                                  report=normalise(audit.get("report", {}))))
-    for evaluation in output.evaluations:
-        session.add(Evaluation(tenant_id=plan.tenant_id, job_id=primary.id,
-                               model_version_id=subject_version[evaluation["subject"]],
-                               subject=str(evaluation["subject"]), metrics=normalise(evaluation["metrics"])))
-
-    result = output.result
-    unlearning = {"gradient_steps": result.get("gradient_steps"), "wall_time_s": output.wall_time_s,
-                  "skipped": bool(result.get("unlearning_skipped")),
-                  "adjustments": result.get("adjustments", []),
-                  "forget_count": len(plan.forget_ids),
-                  # trajectories forgotten on other models that this model's old version still held: they
-                  # had left the dataset's line, so moving the model onto it unlearned them too
-                  "caught_up_keyed_hashes": sorted(caught_up)}
-    verdict = result.get("verdict")
-    evidence = {"fisher": fisher_summary(output.fisher_layers), "auditors": auditor_summary(output.audits),
-                "evaluations": evaluation_summary(output.evaluations),
-                "verdict": verdict if verdict is not None else {"membership": None, "reason": "not audited"}}
+    # trajectories forgotten on other models that this model's old version still held: they had left the
+    # dataset's line, so moving the model onto it unlearned them too
+    unlearning = {**run["unlearning"], "caught_up_keyed_hashes": sorted(caught_up)}
+    evidence = dict(run["evidence"])
+    if acceptance is not None:
+        evidence["acceptance"] = acceptance
     certificate_ids = []
     for job in jobs:
         info = per_job[job.id]
         certificate = _certify(session, job=job, run_job_id=primary.id, now=now, model=model, dataset=dataset,
                                before=base, after=after, dv_before=dv_before, dv_after=dv_after,
                                all_keys=info["all"], erased_keys=info["erased"], earlier_keys=info["earlier"],
-                               method=output.method, method_config=output.method_config,
+                               method=run["method"], method_config=run["method_config"],
                                unlearning=unlearning, evidence=evidence, purged=purged)
         certificate_ids.append(certificate.id)
         _succeed(job, now, {
             "output_version_id": after.id, "output_version": after.version,
             "output_dataset_version_id": dv_after.id, "certificate_id": certificate.id,
             "run_job_id": primary.id, "merged_job_ids": [j.id for j in jobs[1:]] if job is primary else [],
-            "weights_sha256_before": output.weights_sha256_before,
-            "weights_sha256_after": output.weights_sha256_after,
-            "gradient_steps": result.get("gradient_steps"), "unlearning_skipped": unlearning["skipped"],
-            "wall_time_s": output.wall_time_s, "phases": phases, "blobs_purged": len(doomed),
-            "verdict": verdict,
+            **run["job_result"], "blobs_purged": len(doomed),
+            **({"accepted": acceptance} if acceptance is not None else {}),
         }, after.id)
     schedule_blob_deletions(session, sorted(doomed), job_id=primary.id)
     session.flush()
     return Written(after.id, dv_after.id, tuple(certificate_ids), tuple(sorted(doomed)))
+
+
+# ---------------------------------------------------------------------------------------------- held runs
+ATTENTION_UTILITY_LOSS = "utility_loss"
+
+
+def _attention_actions(job: Job, held: ModelVersion) -> list[dict[str, Any]]:
+    url = f"/v1/jobs/{job.id}/decision"
+    return [
+        {"action": "accept", "method": "POST", "href": url, "body": {"action": "accept"},
+         "effect": f"version {held.version} goes live as a normal success would: the aliases move to it, the "
+                   "forgotten trajectories are purged, and each request gets a certificate recording the "
+                   "acceptance"},
+        {"action": "retry", "method": "POST", "href": url,
+         "body": {"action": "retry", "method": "<another method>", "method_config": {"...": "..."}},
+         "effect": f"version {held.version} is discarded (its weights deleted) and a new job per request runs on "
+                   "the same base with the method and/or config given; the request stays open until a run "
+                   "passes the gate or is accepted"},
+    ]
+
+
+def _hold(session: Session, settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
+          phases: list[dict[str, Any]], written: set[str], *, jobs: Sequence[Job], model: Model,
+          base: ModelVersion, dv_before: DatasetVersion, config: dict[str, Any], gate: GateDecision,
+          now: datetime) -> Written:
+    """The gate flagged a utility loss: the new weights are registered as a ``held`` version (no alias moves,
+    no dataset version, nothing purged: the base stays the live model and still needs its data); evidence rows
+    are written; the run's jobs end ``needs_attention`` with the gate's numbers and the operator's choices."""
+    primary = jobs[0]
+    actor = job_actor(primary.id)
+    held = register_model_version(session, store, settings, tenant_id=plan.tenant_id, model=model,
+                                  checkpoint_dir=output.checkpoint_dir, parent=base, dataset_version=dv_before,
+                                  method=output.method, config=normalise(config), holdout_ids=plan.holdout_ids,
+                                  job_id=primary.id, actor=actor, written=written, held=True)
+    _evidence_rows(session, plan.tenant_id, primary.id, base, held, output)
+    run = _run_record(plan, output, phases, gate)
+    forget_keys = sorted(trajectory_key(settings.secret_key, dv_before.dataset_id, i) for i in plan.forget_ids)
+    flagged = " and ".join(f"{name} version {gate_dict['version']}" for name, gate_dict in
+                           (("the base", gate.base), ("the original", gate.original))
+                           if gate_dict is not None and gate_dict.get("flag"))
+    detail = (f"The return after unlearning is significantly below {gate.share:.0%} of the return of {flagged}; "
+              f"model version {held.version} is held (not live), version {base.version} still serves.")
+    for job in jobs:
+        job.status, job.phase, job.progress, job.eta_s = JobStatus.NEEDS_ATTENTION, "needs-attention", 1.0, None
+        job.finished_at, job.lease_expires_at, job.error = None, None, None
+        job.output_version_id = held.id
+        job.attention = normalise({
+            "reason": ATTENTION_UTILITY_LOSS, "detail": detail, "since": now.isoformat(),
+            "held_version_id": held.id, "held_version": held.version, "base_version_id": base.id,
+            "run_job_id": primary.id, "group": [j.id for j in jobs], "utility_gate": gate.to_dict(),
+            "actions": _attention_actions(job, held), "decision": None})
+        job.result = normalise({"held_version_id": held.id, "held_version": held.version, "run_job_id": primary.id,
+                                "merged_job_ids": [j.id for j in jobs[1:]] if job is primary else [],
+                                **run["job_result"],
+                                **({"held_run": {**run, "forget_keys": forget_keys}} if job is primary else {})})
+        append_event(session, tenant_id=job.tenant_id, event_type="job.needs_attention", actor=actor,
+                     model_id=model.id, model_version_id=held.id, request_id=job.deletion_request_id, job_id=job.id,
+                     payload={"reason": ATTENTION_UTILITY_LOSS, "run_job_id": primary.id,
+                              "held_version_id": held.id, "base_version_id": base.id,
+                              "utility_gate": normalise(gate.to_dict())})
+    session.flush()
+    return Written(held.id, None, (), ())
+
+
+class AcceptanceFailed(RuntimeError):
+    """An accepted held run cannot go live any more (the message says why); its jobs go back to the operator."""
+
+
+def write_accepted(settings: Settings, store: ArtifactStore, job_id: str) -> Written | None:
+    """Apply an operator's ``accept`` of a held run (``job_id``: the run's primary job, pending with the decision
+    recorded): the held version becomes live exactly as a normal success would (dataset version derived from the
+    line, aliases moved, purge, certificates that record the acceptance, jobs succeeded), in one transaction.
+    None when there is nothing to apply (already applied: a redelivery). Raises :class:`AcceptanceFailed` when the
+    run cannot go live (then nothing is written; see :func:`acceptance_failed`)."""
+    return _transaction(settings, store, lambda session, written: _write_accepted(
+        session, settings, store, job_id, written))
+
+
+def _accepted_group(session: Session, job_id: str) -> tuple[Job, list[Job], dict[str, Any]] | None:
+    peek = session.get(Job, job_id)
+    if peek is None or peek.model_id is None:
+        return None
+    session.execute(select(Model.id).where(Model.id == peek.model_id).with_for_update())
+    primary = lock_jobs(session, [job_id])[0]
+    attention = dict(primary.attention or {})
+    decision = attention.get("decision") or {}
+    if primary.status != JobStatus.PENDING or decision.get("action") != "accept":
+        return None
+    group = lock_jobs(session, [i for i in attention.get("group", [job_id])])
+    return primary, [j for j in group if j.status == JobStatus.PENDING], decision
+
+
+def _write_accepted(session: Session, settings: Settings, store: ArtifactStore, job_id: str,
+                    written: set[str]) -> Written | None:
+    found = _accepted_group(session, job_id)
+    if found is None:
+        return None
+    primary, jobs, decision = found
+    now = utcnow()
+    attention = dict(primary.attention or {})
+    held = session.get(ModelVersion, attention.get("held_version_id"))
+    if held is None or held.status != VersionStatus.HELD:
+        raise AcceptanceFailed(f"model version {attention.get('held_version_id')} is no longer held")
+    base = session.get(ModelVersion, held.parent_version_id) if held.parent_version_id else None
+    current = newest_model_version(session, held.model_id)
+    if base is None or current is None or current.id != base.id:
+        raise AcceptanceFailed(f"the held version's base {held.parent_version_id} is no longer the model's current "
+                               f"version ({getattr(current, 'id', None)})")
+    model = session.get(Model, held.model_id)
+    dv_before = session.get(DatasetVersion, primary.dataset_version_id) if primary.dataset_version_id else None
+    assert model is not None
+    if dv_before is None or dv_before.bundle is None:
+        raise AcceptanceFailed("the base's dataset version is gone; retry instead")
+    dataset = session.get(Dataset, dv_before.dataset_id)
+    assert dataset is not None
+    run = dict((primary.result or {}).get("held_run") or {})
+    forget_rows = list(session.execute(select(Trajectory).where(
+        Trajectory.dataset_id == dataset.id, Trajectory.id_key.in_(list(run.get("forget_keys", []))))).scalars())
+    forget_ids = [t.external_id for t in forget_rows if t.external_id is not None]
+    if len(forget_ids) != len(run.get("forget_keys", [])):
+        raise AcceptanceFailed("some trajectories the held run forgot were purged meanwhile; retry instead")
+    per_job = _per_job(session, jobs, dataset.id, set(forget_ids))
+    caught_up = [t.id_key for t in left_line(session, dv_before) if t.external_id in set(forget_ids)]
+    try:
+        dv_after = derive_dataset_version(session, store, settings, tenant_id=primary.tenant_id, dataset=dataset,
+                                          base=dv_before, retained=None, forget_ids=forget_ids, job_id=primary.id,
+                                          actor=job_actor(primary.id), written=written)
+    except LineMoved as exc:
+        raise AcceptanceFailed(f"{exc}; the held weights still hold those trajectories: retry instead") from exc
+    superseded = _ancestors_on(session, base, dataset.id)
+    release_model_version(session, model=model, version=held, dataset_version=dv_after,
+                          actor=str(decision.get("actor") or job_actor(primary.id)), job_id=primary.id)
+    acceptance = {"accepted_by_key_id": decision.get("key_id"), "actor": decision.get("actor"),
+                  "accepted_at": decision.get("at"), "note": decision.get("note"),
+                  "reason": attention.get("reason"), "utility_gate": attention.get("utility_gate"),
+                  "held_version_id": held.id}
+    return _finish(session, store, settings, jobs=jobs, model=model, dataset=dataset, base=base, after=held,
+                   dv_before=dv_before, dv_after=dv_after, per_job=per_job, superseded=superseded, run=run,
+                   caught_up=caught_up, now=now, acceptance=normalise(acceptance))
+
+
+def acceptance_failed(settings: Settings, job_id: str, reason: str) -> None:
+    """An accepted run could not go live: its jobs go back to ``needs_attention`` (decision cleared, the failure
+    recorded) so the operator can retry."""
+    with session_scope(settings) as session:
+        found = _accepted_group(session, job_id)
+        if found is None:
+            return
+        primary, jobs, decision = found
+        for job in jobs:
+            attention = dict(job.attention or {})
+            attention["decision"] = None
+            attention["accept_failed"] = {"decision": decision, "reason": reason, "at": utcnow().isoformat()}
+            attention["actions"] = [a for a in attention.get("actions", []) if a.get("action") != "accept"]
+            job.attention = normalise(attention)
+            job.status, job.phase = JobStatus.NEEDS_ATTENTION, "needs-attention"
+            append_event(session, tenant_id=job.tenant_id, event_type="job.decision_failed",
+                         actor=job_actor(primary.id), model_id=job.model_id, request_id=job.deletion_request_id,
+                         job_id=job.id, payload={"action": "accept", "reason": reason})
 
 
 def write_train_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,

@@ -8,8 +8,12 @@
       ├─ materialise the base checkpoint and the dataset version into temporary directories
       ├─ rff_core.jobs.unlearn_job / train_job, with a ProgressRecorder writing phase / progress / ETA
       ├─ success → results.write_*_results (ONE transaction), then the purged blobs it recorded are deleted
+      │            (a run the utility gate holds writes its held version and ends ``needs_attention``)
       ├─ exception → results.fail_run: job failed with a problem, ``job.failed``, nothing else
       └─ lease lost → nothing written (the new holder decides)
+
+A claim answered ``accept`` (an operator accepted a held run) runs no computation: ``results.write_accepted`` makes
+the held version live in one transaction, or hands the jobs back to the operator when it no longer can.
 
 A crash (the child or the whole worker killed) writes nothing either: the lease expires and the sweeper
 re-enqueues the job or, after ``max_attempts``, fails it; a crash after the commit leaves the purged blobs to the
@@ -51,10 +55,13 @@ from worker.lease import Heartbeat, LeaseLost, make_owner
 from worker.problems import problem_for_exception
 from worker.progress import ProgressRecorder
 from worker.results import (
+    AcceptanceFailed,
     BaseSuperseded,
     Written,
+    acceptance_failed,
     fail_run,
     requeue_run,
+    write_accepted,
     write_train_results,
     write_unlearn_results,
 )
@@ -100,6 +107,8 @@ def _timings(settings: Settings, plan: RunPlan) -> PhaseTimings | None:
 def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> Outcome:
     """Run (or decline) one delivery of job ``job_id``."""
     claim: Claim = claim_job(settings, job_id, make_owner(task_id))
+    if claim.action == "accept":
+        return _apply_acceptance(settings, job_id)
     if claim.action != "run":
         log.info("job %s: %s (%s)", job_id, claim.action, claim.reason)
         return Outcome(claim.action, job_id, claim.reason, retry_in_s=claim.retry_in_s, merged=claim.merged)
@@ -149,6 +158,23 @@ def run_claimed(settings: Settings, plan: RunPlan) -> Outcome:
         return Outcome("lost", job_id, "failed after the lease was lost; the new holder decides")
     finally:
         heartbeat.stop()
+
+
+def _apply_acceptance(settings: Settings, job_id: str) -> Outcome:
+    """An operator accepted a held run: make it live (one transaction), then delete what its purge doomed; if it
+    cannot go live any more, its jobs go back to the operator."""
+    store = ArtifactStore.from_settings(settings)
+    try:
+        written = write_accepted(settings, store, job_id)
+    except AcceptanceFailed as exc:
+        log.warning("job %s: the accepted run cannot go live: %s", job_id, exc)
+        acceptance_failed(settings, job_id, str(exc))
+        return Outcome("failed", job_id, f"acceptance could not be applied: {exc}")
+    if written is None:
+        return Outcome("skip", job_id, "the acceptance was already applied")
+    if written.doomed_blobs:
+        _delete_purged(settings, store, job_id)
+    return Outcome("succeeded", job_id, "accepted held version made live", output_version_id=written.output_version_id)
 
 
 def _delete_purged(settings: Settings, store: ArtifactStore, job_id: str) -> None:

@@ -9,8 +9,8 @@
 The structured form is recognised by its ``method_config`` key (no method has a field of that name). What a job
 does not say comes from the deployment's settings: ``eval_episodes``, and the audit's ``trajauditor``,
 ``shadow_count``, ``shadow_steps``, ``membership``, ``reference_count`` and ``reference_steps`` (``RFF_AUDIT_*``),
-so operators size the per-request evidence in one place; train jobs build the reference set those settings
-describe (:func:`reference_options`).
+and the utility gate's ``utility_share`` (``RFF_UTILITY_SHARE``), so operators size the per-request evidence in
+one place; train jobs build the reference set those settings describe (:func:`reference_options`).
 
 ``train`` jobs: ``{"steps": 1000, "seed": 0, "holdout": 0.1, "holdout_strategy": "stratified", "holdout_seed": 0,
 "agent_overrides": {...}, "eval_episodes": 0}``,
@@ -82,7 +82,8 @@ def _check_keys(config: Mapping[str, Any], valid: tuple[str, ...], kind: str) ->
 def _audit_defaults(settings: Settings) -> dict[str, Any]:
     return {"trajauditor": settings.audit_trajauditor, "shadow_count": settings.audit_shadow_count,
             "shadow_steps": settings.audit_shadow_steps, "membership": settings.audit_membership,
-            "reference_count": settings.audit_reference_count, "reference_steps": settings.audit_reference_steps}
+            "reference_count": settings.audit_reference_count, "reference_steps": settings.audit_reference_steps,
+            "utility_share": settings.utility_share}
 
 
 def reference_options(settings: Settings) -> dict[str, int] | None:

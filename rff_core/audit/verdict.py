@@ -68,7 +68,7 @@ Departures and gap fills (numbered):
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from statistics import NormalDist
 from typing import Any, Literal
@@ -93,6 +93,7 @@ __all__ = [
     "negative_control",
     "positive_control",
     "power_control",
+    "utility_from_metrics",
     "utility_gate",
     "verdict_from_reports",
 ]
@@ -340,6 +341,22 @@ def utility_gate(before_returns: ArrayLike, after_returns: ArrayLike,
     return UtilityGate(status=status, flag=status == "utility_loss", share=config.utility_share,  # type: ignore[arg-type]
                        mean_before=float(np.mean(before_returns)), mean_after=float(np.mean(after_returns)),
                        contrast=contrast)
+
+
+def utility_from_metrics(before: Mapping[str, Any] | None, after: Mapping[str, Any] | None,
+                         config: VerdictConfig | None = None) -> dict[str, Any] | None:
+    """:func:`utility_gate` on two evaluation records (``rff_core.commands.evaluate_agent``'s dicts): normalised
+    per-episode returns when both have them, else raw returns; None when either lacks per-episode returns. The
+    dict adds ``scale`` (``normalized`` | ``raw``) to the gate's fields."""
+    if not before or not after:
+        return None
+    normalised = before.get("episode_normalized") is not None and after.get("episode_normalized") is not None
+    key = "episode_normalized" if normalised else "episode_returns"
+    before_returns, after_returns = before.get(key), after.get(key)
+    if not before_returns or not after_returns:
+        return None
+    gate = utility_gate(before_returns, after_returns, config)
+    return {"scale": "normalized" if normalised else "raw", **gate.to_dict()}
 
 
 @dataclass(frozen=True)

@@ -23,12 +23,14 @@ from service.api.schemas import (
 )
 from service.db import session_scope
 from service.job_phases import phase_durations
+from service.lineage import newest_model_version
 from service.models import (
     Dataset,
     DatasetVersion,
     DeletionRequest,
     DeletionRequestTrajectory,
     Job,
+    JobStatus,
     Model,
     ModelAlias,
     ModelVersion,
@@ -114,13 +116,12 @@ def model_version_out(mv: ModelVersion) -> ModelVersionOut:
     return ModelVersionOut(id=mv.id, model_id=mv.model_id, version=mv.version, parent_version_id=mv.parent_version_id,
                            dataset_version_id=mv.dataset_version_id, method=mv.method, config=mv.config or {},
                            weights_sha256=mv.weights_sha256, holdout_count=len(mv.holdout_ids_sha or []),
-                           purged=not mv.bundle, created_by_job_id=mv.created_by_job_id, created_at=mv.created_at,
-                           links=links)
+                           purged=not mv.bundle, status=mv.status or "ready", created_by_job_id=mv.created_by_job_id,
+                           created_at=mv.created_at, links=links)
 
 
 def model_out(session: Session, model: Model) -> ModelOut:
-    latest = session.execute(select(ModelVersion).where(ModelVersion.model_id == model.id).order_by(
-        ModelVersion.version.desc()).limit(1)).scalar_one_or_none()
+    latest = newest_model_version(session, model.id)  # the current one: a held version is not live
     aliases = {a.alias: a.model_version_id for a in session.execute(
         select(ModelAlias).where(ModelAlias.model_id == model.id).order_by(ModelAlias.alias)).scalars()}
     return ModelOut(id=model.id, name=model.name, created_at=model.created_at,
@@ -182,6 +183,11 @@ def job_out(job: Job, *, has_certificate: bool = False) -> JobOut:
         links["output_version"] = f"/v1/model-versions/{job.output_version_id}"
     if job.merged_into_job_id:
         links["merged_into"] = f"/v1/jobs/{job.merged_into_job_id}"
+    if job.status == JobStatus.NEEDS_ATTENTION:
+        links["decision"] = f"/v1/jobs/{job.id}/decision"
+    retried_as = (job.result or {}).get("retried_as_job_id") if job.status == JobStatus.RETRIED else None
+    if retried_as:
+        links["retried_as"] = f"/v1/jobs/{retried_as}"
     end = job.finished_at
     timings: dict[str, Any] = {
         "created_at": job.created_at, "enqueued_at": job.enqueued_at, "started_at": job.started_at,
@@ -196,7 +202,7 @@ def job_out(job: Job, *, has_certificate: bool = False) -> JobOut:
                   model_id=job.model_id, base_version_id=job.base_version_id,
                   dataset_version_id=job.dataset_version_id, output_version_id=job.output_version_id,
                   merged_into_job_id=job.merged_into_job_id, timings=timings, error=job.error, result=job.result,
-                  links=links)
+                  attention=job.attention or None, links=links)
 
 
 def enqueue_committed(state: AppState, jobs: Sequence[JobRow]) -> list[str]:

@@ -44,6 +44,8 @@ __all__ = [
     "DatasetDetail",
     "DatasetOut",
     "DatasetVersionOut",
+    "DecisionIn",
+    "DecisionOut",
     "DeletionRequestAccepted",
     "DeletionRequestCreate",
     "DeletionRequestOut",
@@ -289,6 +291,9 @@ class ModelVersionOut(_Out):
     weights_sha256: str
     holdout_count: int
     purged: bool = Field(description="True once the weights were removed (superseded by an unlearned version).")
+    status: Literal["ready", "held", "discarded"] = Field(
+        default="ready", description="ready: on the model's line; held: a run the utility gate flagged, not live "
+                                     "until an operator accepts it; discarded: an operator asked for another run.")
     created_by_job_id: str | None
     created_at: datetime
     links: dict[str, str]
@@ -444,7 +449,10 @@ class DeletionRequestAccepted(BaseModel):
 
 class DeletionRequestOut(BaseModel):
     id: str
-    status: Literal["pending", "running", "succeeded", "failed", "cancelled", "partially_succeeded"]
+    status: Literal["pending", "running", "succeeded", "failed", "cancelled", "partially_succeeded",
+                    "needs_attention"] = Field(
+        description="needs_attention: a job of the request waits for an operator's decision (see attention); jobs "
+                    "an operator replaced by a retry (status retried) do not count.")
     reason: str
     selector: dict[str, Any] | None
     model_id: str | None
@@ -454,6 +462,10 @@ class DeletionRequestOut(BaseModel):
     created_at: datetime
     job_counts: dict[str, int]
     jobs: list[JobRef]
+    attention: list[dict[str, Any]] = Field(
+        default_factory=list,
+        description="Per job that needs (or needed) a person: reason (utility_loss), detail, the utility gate's "
+                    "numbers and intervals, the actions POST /v1/jobs/{id}/decision takes, and the decision.")
     links: dict[str, str]
 
 
@@ -498,6 +510,46 @@ class JobOut(BaseModel):
                     "seconds each phase took (finished jobs; from the phase history in result.phases)")
     error: dict[str, Any] | None
     result: dict[str, Any] | None
+    attention: dict[str, Any] | None = Field(
+        default=None,
+        description="Set when the job needs (or needed) a person (status needs_attention): reason, detail, "
+                    "held_version_id, utility_gate (against the base and the original version, with intervals), "
+                    "actions (what POST /v1/jobs/{id}/decision accepts) and, once taken, decision.")
+    links: dict[str, str]
+
+
+class DecisionIn(_Strict):
+    """An operator's decision on a job in ``needs_attention`` (applies to every job of its run)."""
+
+    action: Literal["accept", "retry"]
+    method: UnlearningMethod | None = Field(default=None, description="retry only: the method of the new run "
+                                                                      "(default: the held run's).")
+    method_config: dict[str, Any] | None = Field(
+        default=None, description="retry only: the new run's method config (default: the held run's when the method "
+                                  "is the same, the method's defaults when it changes).")
+    note: StoredStr | None = Field(default=None, max_length=MAX_REASON_CHARS,
+                                   description="Why; kept with the decision and in the audit log.")
+
+    @field_validator("method_config")
+    @classmethod
+    def _config(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        return _bounded_object(value, "method_config")
+
+    @model_validator(mode="after")
+    def _fields_fit(self) -> DecisionIn:
+        if self.action == "accept" and (self.method is not None or self.method_config is not None):
+            raise ValueError("method and method_config apply to a retry only")
+        if self.action == "retry" and self.method is None and self.method_config is None:
+            raise ValueError("a retry needs another method and/or method_config")
+        return self
+
+
+class DecisionOut(BaseModel):
+    job_id: str
+    action: Literal["accept", "retry"]
+    held_version_id: str
+    decided_jobs: list[JobRef] = Field(description="The run's jobs the decision applied to.")
+    new_jobs: list[JobRef] = Field(description="retry: the new job of each request (accept: empty).")
     links: dict[str, str]
 
 

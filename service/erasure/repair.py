@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from rff_core.data import TrajectoryDataset
@@ -50,6 +50,7 @@ from service.lineage import (
     drain_blob_deletions,
     is_member,
     materialize_dataset_version,
+    newest_versions_subquery,
     referenced_blobs,
     schedule_blob_deletions,
     version_numbers,
@@ -150,8 +151,7 @@ def _repair_dataset(session: Session, store: ArtifactStore, settings: Settings, 
     if running is not None:
         report.status, report.reason = "skipped", f"job {running} is running on the dataset; run the repair again"
         return report, []
-    newest = (select(ModelVersion.model_id, func.max(ModelVersion.version).label("v"))
-              .group_by(ModelVersion.model_id).subquery())
+    newest = newest_versions_subquery()
     consumers = list(session.execute(select(ModelVersion).join(
         newest, (ModelVersion.model_id == newest.c.model_id) & (ModelVersion.version == newest.c.v)).where(
         ModelVersion.dataset_version_id.in_(ids)).order_by(ModelVersion.model_id)).scalars())

@@ -34,6 +34,7 @@ from service.api.schemas import (
     DeletionRequestOut,
     PageOf,
 )
+from service.attention import attention_summary
 from service.audit_chainer import chain_all
 from service.audit_log import CHAIN, GENESIS
 from service.models import (
@@ -88,8 +89,11 @@ async def create_deletion_request(request: Request) -> Any:
 
 
 def overall_status(statuses: Sequence[str]) -> str:
-    """One status for a request from its jobs' statuses."""
-    s = set(statuses)
+    """One status for a request from its jobs' statuses: a job an operator replaced by a retry (``retried``) does
+    not count (its replacement does); any job waiting for a person makes the request ``needs_attention``."""
+    s = set(statuses) - {JobStatus.RETRIED}
+    if JobStatus.NEEDS_ATTENTION in s:
+        return "needs_attention"
     if JobStatus.RUNNING in s or (JobStatus.PENDING in s and s != {JobStatus.PENDING}):
         return "running"
     if s == {JobStatus.PENDING}:
@@ -119,6 +123,7 @@ def _out(session: Session, request: DeletionRequest) -> DeletionRequestOut:
         reason=request.reason, selector=request.selector, model_id=request.model_id, method=request.method,
         method_config=request.method_config or {}, num_trajectories=request.num_trajectories,
         created_at=request.created_at, job_counts=counts, jobs=[job_ref(j) for j in jobs],
+        attention=[a for a in (attention_summary(j) for j in jobs) if a is not None],
         links={"self": f"/v1/deletion-requests/{request.id}",
                "certificate": f"/v1/deletion-requests/{request.id}/certificate",
                "audit_events": f"/v1/audit-events?request_id={request.id}"})
@@ -148,6 +153,8 @@ def _job_state(job: Job) -> str:
     if job.status == JobStatus.FAILED:
         message = (job.error or {}).get("message") if isinstance(job.error, dict) else None
         return f"job {job.id} failed" + (f": {message}" if message else "")
+    if job.status == JobStatus.NEEDS_ATTENTION:
+        return f"job {job.id} needs an operator's decision ({(job.attention or {}).get('reason')})"
     return f"job {job.id} is {job.status}"
 
 
@@ -161,7 +168,7 @@ def get_certificate(request_id: str, principal: Auditor, session: SessionDep, st
         Certificate.deletion_request_id == request.id, Certificate.tenant_id == principal.tenant_id)
         .order_by(Certificate.audit_seq)).scalars())
     certified = {c.job_id for c in certificates}
-    pending = [j for j in jobs if j.id not in certified]
+    pending = [j for j in jobs if j.id not in certified and j.status != JobStatus.RETRIED]  # replaced by a retry
     if not certificates:
         raise ProblemError(404, "certificate-not-issued",
                            f"No certificate has been issued yet for deletion request {request.id}: "

@@ -1,32 +1,44 @@
-"""Jobs: status monitor, listing, cancellation.
+"""Jobs: status monitor, listing, cancellation, and an operator's decision on a job that needs one.
 
 The job row is the system of record (never Celery's result backend). A pending job can be cancelled: the
 change is one conditional ``UPDATE … WHERE status = 'pending'``, so it cannot race a worker that is claiming
 the job at the same moment (the worker's claim is conditional the same way; exactly one wins). A job that is
 already running or finished answers 409.
+
+``POST /v1/jobs/{id}/decision`` (operator scope) decides on a job in ``needs_attention`` — today a run the utility
+gate held (:mod:`service.attention`): ``{"action": "accept"}`` or ``{"action": "retry", "method": ...,
+"method_config": {...}}``; 202 with ``Location`` of the job that carries on (the accepted run's primary job, or the
+first new job of a retry); 409 when the job waits for no decision or the decision can no longer be applied; 422 on
+a body that does not fit the action. Each decision is an audit event (``job.decision``) naming the key.
 """
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from service.api.common import get_owned, job_out, problems
-from service.api.deps import PageDep, Reader, RequesterOrOperator, SessionDep, StateDep
+from service import attention
+from service.api.common import enqueue_committed, get_owned, job_out, job_ref, problems
+from service.api.deps import Operator, PageDep, Reader, RequesterOrOperator, SessionDep, StateDep
 from service.api.pagination import paginate
-from service.api.schemas import JobOut, PageOf
+from service.api.schemas import DecisionIn, DecisionOut, JobOut, PageOf
 from service.audit_log import append_event
+from service.db import session_scope
+from service.lineage import drain_blob_deletions
 from service.models import Certificate, Job, JobStatus, utcnow
 from service.problems import ProblemError
 
 __all__ = ["router"]
 
+log = logging.getLogger(__name__)
+
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
-StatusFilter = Literal["pending", "running", "succeeded", "failed", "cancelled"]
+StatusFilter = Literal["pending", "running", "succeeded", "failed", "cancelled", "needs_attention", "retried"]
 KindFilter = Literal["unlearn", "train"]
 _POLL_AFTER_S = "5"
 
@@ -90,3 +102,42 @@ def cancel_job(job_id: str, principal: RequesterOrOperator, session: SessionDep)
     session.commit()
     session.refresh(job)
     return job_out(job)
+
+
+@router.post("/{job_id}/decision", status_code=202, response_model=DecisionOut, operation_id="decideJob",
+             summary="Accept a held run, or retry it with another method or config (operator scope)",
+             responses={**problems(400, 401, 403, 404, 409, 422),
+                        202: {"headers": {"Location": {"description": "The job that carries on",
+                                                       "schema": {"type": "string"}}}}})
+def decide_job(job_id: str, body: DecisionIn, principal: Operator, session: SessionDep, state: StateDep,
+               response: Response) -> DecisionOut:
+    job = get_owned(session, Job, job_id, principal.tenant_id, "job")
+    try:
+        if body.action == "accept":
+            decided = attention.accept(session, job, actor=principal.actor, key_id=principal.key_id, note=body.note)
+            new_jobs: list[Job] = []
+            blob_job_id = None
+        else:
+            retried = attention.retry(session, job, actor=principal.actor, key_id=principal.key_id,
+                                      method=body.method, method_config=body.method_config, note=body.note)
+            decided, new_jobs, blob_job_id = retried.decided, retried.jobs, retried.blob_job_id
+    except attention.DecisionRefused as exc:
+        session.rollback()
+        extra = {"job_status": job.status, **exc.extra}
+        status = int(extra.pop("status", 409))
+        raise ProblemError(status, exc.code, exc.detail, **extra) from exc
+    held_version_id = str((decided[0].attention or {}).get("held_version_id"))
+    out = DecisionOut(job_id=job.id, action=body.action, held_version_id=held_version_id,
+                      decided_jobs=[job_ref(j) for j in decided], new_jobs=[job_ref(j) for j in new_jobs],
+                      links={"job": f"/v1/jobs/{job.id}", "held_version": f"/v1/model-versions/{held_version_id}"})
+    carry_on = new_jobs[0] if new_jobs else decided[0]
+    session.commit()
+    enqueue_committed(state, new_jobs or decided[:1])
+    if blob_job_id is not None:  # the discarded version's weights; the sweeper finishes if this fails
+        try:
+            with session_scope(state.settings) as s:
+                drain_blob_deletions(s, state.store, job_id=blob_job_id)
+        except Exception:
+            log.exception("could not delete the discarded version's blobs; the sweeper will")
+    response.headers["Location"] = f"/v1/jobs/{carry_on.id}"
+    return out

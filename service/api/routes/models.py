@@ -48,7 +48,7 @@ from service.api.schemas import (
 )
 from service.api.uploads import staged_upload
 from service.audit_log import append_event
-from service.models import AliasMove, DatasetVersion, Job, Model, ModelAlias, ModelVersion
+from service.models import AliasMove, DatasetVersion, Job, Model, ModelAlias, ModelVersion, VersionStatus
 from service.problems import ProblemError
 
 __all__ = ["ALIAS_PATTERN", "router", "versions_router"]
@@ -241,6 +241,11 @@ def move_alias(
                               ).scalar_one_or_none()
     if version is None:
         raise unknown_reference("version_id", f"version of model {model.name!r}", body.version_id)
+    if version.status == VersionStatus.HELD:
+        raise ProblemError(409, "version-held", f"Version {version.version} of model {model.name!r} is held by the "
+                           "utility gate; it goes live only through POST /v1/jobs/{id}/decision (accept), which also "
+                           f"purges and certifies: see job {version.created_by_job_id}.",
+                           job_id=version.created_by_job_id)
     if not version.bundle:
         raise ProblemError(409, "conflict", f"Version {version.version} of model {model.name!r} was purged (it was "
                            "trained on erased trajectories and superseded); point the alias at a newer version.")
