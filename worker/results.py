@@ -16,6 +16,16 @@ version writes nothing either, :class:`BaseSuperseded`):
 4. evidence rows (Fisher statistics, auditor reports, evaluations), one ``unlearning.completed`` audit event
    and one certificate per job of the run (merged jobs included), the jobs succeeded with their result links.
 
+Before step 1 the **utility gate** judges the run (:mod:`worker.gate`: the return after vs the share of the base's and
+of the lineage's original version's). When it flags a utility loss the run is *held* instead (:func:`_hold`): the
+new weights are registered as a ``held`` version (no alias moves, no dataset version derived, nothing purged: the
+base stays live and still needs its weights and data), the evidence rows are written, no certificate is issued,
+and every job of the run ends ``needs_attention`` (``Job.attention``: the gate's numbers and the decisions
+``POST /v1/jobs/{id}/decision`` takes; the primary job's result keeps what the certificate will say). An operator's
+``accept`` is applied by :func:`write_accepted`, one transaction doing steps 1 and 3–4 for the held version
+(derived from the line's newest dataset version, since the run's files are gone) exactly as for a run that passed,
+the certificates recording the acceptance; a ``retry`` is the API's (:mod:`service.attention`).
+
 Only after the commit are the returned blobs removed from the store: the transaction records them in
 ``blob_deletions`` and :func:`service.lineage.drain_blob_deletions` removes them, so a crash between the two leaves
 rows the sweeper finishes at its next sweep, never a database row pointing at a deleted file. A write that fails
