@@ -95,6 +95,8 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "line-moved": ("Dataset line moved",
                    "While the decision was pending, another model's request dropped trajectories the base holds; "
                    "the held weights still hold them, so accepting would misstate the data. Retry instead."),
+    "decision-body-mismatch": ("Decision body does not fit the action",
+                               "method and method_config belong to a retry; an accept takes the held run as it is."),
     "retry-unchanged": ("Retry unchanged",
                         "A retry must change the method or the method_config: the same would compute the same "
                         "result."),

@@ -519,7 +519,9 @@ class JobOut(BaseModel):
 
 
 class DecisionIn(_Strict):
-    """An operator's decision on a job in ``needs_attention`` (applies to every job of its run)."""
+    """An operator's decision on a job in ``needs_attention`` (applies to every job of its run). ``method`` and
+    ``method_config`` belong to a retry (an accept with them is refused, 422 ``decision-body-mismatch``); a retry
+    must change at least one of them (422 ``retry-unchanged``)."""
 
     action: Literal["accept", "retry"]
     method: UnlearningMethod | None = Field(default=None, description="retry only: the method of the new run "
@@ -534,14 +536,6 @@ class DecisionIn(_Strict):
     @classmethod
     def _config(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
         return _bounded_object(value, "method_config")
-
-    @model_validator(mode="after")
-    def _fields_fit(self) -> DecisionIn:
-        if self.action == "accept" and (self.method is not None or self.method_config is not None):
-            raise ValueError("method and method_config apply to a retry only")
-        if self.action == "retry" and self.method is None and self.method_config is None:
-            raise ValueError("a retry needs another method and/or method_config")
-        return self
 
 
 class DecisionOut(BaseModel):

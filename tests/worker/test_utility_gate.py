@@ -147,9 +147,10 @@ def _events(settings: Settings, event_type: str) -> list[dict[str, Any]]:
         return [{"actor": r.actor, "job_id": r.job_id, "payload": r.payload} for r in rows]
 
 
-@pytest.fixture
-def settings(pg_settings: Settings) -> Settings:
-    return worker_settings(pg_settings)
+@pytest.fixture(params=["postgresql", "sqlite"])
+def settings(request: pytest.FixtureRequest) -> Settings:
+    return worker_settings(request.getfixturevalue("pg_settings" if request.param == "postgresql"
+                                                   else "sqlite_settings"))
 
 
 def test_a_utility_loss_is_held_and_an_accept_makes_it_live(settings: Settings, returns: Returns) -> None:
@@ -219,6 +220,7 @@ def test_a_utility_loss_is_held_and_an_accept_makes_it_live(settings: Settings, 
     assert client.post(url, headers=_auth(requester), json={"action": "accept"}).status_code == 403
     r = client.post(url, headers=_auth(operator), json={"action": "accept", "method": "finetune"})
     assert r.status_code == 422 and r.headers["content-type"].startswith("application/problem+json")
+    assert r.json()["type"].endswith("/decision-body-mismatch")
     r = client.post(f"/v1/jobs/{waiting}/decision", headers=_auth(operator), json={"action": "accept"})
     assert r.status_code == 409 and r.json()["type"].endswith("/job-not-awaiting-decision")
 
@@ -226,6 +228,8 @@ def test_a_utility_loss_is_held_and_an_accept_makes_it_live(settings: Settings, 
     assert r.status_code == 202, r.text
     assert r.headers["location"] == f"/v1/jobs/{job_id}" and sent[-1] == job_id
     assert client.post(url, headers=_auth(operator), json={"action": "accept"}).status_code == 409
+    r = client.delete(f"/v1/jobs/{job_id}", headers=_auth(operator))  # pending until applied, but not cancellable
+    assert r.status_code == 409 and job_row(settings, job_id).phase == "accepted"
     decisions = _events(settings, "job.decision")
     assert [(e["actor"], e["payload"]["action"]) for e in decisions] == [(f"key:{operator_id}", "accept")]
     assert decisions[0]["payload"]["utility_gate"]["base"]["status"] == "utility_loss"
@@ -277,8 +281,8 @@ def test_retry_discards_the_held_version_and_runs_another_config(settings: Setti
     r = client.post(url, headers=_auth(operator), json={"action": "retry", "method": "rff",
                                                          "method_config": dict(TINY_RFF)})
     assert r.status_code == 422 and r.json()["type"].endswith("/retry-unchanged")
-    r = client.post(url, headers=_auth(operator), json={"action": "retry"})
-    assert r.status_code == 422
+    r = client.post(url, headers=_auth(operator), json={"action": "retry"})  # the same method and config
+    assert r.status_code == 422 and r.json()["type"].endswith("/retry-unchanged")
     r = client.post(url, headers=_auth(operator), json={"action": "retry", "method_config": {**TINY_RFF, "steps": 2}})
     assert r.status_code == 202, r.text
     (new,) = r.json()["new_jobs"]
@@ -322,11 +326,7 @@ def _record_original_evaluation(settings: Settings, seeded: Seeded, returns_: li
                          subject="after", metrics=_metrics(returns_)))
 
 
-@pytest.mark.parametrize("database", ["postgresql", "sqlite"])
-def test_the_cumulative_gate_trips_when_each_step_passes(database: str, request: pytest.FixtureRequest,
-                                                         returns: Returns) -> None:
-    base = request.getfixturevalue("pg_settings" if database == "postgresql" else "sqlite_settings")
-    settings = worker_settings(base)
+def test_the_cumulative_gate_trips_when_each_step_passes(settings: Settings, returns: Returns) -> None:
     seeded = seed(settings)
     _record_original_evaluation(settings, seeded, GOOD)
 

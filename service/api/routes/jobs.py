@@ -88,12 +88,17 @@ def cancel_job(job_id: str, principal: RequesterOrOperator, session: SessionDep)
         raise ProblemError(403, "forbidden", "Cancelling a training job needs the 'operator' scope (or 'admin').",
                            required_scopes=["admin", "operator"])
     now = utcnow()
+    # An accepted held run (phase "accepted") is pending only until the worker applies the decision: cancelling it
+    # would leave its version held and the model's jobs waiting for a decision already taken.
     changed = session.execute(update(Job).where(Job.id == job.id, Job.tenant_id == principal.tenant_id,
-                                                Job.status == JobStatus.PENDING)
+                                                Job.status == JobStatus.PENDING, Job.phase != "accepted")
                               .values(status=JobStatus.CANCELLED, phase="cancelled", finished_at=now)).rowcount
     if changed != 1:
         session.rollback()
         session.refresh(job)
+        if job.status == JobStatus.PENDING:
+            raise ProblemError(409, "job-not-cancellable", f"Job {job.id} carries an operator's acceptance that the "
+                               "worker is applying; it cannot be cancelled.", job_status=job.status)
         raise ProblemError(409, "job-not-cancellable",
                            f"Job {job.id} is {job.status}; only a pending job can be cancelled.", job_status=job.status)
     append_event(session, tenant_id=principal.tenant_id, event_type="job.cancelled", actor=principal.actor,
@@ -112,6 +117,9 @@ def cancel_job(job_id: str, principal: RequesterOrOperator, session: SessionDep)
 def decide_job(job_id: str, body: DecisionIn, principal: Operator, session: SessionDep, state: StateDep,
                response: Response) -> DecisionOut:
     job = get_owned(session, Job, job_id, principal.tenant_id, "job")
+    if body.action == "accept" and (body.method is not None or body.method_config is not None):
+        raise ProblemError(422, "decision-body-mismatch", "method and method_config apply to a retry only; an "
+                           "accept takes the held run as it is.")
     try:
         if body.action == "accept":
             decided = attention.accept(session, job, actor=principal.actor, key_id=principal.key_id, note=body.note)
