@@ -38,6 +38,8 @@ tasks (r), Welch intervals at level 1 − 2α (one-sided tests at α):
 **Utility gate** (``utility_gate``): ``utility_loss`` ⇔ upper bound of μ_after − s·μ_before < 0 (s = 0.9 by
 default); ``ok`` ⇔ lower bound ≥ 0; ``uncertain`` otherwise; ``insufficient_data`` with < 2 episodes a side or a
 non-positive return before (a share of it means nothing). Only ``utility_loss`` raises the flag.
+``utility_from_metrics`` applies it to two evaluation records (normalised returns when both have them); the
+service's worker enforces it (``worker.gate``: against the run's base and the lineage's original version).
 
 Symbol ↔ code name:
 
