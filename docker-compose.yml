@@ -19,6 +19,7 @@ x-rff: &rff
     RFF_SCRATCH_DIR: /data/scratch
     RFF_SECRET_KEY: ${RFF_SECRET_KEY:?set RFF_SECRET_KEY (32+ characters)}
     RFF_BOOTSTRAP_ADMIN_KEY: ${RFF_BOOTSTRAP_ADMIN_KEY:-}
+    RFF_LOG_ORIGIN: ${RFF_LOG_ORIGIN:-rff.localhost/audit-log}
     RFF_WORKER_THREADS: ${RFF_WORKER_THREADS:-2}
   depends_on:
     migrate:
@@ -90,6 +91,10 @@ services:
     # Two server processes, each on its own SO_REUSEPORT listener (service/api_server.py); scale out with more
     # containers behind a load balancer.
     command: ["rff-service", "api", "--host", "0.0.0.0", "--port", "8000", "--workers", "2"]
+    environment:
+      <<: *rff-env
+      # Only the API signs the audit log's checkpoints: the workers never hold this key.
+      RFF_LOG_SIGNING_KEY: ${RFF_LOG_SIGNING_KEY:?set RFF_LOG_SIGNING_KEY (rff-service generate-log-key prints one)}
     ports:
       - "8000:8000"
     healthcheck:

@@ -6,11 +6,14 @@ Each event row holds the previous row's hash and its own::
     prev_hash_1 = GENESIS (64 zeros),   seq_n = n
 
 so editing any field of a row, deleting a row, inserting one or swapping two breaks the chain at the first
-affected row, which :func:`verify_chain` reports. The chain head (newest seq and hash) lives in
-``audit_chain_head``; appenders lock it (``SELECT … FOR UPDATE`` on PostgreSQL; SQLite has one writer), which
-both serialises appends across processes and lets verification notice a truncated tail. What a hash chain cannot
-show on its own is a wholesale rewrite by someone who holds the database: publish the head hash (it is on every
-certificate) to anchor it externally.
+affected row, which :func:`verify_chain` reports. The same events are the leaves of an RFC 9162 Merkle tree,
+extended in the transaction that chains them (:mod:`service.ledger.tree`): its signed checkpoints let someone
+outside the database check an event's inclusion and that the log only grew. The chain head (newest seq and
+hash) lives in ``audit_chain_head``; appenders lock it (``SELECT … FOR UPDATE`` on PostgreSQL; SQLite has one
+writer), which both serialises appends across processes and lets verification notice a truncated tail. What a
+hash chain cannot show on its own is a wholesale rewrite by someone who holds the database: the signed
+checkpoints of the tree (:mod:`service.ledger`), which verifiers keep and compare by consistency proofs, anchor
+it externally.
 
 Trajectory IDs appear only as keyed hashes (:func:`service.security.trajectory_key`).
 
@@ -45,11 +48,13 @@ from sqlalchemy import Connection, Delete, delete, event, func, select
 from sqlalchemy.orm import Session
 
 from service.bulk import insert_rows
+from service.ledger.tree import append_entries, audit_entry, entry_leaf
 from service.models import AuditChainHead, AuditEvent, AuditOutbox, new_id, utcnow
 from service.security import canonical_json
 
 __all__ = ["CHAIN", "CHAIN_BATCH", "GENESIS", "TENANT_BREAK_REASON", "ChainVerification", "any_pending", "append_event",
-           "chain_pending", "event_hash", "for_tenant", "on_queued", "pending_count", "take_deferred", "verify_chain"]
+           "chain_pending", "event_hash", "for_tenant", "lock_head", "on_queued", "pending_count", "take_deferred",
+           "verify_chain"]
 
 CHAIN = "main"
 GENESIS = "0" * 64
@@ -89,6 +94,7 @@ def append_event(
     None is returned.
     """
     encoded = canonical_json(payload or {})  # refuses what JSON cannot hold (NaN, non-string keys) here, not later
+    entry_leaf({"payload": json.loads(encoded)})  # and what the tree's leaf (JCS) cannot: integers beyond 2^53
     fields = {"id": new_id(), "tenant_id": tenant_id, "created_at": utcnow().isoformat(timespec="microseconds"),
               "event_type": event_type, "actor": actor,
               # A deferred event is hashed from the outbox row the database gives back; one chained now is
@@ -99,9 +105,11 @@ def append_event(
     if defer:
         session.info.setdefault(_DEFERRED, []).append(fields)
         return None
-    head = _lock_head(session)
+    head = lock_head(session)
     _chain_outbox(session, head)  # causal order: what was committed before this event precedes it
-    row = AuditEvent(**_chained_row(head, fields))
+    values = _chained_row(head, fields)
+    append_entries(session, head.last_seq - 1, [audit_entry(values)])
+    row = AuditEvent(**values)
     session.add(row)
     session.flush()
     return row
@@ -169,7 +177,7 @@ def _take_oldest(batch: int) -> Delete:
             .returning(AuditOutbox.position, *_OUTBOX_FIELDS))
 
 
-def _lock_head(session: Session) -> AuditChainHead:
+def lock_head(session: Session) -> AuditChainHead:
     """The chain head, locked for the rest of this transaction."""
     head = session.execute(_HEAD_FOR_UPDATE).scalar_one_or_none()
     if head is None:  # a database created without the migration's seed row (tests on create_all)
@@ -203,7 +211,10 @@ def _chain_outbox(session: Session, head: AuditChainHead, limit: int | None = No
         if not taken:
             break
         rows = sorted(taken, key=lambda r: r["position"])
-        insert_rows(session, AuditEvent.__table__, [_chained_row(head, dict(r)) for r in rows])
+        size_before = head.last_seq
+        chained_rows = [_chained_row(head, dict(r)) for r in rows]
+        insert_rows(session, AuditEvent.__table__, chained_rows)
+        append_entries(session, size_before, chained_rows)
         chained += len(rows)
         if len(rows) < batch:
             break
@@ -222,7 +233,7 @@ def chain_pending(session: Session, *, limit: int | None = CHAIN_BATCH) -> int:
     returns how many. Takes the head lock (until the caller commits) only when something is pending."""
     if not any_pending(session):
         return 0
-    return _chain_outbox(session, _lock_head(session), limit)
+    return _chain_outbox(session, lock_head(session), limit)
 
 
 def pending_count(session: Session) -> int:

@@ -14,6 +14,8 @@ Tables and what they hold::
     fisher_stats, auditor_reports, evaluations   the evidence a job produced
     audit_events, audit_chain_head               append-only, hash-chained log (see :mod:`service.audit_log`)
     audit_outbox                 events committed by the request path, waiting to be chained (see audit_log)
+    audit_tree_nodes             the RFC 9162 Merkle tree over audit_events: every perfect subtree's hash
+                                 (see :mod:`service.ledger.tree`)
     certificates                 the deletion certificate of a finished request/job
     blob_deletions               blobs a committed purge doomed, until they are gone from the artifact store
 
@@ -39,6 +41,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    SmallInteger,
     String,
     Text,
     UniqueConstraint,
@@ -423,6 +426,18 @@ class AuditOutbox(Base):
     job_id: Mapped[str | None] = mapped_column(String(36), default=None)
     trajectory_keys: Mapped[list[Any]] = mapped_column(default=list)
     payload: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class AuditTreeNode(Base):
+    """One perfect subtree of the audit log's Merkle tree: ``level`` ℓ, ``idx`` i cover events
+    seq i·2^ℓ + 1 … (i+1)·2^ℓ. Written with the events that complete it, in their transaction; never updated
+    (triggers refuse UPDATE and DELETE, as on audit_events)."""
+
+    __tablename__ = "audit_tree_nodes"
+    level: Mapped[int] = mapped_column(SmallInteger, primary_key=True, autoincrement=False)
+    idx: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False)
+    hash: Mapped[str] = mapped_column(String(64))
+    """SHA-256, hex."""
 
 
 class Certificate(Base):

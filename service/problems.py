@@ -107,6 +107,9 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
                              "(leave env_id out to use the file's)."),
     "certificate-not-issued": ("Certificate not issued yet",
                                "The deletion certificate is written when the request's job succeeds."),
+    "tree-size-out-of-range": ("Tree size out of range",
+                               "A tree size must be between 0 and the audit log's current size ('tree_size'), and a "
+                               "consistency proof's first size at most its second."),
     "service-unavailable": ("Service unavailable", "A dependency (database or broker) is not reachable."),
     "storage-unavailable": ("Artifact store unavailable",
                             "The artifact store refused a write (read-only, full, or not permitted); nothing of the "

@@ -258,6 +258,56 @@ def _cmd_verify_audit(args: argparse.Namespace) -> int:
     return 0 if result.ok else 1
 
 
+def _read_key(value: str | None) -> str:
+    """A verifier key given as itself or as a file holding it; else RFF_LOG_PUBLIC_KEY."""
+    if value is None:
+        value = get_settings().log_public_key
+        if not value:
+            raise SystemExit("verify-certificate: give --public-key (the log's verifier key, or a file holding it) or "
+                             "set RFF_LOG_PUBLIC_KEY")
+    path = Path(value)
+    return path.read_text().strip() if "+" not in value or path.is_file() else value
+
+
+def _cmd_verify_certificate(args: argparse.Namespace) -> int:
+    """Check a verifiable certificate offline (no server, no database): exit 0 when every part verifies, 1 when
+    one fails (each part is printed, the failed ones marked), 2 when the inputs cannot be read."""
+    import json
+
+    from service.ledger.certificate import verify_document
+    from service.ledger.signed_note import NoteError, Verifier
+
+    try:
+        verifier = Verifier.parse(_read_key(args.public_key))
+        doc = json.loads(Path(args.certificate).read_text())
+        earlier = Path(args.earlier_checkpoint).read_text() if args.earlier_checkpoint else None
+        consistency = json.loads(Path(args.consistency_proof).read_text()) if args.consistency_proof else None
+    except (OSError, ValueError, NoteError) as exc:
+        print(f"verify-certificate: {exc}", file=sys.stderr)
+        return 2
+    if (earlier is None) != (consistency is None):
+        print("verify-certificate: --earlier-checkpoint and --consistency-proof go together", file=sys.stderr)
+        return 2
+    report = verify_document(doc, verifier, origin=args.origin, earlier_checkpoint=earlier, consistency=consistency)
+    print("\n".join(report.lines()))
+    if report.ok:
+        print("certificate verified")
+        return 0
+    print(f"certificate NOT verified: {', '.join(report.failed)} failed", file=sys.stderr)
+    return 1
+
+
+def _cmd_generate_log_key(args: argparse.Namespace) -> int:
+    """A new checkpoint-signing key: the private key (for RFF_LOG_SIGNING_KEY) on stdout's first line, its
+    verifier key (for RFF_LOG_PUBLIC_KEY and verifiers) on the second."""
+    from service.ledger.signed_note import Signer
+
+    signer = Signer.generate(args.name or get_settings().log_origin)
+    print(signer.private_key_string())
+    print(signer.verifier)
+    return 0
+
+
 def _cmd_repair_lineage(args: argparse.Namespace) -> int:
     import json
 
@@ -280,7 +330,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit``,
-    ``verify-audit``, ``repair-lineage`` and ``service-demo``."""
+    ``verify-audit``, ``verify-certificate``, ``generate-log-key``, ``repair-lineage`` and ``service-demo``."""
     p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
                                      "server)")
     p.add_argument("--host", default="127.0.0.1")
@@ -311,6 +361,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("verify-audit", help="verify the whole audit hash chain (every tenant's events) and print the "
                                             "global head; exit 1 if it is broken")
     p.set_defaults(func=_cmd_verify_audit)
+    p = sub.add_parser("verify-certificate", help="check a verifiable certificate (GET /v1/certificates/{id}) "
+                                                  "offline: its hash, audit entry, inclusion proof and signed "
+                                                  "checkpoint; names the part that fails")
+    p.add_argument("certificate", help="the certificate document (JSON)")
+    p.add_argument("--public-key", help="the log's verifier key (name+keyid+base64) or a file holding it "
+                                        "(default: RFF_LOG_PUBLIC_KEY)")
+    p.add_argument("--origin", help="the log origin the checkpoint must name")
+    p.add_argument("--earlier-checkpoint", help="a checkpoint seen before (signed note file): check that the log "
+                                                "only grew since (needs --consistency-proof)")
+    p.add_argument("--consistency-proof", help="GET /v1/audit/consistency between the two checkpoints' sizes (JSON)")
+    p.set_defaults(func=_cmd_verify_certificate)
+    p = sub.add_parser("generate-log-key", help="print a new checkpoint-signing key (RFF_LOG_SIGNING_KEY) and its "
+                                                "verifier key")
+    p.add_argument("--name", help="the key's name (default: RFF_LOG_ORIGIN)")
+    p.set_defaults(func=_cmd_generate_log_key)
     p = sub.add_parser("repair-lineage", help="find dataset lineages forked by older releases (two models deriving "
                                               "versions from their own bases) and rebuild one line per dataset")
     p.add_argument("--dry-run", action="store_true", help="report what would be done, write nothing")
@@ -325,7 +390,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, api, migrate, "
-                                     "create-key, chain-audit, verify-audit, repair-lineage, service-demo)")
+                                     "create-key, chain-audit, verify-audit, verify-certificate, generate-log-key, "
+                                     "repair-lineage, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))

@@ -78,6 +78,24 @@ class Settings(BaseSettings):
     """Key of the HMAC that turns trajectory IDs into the keyed hashes stored in the audit log, and peppers API-key
     hashes. Rotating it makes old keyed hashes unmatchable, so keep it stable per deployment."""
 
+    log_origin: str = "rff.localhost/audit-log"
+    """The audit log's name: the origin line of its signed checkpoints (a schema-less URL naming this deployment,
+    e.g. ``rff.example.org/audit-log``) and the name of the key generated for the embedded default."""
+
+    log_signing_key: str | None = None
+    """The Ed25519 key that signs the audit log's checkpoints, as a C2SP signed-note private key string
+    (``PRIVATE+KEY+<name>+<key id>+<base64>``; ``rff-service generate-log-key`` prints one). Only the API
+    processes need it. Unset (and no ``log_signing_key_file``): in development and tests a key is generated once
+    and kept in ``data_dir / "log-signing.key"``; in production the API refuses to start."""
+
+    log_signing_key_file: Path | None = None
+    """A file holding ``log_signing_key`` (a mounted secret); used when ``log_signing_key`` is unset."""
+
+    log_public_key: str | None = None
+    """The verifier key of the log (``<name>+<key id>+<base64>``) that clients trust: ``rff verify-certificate``
+    reads it when given no ``--public-key``, and an API started with it refuses a signing key that does not match.
+    The service publishes its own at ``GET /.well-known/rff-log-key``."""
+
     bootstrap_admin_key: str | None = None
     """If set, ``rff serve`` / the prestart step creates this admin API key (for the first tenant) when missing."""
 

@@ -1,11 +1,16 @@
-"""The deletion certificate: a self-contained JSON body an auditor can check against the database and the log.
+"""The deletion certificate's body: a self-contained JSON statement an auditor can check offline.
 
 The body states what was erased (trajectory IDs as keyed hashes only), from which model (versions and weights
 SHA-256 before and after), which dataset versions (before, after, and the purged ones), how (method and resolved
-config, gradient steps), with what evidence (a per-layer Fisher summary, auditor results before and after,
-evaluation returns), and the audit event that recorded it (``seq`` and ``hash``: the chain anchors the
-certificate). ``body_sha256 = SHA-256(canonical_json(body))``; the body is normalised through canonical JSON
-before it is stored, so the stored body re-hashes to exactly that value.
+config, gradient steps) and with what evidence (a per-layer Fisher summary, auditor results before and after,
+evaluation returns, the verdict)::
+
+    body_sha256 = SHA-256( JCS(body) )      (RFC 8785: a verifier in any language recomputes it)
+
+The job's ``unlearning.completed`` audit event carries ``certificate_sha256 = body_sha256`` in its payload, so the
+log commits to the body; the verifiable document (:mod:`service.ledger.certificate`) adds that event, its
+inclusion proof and a signed checkpoint. The body is normalised through canonical JSON before it is hashed and
+stored, so the stored body re-hashes to exactly that value.
 """
 
 from __future__ import annotations
@@ -15,12 +20,16 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import rfc8785
+
 from service.security import canonical_json
 
 __all__ = ["CERTIFICATE_FORMAT", "auditor_summary", "body_sha256", "evaluation_summary", "fisher_summary",
            "normalise"]
 
-CERTIFICATE_FORMAT = "rff-deletion-certificate/1"
+CERTIFICATE_FORMAT = "rff-deletion-certificate/2"
+"""/2: the body is hashed as RFC 8785 JSON and the audit event commits to that hash (/1: Python's sorted JSON,
+and the body named the event)."""
 
 _EVAL_KEYS = ("suite", "episodes", "mean_return", "std_return", "mean_normalized")
 
@@ -31,7 +40,8 @@ def normalise(value: Any) -> Any:
 
 
 def body_sha256(body: Mapping[str, Any]) -> str:
-    return hashlib.sha256(canonical_json(body)).hexdigest()
+    """SHA-256 of the body's RFC 8785 canonical form, hex."""
+    return hashlib.sha256(rfc8785.dumps(dict(body))).hexdigest()
 
 
 def fisher_summary(layers: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:

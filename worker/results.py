@@ -155,20 +155,9 @@ def _certify(session: Session, *, job: Job, run_job_id: str, now: datetime, mode
              all_keys: Sequence[str], erased_keys: Sequence[str], earlier_keys: Sequence[str],
              method: str, method_config: dict[str, Any], unlearning: dict[str, Any], evidence: dict[str, Any],
              purged: dict[str, list[str]]) -> Certificate:
-    """The job's ``unlearning.completed`` event, then its certificate anchored on that event."""
+    """The job's certificate body, then its ``unlearning.completed`` event committing to the body's hash."""
     request = session.get(DeletionRequest, job.deletion_request_id) if job.deletion_request_id else None
     certificate_id = new_id()
-    event = append_event(
-        session, tenant_id=job.tenant_id, event_type="unlearning.completed", actor=job_actor(job.id),
-        trajectory_keys=erased_keys, model_id=model.id, model_version_id=after.id,
-        request_id=job.deletion_request_id, job_id=job.id,
-        payload={"run_job_id": run_job_id, "certificate_id": certificate_id, "method": method,
-                 "method_config_sha256": body_sha256({"config": method_config}),
-                 "model_version_before": before.id, "model_version_after": after.id,
-                 "weights_sha256_before": before.weights_sha256, "weights_sha256_after": after.weights_sha256,
-                 "dataset_id": dataset.id, "dataset_version_before": dv_before.id,
-                 "dataset_version_after": dv_after.id, "erased_count": len(erased_keys),
-                 "erased_earlier_count": len(earlier_keys), "unchanged": after.id == before.id, **purged})
     body = normalise({
         "format": CERTIFICATE_FORMAT,
         "certificate_id": certificate_id,
@@ -187,12 +176,22 @@ def _certify(session: Session, *, job: Job, run_job_id: str, now: datetime, mode
         "method": {"name": method, "config": method_config},
         "unlearning": unlearning,
         **evidence,
-        "audit_event": {"seq": event.seq, "hash": event.hash, "event_type": event.event_type},
     })
+    digest = body_sha256(body)
+    event = append_event(
+        session, tenant_id=job.tenant_id, event_type="unlearning.completed", actor=job_actor(job.id),
+        trajectory_keys=erased_keys, model_id=model.id, model_version_id=after.id,
+        request_id=job.deletion_request_id, job_id=job.id,
+        payload={"run_job_id": run_job_id, "certificate_id": certificate_id, "certificate_sha256": digest,
+                 "method": method, "method_config_sha256": body_sha256({"config": method_config}),
+                 "model_version_before": before.id, "model_version_after": after.id,
+                 "weights_sha256_before": before.weights_sha256, "weights_sha256_after": after.weights_sha256,
+                 "dataset_id": dataset.id, "dataset_version_before": dv_before.id,
+                 "dataset_version_after": dv_after.id, "erased_count": len(erased_keys),
+                 "erased_earlier_count": len(earlier_keys), "unchanged": after.id == before.id, **purged})
     certificate = Certificate(id=certificate_id, tenant_id=job.tenant_id,
                               deletion_request_id=job.deletion_request_id, job_id=job.id, body=body,
-                              body_sha256=body_sha256(body), audit_seq=event.seq, audit_hash=event.hash,
-                              created_at=now)
+                              body_sha256=digest, audit_seq=event.seq, audit_hash=event.hash, created_at=now)
     session.add(certificate)
     return certificate
 

@@ -41,12 +41,13 @@ from service.api.intake import Accepted, Intake, accept_batch, newly_accepted
 from service.api.json_body import openapi_request_body
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import MAX_PAGE_TOKEN_CHARS, PAGE_TOKEN_PATTERN, PageTokenCodec
-from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
+from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, ledger, models
 from service.api.schemas import STORABLE_PATTERN
 from service.api.url_text import UrlTextMiddleware
 from service.audit_chainer import AuditChainer
 from service.batching import BatchRunner
 from service.db import dispose_engines
+from service.ledger.keys import log_signer
 from service.metrics import Metrics, MetricsMiddleware
 from service.problems import PROBLEM_JSON, install_problem_handlers
 from service.queue import Enqueue, enqueue_jobs, one_by_one, warm_up
@@ -73,8 +74,8 @@ make every model trained on them forget, and audit the result.
 # The routers carry the full /v1/... prefix themselves (not a nested /v1 router), so each route's own path is its
 # full template: what the metrics label requests by. The busiest route's router first: a request is matched against
 # the routes in order.
-_ROUTERS = (deletion_requests.router, jobs.router, api_keys.router, datasets.router, audit.router, models.router,
-            models.versions_router, health.router)
+_ROUTERS = (deletion_requests.router, jobs.router, api_keys.router, datasets.router, audit.router, ledger.router,
+            ledger.well_known_router, models.router, models.versions_router, health.router)
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
@@ -189,6 +190,7 @@ def _forbid_nul(schema: dict[str, Any]) -> None:
 def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = None) -> FastAPI:
     """A new app for ``settings`` (default: the environment's), sending jobs with ``enqueue``."""
     settings = settings or get_settings()
+    log_signer(settings)  # no signing key in production (or a bad one): refuse to start, before anything runs
     metrics = Metrics(settings)
 
     chainer = AuditChainer(settings)

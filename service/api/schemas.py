@@ -465,6 +465,8 @@ class CertificateOut(BaseModel):
     audit_seq: int = Field(description="Position of the certificate's audit event in the hash chain.")
     audit_hash: str = Field(description="Hash of that audit event (verify with GET /v1/audit/verify).")
     created_at: datetime
+    verifiable: str = Field(description="Where the certificate with its inclusion proof and signed checkpoint is "
+                                        "(GET; check it offline with 'rff verify-certificate').")
 
 
 class CertificatesOut(BaseModel):
@@ -503,8 +505,12 @@ class JobOut(BaseModel):
 
 # ---------------------------------------------------------------------------------------------- audit
 class AuditEventOut(_Out):
+    """One chained event with every field its hash covers (``service.audit_log.event_hash``): the chain can be
+    recomputed from these alone, and ``JCS`` of them is the event's Merkle leaf (``service.ledger.tree``)."""
+
     seq: int
     id: str
+    tenant_id: str
     created_at: str
     event_type: str
     actor: str
@@ -516,6 +522,19 @@ class AuditEventOut(_Out):
     payload: dict[str, Any]
     prev_hash: str
     hash: str
+
+
+class InclusionProofOut(BaseModel):
+    leaf_index: int = Field(description="The event's leaf: seq − 1.")
+    tree_size: int
+    entry: dict[str, Any] = Field(description="The event's entry; its leaf is RFC 8785 JSON of it.")
+    proof: list[str] = Field(description="RFC 9162 inclusion proof (PATH), base64 hashes, leaf side first.")
+
+
+class ConsistencyProofOut(BaseModel):
+    first: int
+    second: int
+    proof: list[str] = Field(description="RFC 9162 consistency proof (PROOF(first, D[second])), base64 hashes.")
 
 
 class ChainVerificationOut(BaseModel):

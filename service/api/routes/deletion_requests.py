@@ -171,7 +171,8 @@ def get_certificate(request_id: str, principal: Auditor, session: SessionDep, st
     return CertificatesOut(
         request_id=request.id, complete=not pending,
         certificates=[CertificateOut(id=c.id, job_id=c.job_id, body=c.body, body_sha256=c.body_sha256,
-                                     audit_seq=c.audit_seq, audit_hash=c.audit_hash, created_at=c.created_at)
+                                     audit_seq=c.audit_seq, audit_hash=c.audit_hash, created_at=c.created_at,
+                                     verifiable=f"/v1/certificates/{c.id}")
                       for c in certificates],
         pending_jobs=[job_ref(j) for j in pending],
         chain_head={"seq": head.last_seq if head else 0, "hash": head.last_hash if head else GENESIS})
