@@ -67,8 +67,10 @@ def _table(rows: list[tuple[str, str]]) -> str:
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
 
-def certificate_rows(body: dict[str, Any], verify: dict[str, Any], forgotten_now: str) -> list[tuple[str, str]]:
-    """The certificate's evidence as (label, value) rows for the terminal."""
+def certificate_rows(certificate: dict[str, Any], verify: dict[str, Any],
+                     forgotten_now: str) -> list[tuple[str, str]]:
+    """The certificate's evidence (one entry of ``GET …/certificate``) as (label, value) rows for the terminal."""
+    body = certificate["body"]
     audits = {(a["auditor"], a["subject"]): a for a in body.get("auditors", [])}
     returns = {e["subject"]: e for e in body.get("evaluations", [])}
 
@@ -99,7 +101,7 @@ def certificate_rows(body: dict[str, Any], verify: dict[str, Any], forgotten_now
         ("verdict", f"{membership.get('label', 'not audited')}"
                     + (f" — {membership['reason']}" if membership.get("reason") else "")),
         ("utility gate", str(utility.get("status", "not evaluated")) if utility else "not evaluated"),
-        ("chain position", f"event {body['audit_event']['seq']}, hash {body['audit_event']['hash'][:16]}…"),
+        ("chain position", f"event {certificate['audit_seq']}, hash {certificate['audit_hash'][:16]}…"),
         ("forgotten ID now", forgotten_now),
         ("audit chain", f"{'intact' if verify.get('ok') else 'BROKEN'}, {verify.get('checked')} events, head "
                         f"{str(verify.get('head_hash'))[:16]}…"),
@@ -184,7 +186,7 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
     body = cert["certificates"][0]["body"]
     print(f"\nDeletion certificate {body['certificate_id']} ({body['format']}; full JSON in "
           f"{out / 'service_demo_results.json'})")
-    rows = certificate_rows(body, verify, f"{after.status_code} {after.json().get('title', '')}")
+    rows = certificate_rows(cert["certificates"][0], verify, f"{after.status_code} {after.json().get('title', '')}")
     rows += [("train job", f"{train['id']} ({train.get('attempts', 1)} attempt)"),
              ("unlearning job", f"{job['id']} ({job.get('attempts', 1)} attempt)"),
              ("timings (s)", ", ".join(f"{k.removesuffix('_s')} {v:.0f}" for k, v in timings.items()))]

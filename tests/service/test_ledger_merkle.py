@@ -21,6 +21,7 @@ from service.ledger.checkpoint import Checkpoint, CheckpointError, open_checkpoi
 from service.ledger.signed_note import BadSignature, NoSignature, NoteError, Signer, Verifier, key_id, open_note
 
 ROOT = Path(__file__).resolve().parents[2]
+STANDALONE = ROOT / "docs" / "verify_certificate_standalone.py"
 
 # Certificate Transparency's reference test data (google/certificate-transparency, python/ct/crypto/merkle_test.py,
 # lifted there from the C++ branch): eight leaf inputs, the roots of their prefixes, and proofs.
@@ -48,27 +49,41 @@ CT_CONSISTENCY = [
 # The same file's inclusion proof of a real CT log entry: leaf 848049 of a tree of 3,630,887.
 CT_LOG_LEAF = "7a395c866d5ecdb0cccb623e011dbc392cd348d1d1d72776174e127a24b09c78"
 CT_LOG_ROOT = "78316a05c9bcf14a3a4548f5b854a9adfcd46a4c034401b3ce7eb7ac2f1d0ecb"
-CT_LOG_PATH = """1a208aeebcd1b39fe2de247ee8db9454e1e93a312d206b87f6ca9cc6ec6f1ddd 0a1b78b383f580856f433c01a5741e160d451c185910027f6cc9f828687a40c4
-3d1745789bc63f2da15850de1c12a5bf46ed81e1cc90f086148b1662e79aab3d 9095b61e14d8990acf390905621e62b1714fb8e399fbb71de5510e0aef45affe
-0a332b91b8fab564e6afd1dd452449e04619b18accc0ff9aa8393cd4928451f2 2336f0181d264aed6d8f3a6507ca14a8d3b3c3a23791ac263e845d208c1ee330
-b4ce56e300590500360c146c6452edbede25d4ed83919278749ee5dbe178e048 933f6ddc848ea562e4f9c5cfb5f176941301dad0c6fdb9d1fbbe34fac1be6966
-b95a6222958a86f74c030be27c44f57dbe313e5e7c7f4ffb98bcbd3a03bb52f2 daeeb3ce5923defd0faeb8e0c210b753b85b809445d7d3d3cd537a9aabaa9c45
-7fadd0a13e9138a2aa6c3fdec4e2275af233b94812784f66bcca9aa8e989f2bc 1864e6ba3e32878610546539734fb5eeae2529991f130c575c73a7e25a2a7c56
-12842d1202b1dc6828a17ab253c02e7ce9409b5192430feba44189f39cc02d66 29af64b16fa3053c13d02ac63aa75b23aa468506e44c3a2315edc85d2dc22b11
-b527b99934a0bd9edd154e449b0502e2c499bba783f3bc3dfe23364b6b532009 4584db8ae8e351ace08e01f306378a92bfd43611714814f3d834a2842d69faa8
-86a9a41573b0d6e4292f01e93243d6cc65b30f06606fc6fa57390e7e90ed580f a88b98fbe84d4c6aae8db9d1605dfac059d9f03fe0fcb0d5dff1295dacba09e6
-06326dc617a6d1f7021dc536026dbfd5fffc6f7c5531d48ef6ccd1ed1569f2a1 f41fe8fdc3a2e4e8345e30216e7ebecffee26ff266eeced208a6c2a3cf08f960
-40cf5bde8abb76983f3e98ba97aa36240402975674e120f234b3448911090f8d b3222dc8658538079883d980d7fdc2bef9285344ea34338968f736b04aeb387a""".split()
+CT_LOG_PATH = [
+    "1a208aeebcd1b39fe2de247ee8db9454e1e93a312d206b87f6ca9cc6ec6f1ddd",
+    "0a1b78b383f580856f433c01a5741e160d451c185910027f6cc9f828687a40c4",
+    "3d1745789bc63f2da15850de1c12a5bf46ed81e1cc90f086148b1662e79aab3d",
+    "9095b61e14d8990acf390905621e62b1714fb8e399fbb71de5510e0aef45affe",
+    "0a332b91b8fab564e6afd1dd452449e04619b18accc0ff9aa8393cd4928451f2",
+    "2336f0181d264aed6d8f3a6507ca14a8d3b3c3a23791ac263e845d208c1ee330",
+    "b4ce56e300590500360c146c6452edbede25d4ed83919278749ee5dbe178e048",
+    "933f6ddc848ea562e4f9c5cfb5f176941301dad0c6fdb9d1fbbe34fac1be6966",
+    "b95a6222958a86f74c030be27c44f57dbe313e5e7c7f4ffb98bcbd3a03bb52f2",
+    "daeeb3ce5923defd0faeb8e0c210b753b85b809445d7d3d3cd537a9aabaa9c45",
+    "7fadd0a13e9138a2aa6c3fdec4e2275af233b94812784f66bcca9aa8e989f2bc",
+    "1864e6ba3e32878610546539734fb5eeae2529991f130c575c73a7e25a2a7c56",
+    "12842d1202b1dc6828a17ab253c02e7ce9409b5192430feba44189f39cc02d66",
+    "29af64b16fa3053c13d02ac63aa75b23aa468506e44c3a2315edc85d2dc22b11",
+    "b527b99934a0bd9edd154e449b0502e2c499bba783f3bc3dfe23364b6b532009",
+    "4584db8ae8e351ace08e01f306378a92bfd43611714814f3d834a2842d69faa8",
+    "86a9a41573b0d6e4292f01e93243d6cc65b30f06606fc6fa57390e7e90ed580f",
+    "a88b98fbe84d4c6aae8db9d1605dfac059d9f03fe0fcb0d5dff1295dacba09e6",
+    "06326dc617a6d1f7021dc536026dbfd5fffc6f7c5531d48ef6ccd1ed1569f2a1",
+    "f41fe8fdc3a2e4e8345e30216e7ebecffee26ff266eeced208a6c2a3cf08f960",
+    "40cf5bde8abb76983f3e98ba97aa36240402975674e120f234b3448911090f8d",
+    "b3222dc8658538079883d980d7fdc2bef9285344ea34338968f736b04aeb387a",
+]
 
 # golang.org/x/mod/sumdb/note's test key and its signed note (also the C2SP signed-note example).
 GO_PRIVATE = "PRIVATE+KEY+PeterNeumann+c74f20a3+AYEKFALVFGyNhPJEMzD1QIDr+Y7hfZx09iUvxdXHKDFz"
 GO_VERIFIER = "PeterNeumann+c74f20a3+ARpc2QcUPDhMQegwxbzhKqiBfsVkmqq/LDE4izWy10TW"
 GO_TEXT = "If you think cryptography is the answer to your problem,\nthen you don't know what your problem is.\n"
-GO_NOTE = GO_TEXT + "\n\u2014 PeterNeumann x08go/ZJkuBS9UG/SffcvIAQxVBtiFupLLr8pAcElZInNIuGUgYN1FFYC2pZSNXgKvqfqdngotpRZb6KE6RyyBwJnAM=\n"
+GO_NOTE = (GO_TEXT + "\n\u2014 PeterNeumann x08go/ZJkuBS9UG/SffcvIAQxVBtiFupLLr8pAcElZInNIuGUgYN1FFYC2pZSNXgKvqfqdngo"
+           "tpRZb6KE6RyyBwJnAM=\n")
 
 
 def standalone() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("verify_standalone", ROOT / "docs" / "verify_certificate_standalone.py")
+    spec = importlib.util.spec_from_file_location("verify_standalone", STANDALONE)
     assert spec and spec.loader
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -157,7 +172,7 @@ def test_every_proof_of_every_tree_up_to_40_leaves_against_brute_force() -> None
 
 
 def _one_changed(proof: list[bytes]) -> list[list[bytes]]:
-    return [proof[:i] + [bytes([p[0] ^ 1]) + p[1:]] + proof[i + 1:] for i, p in enumerate(proof)]
+    return [[*proof[:i], bytes([p[0] ^ 1]) + p[1:], *proof[i + 1:]] for i, p in enumerate(proof)]
 
 
 def test_frontier_refuses_an_edge_that_is_not_the_size_s() -> None:
@@ -213,7 +228,8 @@ def test_standalone_jcs_matches_the_rfc8785_package(value: object) -> None:
 @pytest.mark.parametrize("number, text", [
     (0.0, "0"), (-0.0, "0"), (1.0, "1"), (1e21, "1e+21"), (1e20, "100000000000000000000"), (1e-7, "1e-7"),
     (1e-6, "0.000001"), (123.456, "123.456"), (-1.5e-10, "-1.5e-10"), (5e-324, "5e-324"),
-    (1.7976931348623157e308, "1.7976931348623157e+308"), (0.1 + 0.2, "0.30000000000000004"), (2**53 - 1, "9007199254740991")])
+    (1.7976931348623157e308, "1.7976931348623157e+308"), (0.1 + 0.2, "0.30000000000000004"),
+    (2**53 - 1, "9007199254740991")])
 def test_standalone_jcs_numbers_as_rfc8785_appendix_b(number: float, text: str) -> None:
     assert standalone().jcs(number).decode() == text == rfc8785.dumps(number).decode()
 

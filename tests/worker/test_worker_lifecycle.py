@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import rfc8785
 from sqlalchemy import select
 from worker_harness import (
     IDS,
@@ -47,7 +48,7 @@ from service.models import (
     Trajectory,
 )
 from service.queue import enqueue_job
-from service.security import canonical_json, trajectory_key
+from service.security import trajectory_key
 from service.storage import ArtifactStore
 from worker.certificate import body_sha256
 
@@ -187,7 +188,7 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert job.result["certificate_id"] == cert.id and job.result["output_version_id"] == v2.id
             assert cert.deletion_request_id == request_id
             assert cert.body_sha256 == body_sha256(cert.body)
-            assert cert.body_sha256 == __import__("hashlib").sha256(canonical_json(cert.body)).hexdigest()
+            assert cert.body_sha256 == __import__("hashlib").sha256(rfc8785.dumps(cert.body)).hexdigest()
             body = cert.body
             assert body["deletion_request"]["id"] == request_id
             assert body["deletion_request"]["reason"] == "GDPR Art. 17 request"
@@ -217,7 +218,8 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert event.payload["weights_sha256_before"] == v1.weights_sha256
             assert event.payload["weights_sha256_after"] == v2.weights_sha256
             assert event.payload["certificate_id"] == cert.id
-            assert body["audit_event"] == {"seq": event.seq, "hash": event.hash, "event_type": event.event_type}
+            assert event.payload["certificate_sha256"] == cert.body_sha256  # the log commits to the body
+            assert "audit_event" not in body and body["format"] == "rff-deletion-certificate/2"
             types = [e.event_type for e in s.execute(select(AuditEvent).where(AuditEvent.job_id == job_id)
                                                      .order_by(AuditEvent.seq)).scalars()]
             assert types == ["job.started", "dataset.version_created", "model.version_created", "model.alias_moved",
