@@ -70,10 +70,13 @@ def test_postgresql_upgrade_downgrade_upgrade(empty_pg: str) -> None:
                                      "AND NOT tgisinternal")).scalars().all()
         outbox_triggers = conn.execute(text("SELECT tgname FROM pg_trigger WHERE tgrelid = "
                                             "'audit_outbox'::regclass AND NOT tgisinternal")).scalars().all()
+        tree_triggers = conn.execute(text("SELECT tgname FROM pg_trigger WHERE tgrelid = "
+                                          "'audit_tree_nodes'::regclass AND NOT tgisinternal")).scalars().all()
     engine.dispose()
     assert head == [("main", 0, "0" * 64)]  # the seeded genesis head
     assert sorted(triggers) == ["audit_events_append_only", "audit_events_no_truncate"]
     assert sorted(outbox_triggers) == ["audit_outbox_no_truncate", "audit_outbox_no_update"]
+    assert sorted(tree_triggers) == ["audit_tree_nodes_append_only", "audit_tree_nodes_no_truncate"]
 
 
 def test_sqlite_upgrade_downgrade_upgrade(tmp_path: Path) -> None:
@@ -83,7 +86,8 @@ def test_sqlite_upgrade_downgrade_upgrade(tmp_path: Path) -> None:
     with engine.connect() as conn:
         triggers = conn.execute(text("SELECT name FROM sqlite_master WHERE type = 'trigger'")).scalars().all()
     engine.dispose()
-    assert sorted(triggers) == ["audit_events_no_delete", "audit_events_no_update", "audit_outbox_no_update"]
+    assert sorted(triggers) == ["audit_events_no_delete", "audit_events_no_update", "audit_outbox_no_update",
+                                "audit_tree_nodes_no_delete", "audit_tree_nodes_no_update"]
 
 
 def test_downgrade_refuses_to_drop_unchained_outbox_events(empty_pg: str) -> None:
