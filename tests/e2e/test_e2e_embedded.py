@@ -16,9 +16,12 @@ from pathlib import Path
 
 import httpx
 import pytest
+import rfc8785
 from service_support import cheetah_dataset, free_port
 
 from rff_core.data.formats import to_npz
+from service.ledger.certificate import verify_document
+from service.ledger.signed_note import Verifier
 from service.serve import stop_process_groups, wait_ready
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -102,8 +105,11 @@ def test_embedded_service_end_to_end(served: httpx.Client, tmp_path: Path) -> No
     cert = client.get(f"/v1/deletion-requests/{accepted['request_id']}/certificate").json()
     assert cert["complete"] is True and len(cert["certificates"]) == 1
     c = cert["certificates"][0]
-    canonical = json.dumps(c["body"], sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
-    assert hashlib.sha256(canonical).hexdigest() == c["body_sha256"]
+    assert hashlib.sha256(rfc8785.dumps(c["body"])).hexdigest() == c["body_sha256"]  # RFC 8785 canonical form
+    # the verifiable certificate checks offline against the key the service publishes
+    key = Verifier.parse(client.get("/.well-known/rff-log-key").text)
+    report = verify_document(client.get(c["verifiable"]).json(), key)
+    assert report.ok, report.lines()
     assert "operator-7" not in json.dumps(c["body"])  # keyed hashes only, never the raw IDs
     verify = client.get("/v1/audit/verify").json()
     assert verify["ok"] is True and verify["head_seq"] >= c["audit_seq"]

@@ -43,6 +43,7 @@ from service_support import (
 )
 
 from rff_core.data.formats import to_npz
+from service.ledger.signed_note import Signer
 
 ROOT = Path(__file__).resolve().parents[2]
 HOSTS = ("api", "w1", "w2")
@@ -302,6 +303,7 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
     env = {k: v for k, v in os.environ.items() if not k.startswith("RFF_") and "proxy" not in k.lower()}
     env.update({
         "RFF_ENV": "production", "RFF_SECRET_KEY": SECRET, "RFF_DATABASE_URL": storage["db"],
+        "RFF_LOG_SIGNING_KEY": Signer.generate("two-hosts.test/audit-log").private_key_string(),
         "RFF_BROKER_URL": storage["redis"], "RFF_ARTIFACT_URL": f"s3://{bucket}/artifacts",
         "RFF_ARTIFACT_S3_ENDPOINT_URL": endpoint, "RFF_ARTIFACT_S3_ACCESS_KEY_ID": S3_KEY,
         "RFF_ARTIFACT_S3_SECRET_ACCESS_KEY": S3_SECRET, "RFF_ARTIFACT_S3_REGION": S3_REGION,
