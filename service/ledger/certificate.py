@@ -137,6 +137,13 @@ def _digests(value: Any, what: str) -> list[bytes]:
     return out
 
 
+def _jcs_sha256(value: Any) -> str | None:
+    try:
+        return hashlib.sha256(rfc8785.dumps(value)).hexdigest()
+    except rfc8785.CanonicalizationError:
+        return None
+
+
 def _shape(doc: Any) -> str | None:
     """Why ``doc`` is not a well-formed document, or None."""
     if not isinstance(doc, Mapping):
@@ -219,11 +226,15 @@ def verify_document(doc: Any, verifier: Verifier, *, origin: str | None = None, 
         report.add("document", False, problem)
         return report
     report.add("document", True, DOCUMENT_FORMAT)
-    digest = hashlib.sha256(rfc8785.dumps(dict(doc["certificate"]))).hexdigest()
-    report.add("certificate_hash", digest == doc["certificate_sha256"],
-               f"SHA-256(JCS(certificate)) = {digest}" if digest == doc["certificate_sha256"] else
-               f"SHA-256(JCS(certificate)) is {digest}, not the stated {doc['certificate_sha256']}: the certificate "
-               "was altered")
+    digest = _jcs_sha256(doc["certificate"])
+    if digest is None:
+        report.add("certificate_hash", False, "the certificate holds values RFC 8785 cannot encode (NaN, integers "
+                                              "beyond 2^53)")
+    else:
+        report.add("certificate_hash", digest == doc["certificate_sha256"],
+                   f"SHA-256(JCS(certificate)) = {digest}" if digest == doc["certificate_sha256"] else
+                   f"SHA-256(JCS(certificate)) is {digest}, not the stated {doc['certificate_sha256']}: the "
+                   "certificate was altered")
     _check_entry(report, doc)
     _check_binding(report, doc)
     checkpoint = _verify_note(report, "checkpoint_signature", doc["checkpoint"], verifier, origin)
@@ -233,10 +244,10 @@ def verify_document(doc: Any, verifier: Verifier, *, origin: str | None = None, 
         report.add("inclusion_proof", False, f"the proof is for a tree of size {doc['tree_size']}, the checkpoint's "
                                              f"is {checkpoint.size}")
     else:
-        leaf = merkle.leaf_hash(entry_leaf(doc["audit_entry"]))
         try:
+            leaf = merkle.leaf_hash(entry_leaf(doc["audit_entry"]))
             merkle.verify_inclusion(doc["leaf_index"], doc["tree_size"], leaf, proof, checkpoint.root)
-        except merkle.ProofError as exc:
+        except (merkle.ProofError, rfc8785.CanonicalizationError) as exc:
             report.add("inclusion_proof", False, f"{exc}: the entry or the proof was altered")
         else:
             report.add("inclusion_proof", True, f"leaf {doc['leaf_index']} is in the checkpoint's tree of size "
