@@ -68,6 +68,8 @@ make every model trained on them forget, and audit the result.
 * Lists are paginated: `page_size` (coerced to the maximum) and the opaque `page_token` from
   `next_page_token` (empty on the last page).
 * `POST` endpoints that create jobs take an `Idempotency-Key` (≤ 255 characters); keys are kept indefinitely.
+* The audit log is an RFC 9162 Merkle tree with signed C2SP checkpoints; `GET /.well-known/rff-log-key` is the
+  signing key, and `GET /v1/certificates/{id}` a certificate that `rff verify-certificate` checks offline.
 """
 
 

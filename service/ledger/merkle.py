@@ -18,9 +18,11 @@ The tree over an ordered list of entries ``D[n] = {d_0 … d_{n-1}}`` (RFC 9162 
 
 Every range the two proof recursions name is *aligned*: it starts at a multiple of a power of two at least its
 length, so it splits into at most ⌈log₂ n⌉ perfect nodes (the binary digits of its length) and its hash is the
-right-fold of theirs. A store of every perfect node's hash (2n − popcount(n) of them) therefore answers a
-proof with O(log² n) node reads in one batch (:func:`proof_nodes`) and O(log² n) hashes — for 10⁶ events,
-about 400 reads at most and no recomputation from the leaves; the root of size n is O(log n) reads.
+right-fold of theirs. All but one of a proof's ranges are perfect nodes themselves (once the recursion turns
+left it stays inside a perfect subtree; the one range cut by the tree's right edge is the exception), so a store
+of every perfect node's hash (2n − popcount(n) of them) answers a proof with at most 2⌈log₂ n⌉ node reads in
+one batch (:func:`proof_nodes`: at most 25 for an inclusion and 26 for a consistency proof in a tree of 10⁶
+leaves) and as many hashes, never touching the leaves; the root of size n is popcount(n) reads.
 Appending one leaf writes it and the nodes it completes (one on average, at most log₂ n) from the tree's right
 edge (:class:`Frontier`, the O(log n) perfect nodes of the binary digits of n).
 """

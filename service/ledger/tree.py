@@ -11,7 +11,7 @@ Each audit event is one leaf, its *entry*: every column the chain hash covers, a
 (:mod:`service.audit_log`) call :func:`append_entries` under the chain head's lock, in the transaction that
 inserts the events, so the tree always has exactly the chain's size once committed. Appending k events reads the
 right edge (≤ log₂ N rows, one statement) and writes about 2k nodes (one statement); a proof reads its
-O(log² N) nodes in one statement (:class:`SqlNodes`); storage is 2N − popcount(N) rows.
+≤ 2⌈log₂ N⌉ nodes in one statement (:class:`SqlNodes`); storage is 2N − popcount(N) rows.
 
 A database upgraded from a release without the table holds events and no nodes: the first append (or
 :func:`sync_tree`, which readers run through :func:`service.audit_chainer.chain_all`) computes the missing leaves

@@ -14,8 +14,9 @@ is reached, not only their 404s). Each answer must:
   schema cannot express, each a precise problem type: a page token the service did not sign (400
   ``invalid-page-token``), a body field naming a resource that does not exist (422 ``unknown_reference``) or
   trajectory IDs no dataset or model holds, an upload whose *content* is not a dataset or checkpoint (422
-  ``invalid-upload``), an ``Idempotency-Key`` sent before with another body (422), and a job that is no longer
-  pending (409, which schemathesis allows).
+  ``invalid-upload``), an ``Idempotency-Key`` sent before with another body (422), a tree size the audit log has
+  not reached or a consistency proof's sizes in the wrong order (400 ``tree-size-out-of-range``), and a job that
+  is no longer pending (409, which schemathesis allows).
 
 The module's teardown prints the tally (cases, server errors, undocumented statuses, rejected valid requests). The
 servers must be there: the fixtures fail (never skip) without PostgreSQL or Redis.
@@ -71,6 +72,7 @@ _STATE_DEPENDENT = {
     (422, "/problems/idempotency-key-reused"),  # the key was sent before with another (generated) body
     (422, "/problems/unknown-trajectories"),  # no dataset of the tenant holds the named IDs
     (422, "/problems/no-model-holds-trajectories"),  # or no model was trained on them
+    (400, "/problems/tree-size-out-of-range"),  # a tree size the audit log has not reached (or first > second)
 }
 _CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
            response_schema_conformance]

@@ -139,9 +139,11 @@ def test_every_proof_of_every_tree_up_to_40_leaves_against_brute_force() -> None
         tree.append(leaves[n - 1])
         root = mth(leaves[:n])
         assert merkle.root(tree, n) == root == tree.frontier.root()
+        bound = 2 * (n - 1).bit_length()  # 2⌈log₂ n⌉ stored nodes read per proof (the module's claim)
         for i in range(n):
             leaf = merkle.leaf_hash(leaves[i])
             proof = merkle.inclusion_proof(tree, i, n)
+            assert len(merkle.proof_nodes(merkle.inclusion_ranges(i, n))) <= bound
             merkle.verify_inclusion(i, n, leaf, proof, root)
             assert verifier.inclusion_root(i, n, leaf, proof) == root
             for bad in _one_changed(proof):
@@ -155,6 +157,7 @@ def test_every_proof_of_every_tree_up_to_40_leaves_against_brute_force() -> None
                     merkle.verify_inclusion((i + 1) % n, n, leaf, proof, root)
         for m in range(0, n + 1):
             proof = merkle.consistency_proof(tree, m, n)
+            assert len(merkle.proof_nodes(merkle.consistency_ranges(m, n))) <= bound
             old = mth(leaves[:m])
             merkle.verify_consistency(m, n, old, root, proof)
             assert verifier.consistent(m, n, old, root, proof)
