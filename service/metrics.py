@@ -25,6 +25,11 @@
   bound). Jobs take seconds to hours, so their number grows slowly; if it ever makes scrapes slow, the cure is a
   duration column with an index, not a smaller window (a histogram's counts must never fall).
 
+* ``rff_webhook_deliveries{status}`` (status callbacks by state: pending, delivered, failed, abandoned),
+  ``rff_webhook_attempts_total{outcome}`` (finished attempts: delivered, retry, failed, interrupted; attempt rows
+  are never deleted, so the counts only grow) and ``rff_webhook_oldest_due_age_seconds`` (how late the most
+  overdue pending delivery is: a growing value means no dispatcher runs), from the database too (service.notify).
+
 * ``rff_job_phase_seconds{kind, phase}``: a histogram of the seconds each phase of a succeeded job took (its
   recorded phase history, ``result["phases"]``: where a deletion job's time goes). Parsing every job's JSON on
   every scrape would grow without bound, so each process keeps the cumulative counts and reads only the jobs
@@ -44,7 +49,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
-from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
 from sqlalchemy import Float, and_, case, cast, extract, func, or_, select
 from sqlalchemy.orm import Session
@@ -52,7 +57,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.db import get_sessionmaker
 from service.job_phases import phase_durations
-from service.models import AuditOutbox, Job, JobStatus, utcnow
+from service.models import AuditOutbox, Job, JobStatus, WebhookAttempt, WebhookDelivery, utcnow
 from service.settings import Settings
 
 __all__ = ["JOB_DURATION_BUCKETS", "PHASE_BUCKETS", "UNMATCHED_ROUTE", "Metrics", "MetricsMiddleware"]
@@ -60,6 +65,8 @@ __all__ = ["JOB_DURATION_BUCKETS", "PHASE_BUCKETS", "UNMATCHED_ROUTE", "Metrics"
 UNMATCHED_ROUTE = "<unmatched>"
 _JOB_STATUSES = (JobStatus.PENDING, JobStatus.RUNNING, JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 _KINDS = ("unlearn", "train")
+_DELIVERY_STATUSES = ("pending", "delivered", "failed", "abandoned")
+_ATTEMPT_OUTCOMES = ("delivered", "retry", "failed", "interrupted")
 JOB_DURATION_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0, 21600.0)
 """Upper bounds (seconds) of ``rff_job_duration_seconds``: a tiny test job to the 6 h default time limit."""
 PHASE_BUCKETS = (0.1, 0.5, 1.0, 2.5, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 900.0, 3600.0)
@@ -74,6 +81,10 @@ _FAMILIES = (
     (GaugeMetricFamily, "rff_audit_outbox_backlog", "Audit events committed but not yet chained.", []),
     (GaugeMetricFamily, "rff_audit_outbox_oldest_age_seconds",
      "Age of the oldest audit event waiting to be chained (0 when none waits).", []),
+    (GaugeMetricFamily, "rff_webhook_deliveries", "Status callback deliveries by state.", ["status"]),
+    (CounterMetricFamily, "rff_webhook_attempts", "Finished status callback attempts by outcome.", ["outcome"]),
+    (GaugeMetricFamily, "rff_webhook_oldest_due_age_seconds",
+     "How long the most overdue pending status callback has been due (0 when none is).", []),
     (HistogramMetricFamily, "rff_job_duration_seconds",
      "Run time of finished jobs (started to finished), by kind and final status (from the database).",
      ["kind", "status"]),
@@ -190,11 +201,26 @@ class _JobsCollector(Collector):
         first = session.execute(select(AuditOutbox.created_at).order_by(AuditOutbox.position).limit(1)).scalar()
         made["rff_audit_outbox_backlog"].add_metric([], float(backlog))
         made["rff_audit_outbox_oldest_age_seconds"].add_metric([], _age_s(now, first))
+        self._webhooks(session, now, made)
         self._durations(session, made["rff_job_duration_seconds"])
         with self.phases.lock:
             self.phases.update(session)
             self.phases.add_to(made["rff_job_phase_seconds"])
         return list(made.values())
+
+    @staticmethod
+    def _webhooks(session: Session, now: datetime, made: dict[str, Any]) -> None:
+        deliveries = dict(session.execute(select(WebhookDelivery.status, func.count())
+                                          .group_by(WebhookDelivery.status)).all())
+        for status in _DELIVERY_STATUSES:
+            made["rff_webhook_deliveries"].add_metric([status], float(deliveries.get(status, 0)))
+        attempts = dict(session.execute(select(WebhookAttempt.outcome, func.count())
+                                        .group_by(WebhookAttempt.outcome)).all())
+        for outcome in _ATTEMPT_OUTCOMES:
+            made["rff_webhook_attempts"].add_metric([outcome], float(attempts.get(outcome, 0)))
+        due = session.execute(select(func.min(WebhookDelivery.next_attempt_at)).where(
+            WebhookDelivery.status == "pending", WebhookDelivery.next_attempt_at <= now)).scalar()
+        made["rff_webhook_oldest_due_age_seconds"].add_metric([], _age_s(now, due))
 
     @staticmethod
     def _durations(session: Session, histogram: HistogramMetricFamily) -> None:

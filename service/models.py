@@ -16,6 +16,10 @@ Tables and what they hold::
     audit_outbox                 events committed by the request path, waiting to be chained (see audit_log)
     certificates                 the deletion certificate of a finished request/job
     blob_deletions               blobs a committed purge doomed, until they are gone from the artifact store
+    webhook_endpoints            a tenant's callback destinations for every request (signing secret derived, not kept)
+    webhook_events, webhook_deliveries, webhook_attempts
+                                 the callbacks' outbox: an event per request status change (written with the change),
+                                 one delivery per destination, one attempt row per try (see service.notify)
 
 Every tenant-owned row carries ``tenant_id`` and every query filters on it: another tenant's IDs answer 404.
 Primary keys are UUID strings (portable across SQLite and PostgreSQL), time-ordered (:func:`new_id`); audit events
@@ -71,6 +75,10 @@ __all__ = [
     "Tenant",
     "Trajectory",
     "TrajectoryStatus",
+    "WebhookAttempt",
+    "WebhookDelivery",
+    "WebhookEndpoint",
+    "WebhookEvent",
     "new_id",
     "utcnow",
 ]
@@ -285,6 +293,9 @@ class DeletionRequest(Base):
     method_config: Mapped[dict[str, Any]] = mapped_column(default=dict)
     num_trajectories: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    status_callback_urls: Mapped[list[Any]] = mapped_column(default=list)
+    """Where this request's status changes are POSTed, signed (OpenDSR's ``status_callback_urls``; checked by
+    service.notify.destinations at intake and again at every send)."""
 
 
 class DeletionRequestTrajectory(Base):
@@ -449,3 +460,74 @@ class BlobDeletion(Base):
     digest: Mapped[str] = mapped_column(String(64), index=True)
     job_id: Mapped[str | None] = mapped_column(String(36), default=None, index=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class WebhookEndpoint(Base):
+    """A destination that receives the status changes of every deletion request of its tenant. Its signing
+    secret is derived from the settings' secret key and ``secret_salt`` (service.notify.signing): shown once at
+    creation, never stored. Deleting an endpoint sets ``deleted_at`` (its deliveries keep pointing at it)."""
+
+    __tablename__ = "webhook_endpoints"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    url: Mapped[str] = mapped_column(String(2048))
+    description: Mapped[str] = mapped_column(String(500), default="")
+    secret_salt: Mapped[str] = mapped_column(String(64))
+    created_by: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    deleted_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class WebhookEvent(Base):
+    """One status change of a deletion request, written in the transaction that changed it. ``id`` is the
+    ``webhook-id`` every delivery and retry of it carries; ``body`` is the exact JSON sent (and signed)."""
+
+    __tablename__ = "webhook_events"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    request_id: Mapped[str] = mapped_column(ForeignKey("deletion_requests.id"), index=True)
+    event_type: Mapped[str] = mapped_column(String(60))
+    status: Mapped[str] = mapped_column(String(32))
+    """The request's status this event announces (the next change is compared with the newest one)."""
+    body: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class WebhookDelivery(Base):
+    """One event to one destination: ``pending`` (``next_attempt_at`` says when) → ``delivered`` | ``failed``
+    (attempts exhausted) | ``abandoned`` (its endpoint was deleted)."""
+
+    __tablename__ = "webhook_deliveries"
+    __table_args__ = (Index("ix_webhook_deliveries_due", "status", "next_attempt_at"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
+    event_id: Mapped[str] = mapped_column(ForeignKey("webhook_events.id"), index=True)
+    request_id: Mapped[str] = mapped_column(ForeignKey("deletion_requests.id"), index=True)
+    endpoint_id: Mapped[str | None] = mapped_column(ForeignKey("webhook_endpoints.id"), default=None)
+    """None: one of the request's own ``status_callback_urls``."""
+    url: Mapped[str] = mapped_column(String(2048))
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    next_attempt_at: Mapped[datetime | None] = mapped_column(default=None)
+    last_status_code: Mapped[int | None] = mapped_column(Integer, default=None)
+    last_error: Mapped[str | None] = mapped_column(Text, default=None)
+    delivered_at: Mapped[datetime | None] = mapped_column(default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class WebhookAttempt(Base):
+    """One try of a delivery: written (``outcome`` ``sending``) before the request leaves, completed after it;
+    an attempt still ``sending`` once its claim ran out was cut short by a crash."""
+
+    __tablename__ = "webhook_attempts"
+    __table_args__ = (UniqueConstraint("delivery_id", "attempt"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    delivery_id: Mapped[str] = mapped_column(ForeignKey("webhook_deliveries.id"), index=True)
+    attempt: Mapped[int] = mapped_column(Integer)
+    outcome: Mapped[str] = mapped_column(String(16), default="sending")
+    """``sending`` | ``delivered`` | ``retry`` (failed, another attempt is scheduled) | ``failed`` (the last)."""
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(default=None)
+    status_code: Mapped[int | None] = mapped_column(Integer, default=None)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    next_attempt_at: Mapped[datetime | None] = mapped_column(default=None)

@@ -105,6 +105,10 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "environment-mismatch": ("Environment mismatch",
                              "The file names one environment and the form field env_id another; they must agree "
                              "(leave env_id out to use the file's)."),
+    "callback-destination-refused": ("Callback destination refused",
+                                     "A status callback URL breaks a destination rule ('reason'): https only, a "
+                                     "host in RFF_WEBHOOK_ALLOWED_HOSTS, and no private, loopback, link-local or "
+                                     "multicast address (outside development mode); 'url' names it."),
     "certificate-not-issued": ("Certificate not issued yet",
                                "The deletion certificate is written when the request's job succeeds."),
     "service-unavailable": ("Service unavailable", "A dependency (database or broker) is not reachable."),

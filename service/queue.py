@@ -33,6 +33,7 @@ __all__ = [
     "RUN_JOB_TASK",
     "SWEEP_TASK",
     "VISIBILITY_MARGIN_S",
+    "WEBHOOKS_TASK",
     "BrokerUnavailable",
     "Enqueue",
     "EnqueueMany",
@@ -51,6 +52,9 @@ RUN_JOB_TASK = "rff.run_job"
 
 SWEEP_TASK = "rff.sweep"
 """Task name of the sweeper (re-enqueues jobs whose message was lost, fails poison jobs); no args."""
+
+WEBHOOKS_TASK = "rff.deliver_webhooks"
+"""Task name of the status callbacks' dispatcher (service.notify.dispatch); no args."""
 
 VISIBILITY_MARGIN_S = 600
 """How much longer than the hard job time limit a Redis message stays invisible before redelivery."""
@@ -97,7 +101,8 @@ def celery_config(settings: Settings) -> dict[str, Any]:
         "result_backend": None,
         "task_ignore_result": True,
         "task_default_queue": settings.long_queue,
-        "task_routes": {RUN_JOB_TASK: {"queue": settings.long_queue}, SWEEP_TASK: {"queue": settings.short_queue}},
+        "task_routes": {RUN_JOB_TASK: {"queue": settings.long_queue}, SWEEP_TASK: {"queue": settings.short_queue},
+                        WEBHOOKS_TASK: {"queue": settings.short_queue}},
         # At-least-once delivery with one reserved message per process: tasks are idempotent on the job row.
         "task_acks_late": True,
         "worker_prefetch_multiplier": 1,

@@ -210,6 +210,33 @@ class Settings(BaseSettings):
     device: str = "auto"
     """Device of the worker's torch computations (``auto`` picks CUDA when present)."""
 
+    webhooks_development: bool | None = None
+    """Development mode of the status callbacks (service.notify.destinations): ``http://`` destinations and
+    private, loopback and link-local addresses are accepted, so a receiver on 127.0.0.1 can be tested. None
+    follows ``env`` (on in ``development``, the embedded default; off in ``test`` and ``production``); true is
+    refused in production."""
+
+    webhook_allowed_hosts: str = "*"
+    """Comma-separated host patterns a callback destination's host must match (``fnmatch`` syntax, case-blind:
+    ``hooks.example.com,*.example.org``). ``*`` allows any host; private and loopback addresses stay refused
+    outside development mode whatever the list says. Narrow it in production."""
+
+    webhook_timeout_s: float = Field(default=10.0, gt=0)
+    """Connect + read limit of one delivery attempt; a slower receiver counts as a failed attempt."""
+
+    webhook_max_attempts: int = Field(default=8, ge=1)
+    """Attempts per delivery before it is given up as ``failed`` (the first included)."""
+
+    webhook_backoff_base_s: float = Field(default=5.0, gt=0)
+    """Delay before the second attempt; each later one doubles it (capped by ``webhook_backoff_max_s``), with
+    equal jitter: the wait is uniform between half the step and the whole step."""
+
+    webhook_backoff_max_s: float = Field(default=3600.0, gt=0)
+    """Longest wait between two attempts of one delivery."""
+
+    webhook_dispatch_interval_s: float = Field(default=2.0, gt=0)
+    """How often beat sends the dispatcher (``rff.deliver_webhooks``), which sends every delivery that is due."""
+
     @model_validator(mode="after")
     def _refuse_placeholders(self) -> Settings:
         if self.env == "production" and (PLACEHOLDER_SECRET in self.secret_key or len(self.secret_key) < 32):
@@ -221,6 +248,8 @@ class Settings(BaseSettings):
         if self.env == "production" and self.artifact_s3_secret_access_key and \
                 PLACEHOLDER_SECRET in self.artifact_s3_secret_access_key:
             raise ValueError("RFF_ARTIFACT_S3_SECRET_ACCESS_KEY is a placeholder; set a real secret in production")
+        if self.env == "production" and self.webhooks_development:
+            raise ValueError("RFF_WEBHOOKS_DEVELOPMENT lets callbacks reach internal hosts; refused in production")
         if self.page_size_default > self.page_size_max:
             raise ValueError("RFF_PAGE_SIZE_DEFAULT must not exceed RFF_PAGE_SIZE_MAX")
         return self
@@ -264,6 +293,11 @@ class Settings(BaseSettings):
         if self.artifact_s3_region:
             options["client_kwargs"] = {"region_name": self.artifact_s3_region}
         return options
+
+    @property
+    def webhook_development_mode(self) -> bool:
+        """Whether callback destinations may be plain HTTP or internal addresses (``webhooks_development``)."""
+        return self.env == "development" if self.webhooks_development is None else self.webhooks_development
 
     @property
     def embedded_broker(self) -> bool:

@@ -22,7 +22,8 @@ Torch never runs in the parent (a multi-threaded op before ``fork`` makes the ch
 and :mod:`worker.tasks` import no torch; the job modules are imported inside the task, in the child, and
 ``worker_process_init`` sets the child's thread count. SQLAlchemy engines inherited across ``fork`` are disposed
 in the child (:func:`service.db.dispose_engines`). On start the worker sends one sweep (lost messages, expired
-leases); beat (``--beat``) repeats it every ``sweep_interval_s`` on the short queue.
+leases) and one round of the status callbacks' dispatcher (deliveries a crashed worker left due); beat
+(``--beat``) repeats them every ``sweep_interval_s`` and ``webhook_dispatch_interval_s`` on the short queue.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from celery.signals import worker_process_init, worker_ready
 from kombu import Exchange, Queue
 
 from service.db import dispose_engines
-from service.queue import RUN_JOB_TASK, SWEEP_TASK, celery_config
+from service.queue import RUN_JOB_TASK, SWEEP_TASK, WEBHOOKS_TASK, celery_config
 from service.settings import Settings, get_settings
 
 __all__ = ["app", "consumer_config", "make_app"]
@@ -63,7 +64,8 @@ def consumer_config(settings: Settings) -> dict[str, Any]:
         # Queue(name) would bind both to the default exchange and key, and every message would land in both.
         task_queues=tuple(Queue(name, Exchange(name, type="direct"), routing_key=name)
                           for name in (settings.long_queue, settings.short_queue)),
-        task_routes={RUN_JOB_TASK: {"queue": settings.long_queue}, SWEEP_TASK: {"queue": settings.short_queue}},
+        task_routes={RUN_JOB_TASK: {"queue": settings.long_queue}, SWEEP_TASK: {"queue": settings.short_queue},
+                     WEBHOOKS_TASK: {"queue": settings.short_queue}},
         worker_proc_alive_timeout=_PROC_ALIVE_TIMEOUT_S,
         # Flower and `celery events` see every job (received, started, succeeded/failed) without being switched on
         # by hand: a few events per job, next to jobs that run for seconds to hours.
@@ -73,6 +75,9 @@ def consumer_config(settings: Settings) -> dict[str, Any]:
                           "options": {"queue": settings.short_queue,
                                       # a sweep that waited longer than one interval is superseded by the next
                                       "expires": float(settings.sweep_interval_s)}},
+            "rff-deliver-webhooks": {"task": WEBHOOKS_TASK, "schedule": float(settings.webhook_dispatch_interval_s),
+                                     "options": {"queue": settings.short_queue,
+                                                 "expires": float(settings.webhook_dispatch_interval_s)}},
         },
     )
     return config
@@ -109,5 +114,6 @@ def _sweep_on_start(**_: Any) -> None:
     settings = get_settings()
     try:
         app.send_task(SWEEP_TASK, queue=settings.short_queue)
+        app.send_task(WEBHOOKS_TASK, queue=settings.short_queue)
     except Exception:  # the broker is reachable (the worker just connected); a failure here must not stop it
         log.exception("could not send the start-up sweep; beat's next sweep will do it")

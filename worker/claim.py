@@ -52,6 +52,7 @@ from service.models import (
     TrajectoryStatus,
     utcnow,
 )
+from service.notify.outbox import request_changed
 from service.security import canonical_json
 from service.settings import Settings
 from worker import lease
@@ -127,6 +128,7 @@ def fail_in_session(session: Session, job: Job, error: dict[str, Any], now: date
     append_event(session, tenant_id=job.tenant_id, event_type="job.failed", actor=job_actor(job.id),
                  model_id=job.model_id, request_id=job.deletion_request_id, job_id=job.id,
                  payload={"attempts": job.attempts, "error": error, "merged_into_job_id": job.merged_into_job_id})
+    request_changed(job)
 
 
 def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | None = None) -> Claim:

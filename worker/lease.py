@@ -25,6 +25,7 @@ from sqlalchemy import update
 
 from service.db import session_scope
 from service.models import Job, JobStatus, utcnow
+from service.notify.outbox import request_changed
 from service.settings import Settings
 
 __all__ = ["Heartbeat", "LeaseLost", "is_live", "lease_deadline", "make_owner", "renew", "take"]
@@ -64,6 +65,7 @@ def take(job: Job, owner: str, settings: Settings, now: datetime, *, phase: str)
     job.eta_s = None
     job.error = None
     job.started_at = now
+    request_changed(job)
 
 
 def renew(settings: Settings, job_ids: Sequence[str], owner: str, **fields: Any) -> bool:

@@ -63,6 +63,7 @@ from service.models import (
     new_id,
     utcnow,
 )
+from service.notify.outbox import request_changed
 from service.reference_sets import put_reference_set
 from service.settings import Settings
 from service.storage import ArtifactStore
@@ -207,6 +208,7 @@ def _succeed(job: Job, now: datetime, result: dict[str, Any], output_version_id:
     job.output_version_id = output_version_id
     job.error = None
     job.result = normalise(result)
+    request_changed(job)  # its request's status callback, written with this transaction (service.notify.outbox)
 
 
 def write_unlearn_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,

@@ -3,6 +3,7 @@
 * ``rff.run_job(job_id)`` → :func:`worker.runner.run_job`; a job deferred because its model is busy (or handed
   back to rebase) is re-sent here with a countdown — the job row, not the message, carries the state.
 * ``rff.sweep()`` → :func:`worker.sweeper.sweep`.
+* ``rff.deliver_webhooks()`` → :func:`service.notify.dispatch.dispatch_due` (the status callbacks that are due).
 
 The job modules are imported inside the task bodies: importing them pulls in torch, which must happen in the
 prefork child, never in the parent (see :mod:`worker.app`).
@@ -15,11 +16,11 @@ from typing import Any
 
 from celery import Task
 
-from service.queue import RUN_JOB_TASK, SWEEP_TASK
+from service.queue import RUN_JOB_TASK, SWEEP_TASK, WEBHOOKS_TASK
 from service.settings import get_settings
 from worker.app import app
 
-__all__ = ["run_job", "sweep"]
+__all__ = ["deliver_webhooks", "run_job", "sweep"]
 
 log = logging.getLogger(__name__)
 
@@ -41,3 +42,10 @@ def sweep() -> dict[str, Any]:
     from worker.sweeper import sweep as run_sweep
 
     return run_sweep(get_settings()).as_dict()
+
+
+@app.task(name=WEBHOOKS_TASK, ignore_result=True)
+def deliver_webhooks() -> dict[str, Any]:
+    from service.notify.dispatch import dispatch_due
+
+    return dispatch_due(get_settings()).as_dict()

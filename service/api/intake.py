@@ -256,6 +256,7 @@ def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRe
     rows.requests.append({"id": request_id, "tenant_id": principal.tenant_id, "api_key_id": principal.key_id,
                           "reason": body.reason, "selector": selector, "model_id": body.model_id,
                           "method": body.method, "method_config": method_config, "num_trajectories": len(found)})
+    rows.requests[-1]["status_callback_urls"] = list(body.status_callback_urls)  # checked by the route
     rows.named += [{"request_id": request_id, "trajectory_id": t.id} for t in found]
     jobs = [NewJob(id=new_id(), tenant_id=principal.tenant_id, deletion_request_id=request_id, model_id=v.model_id,
                    base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,

@@ -27,6 +27,7 @@ from pydantic_core import CoreSchema, core_schema
 from service.security import SCOPES, canonical_json
 
 __all__ = [
+    "MAX_STATUS_CALLBACK_URLS",
     "STORABLE_PATTERN",
     "UNLEARNING_METHODS",
     "AliasMoveIn",
@@ -37,6 +38,7 @@ __all__ = [
     "ApiKeyCreated",
     "ApiKeyOut",
     "AuditEventOut",
+    "CallbackUrl",
     "CertificateOut",
     "CertificatesOut",
     "ChainVerificationOut",
@@ -63,6 +65,12 @@ __all__ = [
     "StoredStr",
     "TrainRequest",
     "TrajectoryOut",
+    "WebhookAttemptOut",
+    "WebhookDeliveriesOut",
+    "WebhookDeliveryOut",
+    "WebhookEndpointCreate",
+    "WebhookEndpointCreated",
+    "WebhookEndpointOut",
     "unstorable",
 ]
 
@@ -122,6 +130,9 @@ class _Storable:
 StoredStr = Annotated[str, _Storable()]
 """A request string that is stored or compared in the database: no NUL, no unpaired surrogate."""
 TrajectoryId = Annotated[str, StringConstraints(min_length=1, max_length=MAX_TRAJECTORY_ID_CHARS), _Storable()]
+CallbackUrl = Annotated[str, StringConstraints(min_length=1, max_length=2048), _Storable()]
+"""A status callback destination (``https://…``; checked by service.notify.destinations, whose refusal names it)."""
+MAX_STATUS_CALLBACK_URLS = 5
 TaskIndex = Annotated[int, WithJsonSchema({"type": "integer", "minimum": 0, "maximum": MAX_TASK_INDEX})]
 """A task index (range checked by :class:`Selector`, whose message names it, rather than per union member)."""
 _TASK_LIST_SCHEMA = {"type": "array", "minItems": 1, "maxItems": 1000,
@@ -400,6 +411,11 @@ class DeletionRequestCreate(_Strict):
                                          description="Look the IDs up in this dataset only.")
     method: UnlearningMethod = "rff"
     method_config: dict[str, Any] | None = Field(default=None, description="Overrides of the method's config.")
+    status_callback_urls: list[CallbackUrl] = Field(
+        default_factory=list, max_length=MAX_STATUS_CALLBACK_URLS,
+        description="Where each status change of the request is POSTed, signed with the Standard Webhooks scheme "
+                    "under the answer's status_callback_secret (https only; hosts in the allow-list, no private "
+                    "or loopback addresses).")
 
     @field_validator("reason")
     @classmethod
@@ -440,6 +456,9 @@ class DeletionRequestAccepted(BaseModel):
                     "purges that copy (capped list).")
     trajectories_not_held_count: int
     links: dict[str, str]
+    status_callback_secret: str | None = Field(
+        default=None, description="With status_callback_urls: the whsec_ secret that signs this request's "
+                                  "callbacks (verify them with standardwebhooks' Webhook(secret).verify).")
 
 
 class DeletionRequestOut(BaseModel):
@@ -532,3 +551,54 @@ class ChainVerificationOut(BaseModel):
     pending: int = Field(description="The tenant's events committed but not yet chained when the check ran (not "
                                      "covered by it; the check chains what is pending first, so this is only what "
                                      "arrived since).")
+
+
+# ---------------------------------------------------------------------------------------------- webhooks
+class WebhookEndpointCreate(_Strict):
+    url: CallbackUrl = Field(description="https:// destination of every deletion request's status changes.")
+    description: StoredStr = Field(default="", max_length=500)
+
+
+class WebhookEndpointOut(_Out):
+    id: str
+    url: str
+    description: str
+    created_by: str
+    created_at: datetime
+    deleted_at: datetime | None
+
+
+class WebhookEndpointCreated(WebhookEndpointOut):
+    secret: str = Field(description="The whsec_ signing secret. It is shown only in this response; store it now.")
+
+
+class WebhookAttemptOut(_Out):
+    attempt: int
+    outcome: Literal["sending", "delivered", "retry", "failed", "interrupted"]
+    started_at: datetime
+    finished_at: datetime | None
+    status_code: int | None
+    error: str | None
+    next_attempt_at: datetime | None
+
+
+class WebhookDeliveryOut(BaseModel):
+    id: str
+    webhook_id: str = Field(description="The webhook-id header: the same on every retry of the event.")
+    event_type: str
+    event_status: str = Field(description="The request status the event announces.")
+    endpoint_id: str | None = Field(description="None: one of the request's status_callback_urls.")
+    url: str
+    status: Literal["pending", "delivered", "failed", "abandoned"]
+    attempts: int
+    next_attempt_at: datetime | None
+    last_status_code: int | None
+    last_error: str | None
+    delivered_at: datetime | None
+    created_at: datetime
+    attempt_log: list[WebhookAttemptOut]
+
+
+class WebhookDeliveriesOut(BaseModel):
+    request_id: str
+    deliveries: list[WebhookDeliveryOut]

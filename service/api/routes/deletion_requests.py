@@ -8,9 +8,10 @@ problem *before* anything is written; what it checks and writes, and how request
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
+import anyio
 from fastapi import APIRouter, Request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -26,6 +27,7 @@ from service.api.idempotent import respond
 from service.api.intake import LIST_CAP, ROUTE, Intake, too_many
 from service.api.json_body import declares_json_body, json_body
 from service.api.pagination import paginate
+from service.api.routes.webhooks import check_destinations
 from service.api.schemas import (
     CertificateOut,
     CertificatesOut,
@@ -36,6 +38,7 @@ from service.api.schemas import (
 )
 from service.audit_chainer import chain_all
 from service.audit_log import CHAIN, GENESIS
+from service.erasure.status import overall_status
 from service.models import (
     AuditChainHead,
     Certificate,
@@ -43,6 +46,7 @@ from service.models import (
     Job,
     JobStatus,
 )
+from service.notify.signing import request_secret
 from service.problems import ProblemError
 
 __all__ = ["LIST_CAP", "overall_status", "router"]
@@ -81,26 +85,17 @@ async def create_deletion_request(request: Request) -> Any:
     settings = state.settings
     if body.trajectory_ids is not None and len(body.trajectory_ids) > settings.max_trajectory_ids:
         raise too_many(len(body.trajectory_ids), settings.max_trajectory_ids, "got")
+    if body.status_callback_urls:  # resolves the hosts: off the event loop
+        await anyio.to_thread.run_sync(check_destinations, settings, body.status_callback_urls,
+                                       "status_callback_urls")
     fp = "" if key is None else idempotency.fingerprint(ROUTE, body.model_dump(mode="json", exclude_unset=True))
     outcome = await state.intake.run(
         Intake(principal=principal, body=body, key=key, instance=request.scope["path"], fingerprint=fp))
-    return respond(outcome.response, replayed=outcome.replayed)
-
-
-def overall_status(statuses: Sequence[str]) -> str:
-    """One status for a request from its jobs' statuses."""
-    s = set(statuses)
-    if JobStatus.RUNNING in s or (JobStatus.PENDING in s and s != {JobStatus.PENDING}):
-        return "running"
-    if s == {JobStatus.PENDING}:
-        return "pending"
-    if s == {JobStatus.SUCCEEDED}:
-        return "succeeded"
-    if s == {JobStatus.CANCELLED}:
-        return "cancelled"
-    if JobStatus.SUCCEEDED in s:
-        return "partially_succeeded"
-    return "failed"
+    answer = outcome.response
+    if body.status_callback_urls and answer.status == 202:  # derived, never stored with the answer
+        answer = replace(answer, body={**answer.body, "status_callback_secret": request_secret(
+            settings, answer.body["request_id"])})
+    return respond(answer, replayed=outcome.replayed)
 
 
 def _jobs_of(session: Session, request: DeletionRequest) -> list[Job]:

@@ -20,6 +20,7 @@ from service.api.pagination import paginate
 from service.api.schemas import JobOut, PageOf
 from service.audit_log import append_event
 from service.models import Certificate, Job, JobStatus, utcnow
+from service.notify.outbox import requests_changed
 from service.problems import ProblemError
 
 __all__ = ["router"]
@@ -87,6 +88,7 @@ def cancel_job(job_id: str, principal: RequesterOrOperator, session: SessionDep)
     append_event(session, tenant_id=principal.tenant_id, event_type="job.cancelled", actor=principal.actor,
                  job_id=job.id, request_id=job.deletion_request_id, model_id=job.model_id,
                  payload={"kind": job.kind})
+    requests_changed(session, [job.deletion_request_id])  # the request's status callback, in this transaction
     session.commit()
     session.refresh(job)
     return job_out(job)
