@@ -71,6 +71,7 @@ _STATE_DEPENDENT = {
     (422, "/problems/idempotency-key-reused"),  # the key was sent before with another (generated) body
     (422, "/problems/unknown-trajectories"),  # no dataset of the tenant holds the named IDs
     (422, "/problems/no-model-holds-trajectories"),  # or no model was trained on them
+    (422, "/problems/callback-destination-refused"),  # a callback URL's host resolves (or not) per DNS, settings
 }
 _CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
            response_schema_conformance]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from worker_harness import ROOT, settings_env
 
-from service.queue import RUN_JOB_TASK, SWEEP_TASK
+from service.queue import RUN_JOB_TASK, SWEEP_TASK, WEBHOOKS_TASK
 from service.settings import Settings
 from worker.app import consumer_config
 
@@ -26,18 +26,22 @@ def _run(code: str, env: dict[str, str]) -> dict:
 
 def test_consumer_config_sets_every_reliability_option(tmp_path: Path) -> None:
     settings = Settings(env="test", data_dir=tmp_path, broker_url="redis://127.0.0.1:6379/15",
-                        job_time_limit_s=1000, sweep_interval_s=7, long_queue="jobs.long", short_queue="jobs.short")
+                        job_time_limit_s=1000, sweep_interval_s=7, long_queue="jobs.long", short_queue="jobs.short",
+                        webhook_dispatch_interval_s=1.5)
     config = consumer_config(settings)
     assert config["task_acks_late"] is True and config["worker_prefetch_multiplier"] == 1
     assert config["task_reject_on_worker_lost"] is False
     assert config["worker_cancel_long_running_tasks_on_connection_loss"] is True
     assert (config["task_time_limit"], config["task_soft_time_limit"]) == (1000, 950)
     assert config["broker_transport_options"]["visibility_timeout"] > config["task_time_limit"]
-    assert config["task_routes"] == {RUN_JOB_TASK: {"queue": "jobs.long"}, SWEEP_TASK: {"queue": "jobs.short"}}
+    assert config["task_routes"] == {RUN_JOB_TASK: {"queue": "jobs.long"}, SWEEP_TASK: {"queue": "jobs.short"},
+                                     WEBHOOKS_TASK: {"queue": "jobs.short"}}
     assert [(q.name, q.exchange.name, q.routing_key) for q in config["task_queues"]] == [
         ("jobs.long", "jobs.long", "jobs.long"), ("jobs.short", "jobs.short", "jobs.short")]
-    assert config["beat_schedule"] == {"rff-sweep": {"task": SWEEP_TASK, "schedule": 7.0,
-                                                     "options": {"queue": "jobs.short", "expires": 7.0}}}
+    assert config["beat_schedule"] == {
+        "rff-sweep": {"task": SWEEP_TASK, "schedule": 7.0, "options": {"queue": "jobs.short", "expires": 7.0}},
+        "rff-deliver-webhooks": {"task": WEBHOOKS_TASK, "schedule": 1.5,
+                                 "options": {"queue": "jobs.short", "expires": 1.5}}}
 
 
 def test_worker_parent_imports_no_torch(tmp_path: Path) -> None:
@@ -49,7 +53,8 @@ def test_worker_parent_imports_no_torch(tmp_path: Path) -> None:
         "print(json.dumps({'torch': 'torch' in sys.modules, 'tasks': sorted(t for t in app.tasks if "
         "t.startswith('rff.')), 'acks_late': app.conf.task_acks_late, 'soft': app.conf.task_soft_time_limit}))",
         settings_env(settings))
-    assert out == {"torch": False, "tasks": ["rff.run_job", "rff.sweep"], "acks_late": True, "soft": 95}
+    assert out == {"torch": False, "tasks": ["rff.deliver_webhooks", "rff.run_job", "rff.sweep"], "acks_late": True,
+                   "soft": 95}
 
 
 def test_worker_process_init_in_a_forked_child(tmp_path: Path) -> None:
