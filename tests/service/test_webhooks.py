@@ -16,10 +16,12 @@ from test_api_support import add_model, make_client, make_tenant, module_databas
 from webhook_receiver import receiver
 
 from service.db import session_scope
-from service.models import DeletionRequest, WebhookDelivery, WebhookEndpoint, WebhookEvent, utcnow
+from service.models import ApiKey, DeletionRequest, Job, Tenant, WebhookDelivery, WebhookEndpoint, WebhookEvent, utcnow
 from service.notify import destinations
 from service.notify.destinations import RefusedDestination
 from service.notify.dispatch import dispatch_due
+from service.notify.outbox import request_changed
+from service.notify.signing import request_secret
 from service.problems import PROBLEM_JSON
 from service.settings import Settings
 
@@ -254,3 +256,43 @@ def test_send_time_guard_refuses_and_pins_the_checked_address(db: Settings, tmp_
     assert [e["id"] for e in listed] == [endpoint["id"]]
     body = json.loads(got[0].body)
     assert set(body) == {"type", "timestamp", "data"} and "a/1" not in got[0].body.decode()
+
+
+def test_embedded_default_sqlite_outbox_and_dispatch(sqlite_settings: Settings) -> None:
+    settings = _dev(sqlite_settings)
+    with receiver([500]) as rec:
+        with session_scope(settings) as s:
+            tenant = Tenant(name="embedded")
+            s.add(tenant)
+            s.flush()
+            key = ApiKey(tenant_id=tenant.id, name="k", prefix="p" * 12, key_hash="0" * 64, scopes=["requester"])
+            s.add(key)
+            s.flush()
+            request = DeletionRequest(tenant_id=tenant.id, api_key_id=key.id, reason="r", method="rff",
+                                      num_trajectories=1, status_callback_urls=[rec.url])
+            s.add(request)
+            s.flush()
+            jobs = [Job(tenant_id=tenant.id, kind="unlearn", deletion_request_id=request.id, method="rff")
+                    for _ in range(2)]
+            s.add_all(jobs)
+            s.flush()
+            request_id, job_ids = request.id, [j.id for j in jobs]
+        for job_id, status, expected in ((job_ids[0], "succeeded", "running"),
+                                         (job_ids[1], "succeeded", "succeeded")):
+            with session_scope(settings) as s:
+                job = s.get(Job, job_id)
+                job.status = status
+                request_changed(job)
+            with session_scope(settings) as s:
+                newest = s.execute(select(WebhookEvent.status).where(WebhookEvent.request_id == request_id)
+                                   .order_by(WebhookEvent.created_at.desc()).limit(1)).scalar_one()
+                assert newest == expected
+        clock = _Clock()
+        clock.now = utcnow()
+        dispatch_due(settings, clock=clock)
+        clock.now += timedelta(seconds=10)
+        dispatch_due(settings, clock=clock)
+        got = rec.snapshot()
+    secret = request_secret(settings, request_id)
+    assert sorted(Webhook(secret).verify(g.body, g.headers)["data"]["status"] for g in got) == [
+        "running", "running", "succeeded"]  # the first delivery failed once and was retried
