@@ -221,6 +221,10 @@ class Settings(BaseSettings):
     ``hooks.example.com,*.example.org``). ``*`` allows any host; private and loopback addresses stay refused
     outside development mode whatever the list says. Narrow it in production."""
 
+    webhook_ca_bundle: Path | None = None
+    """PEM file of the certificate authorities that receivers' certificates are verified against (a private CA);
+    None: the ``certifi`` bundle. Verification is never switched off."""
+
     webhook_timeout_s: float = Field(default=10.0, gt=0)
     """Connect + read limit of one delivery attempt; a slower receiver counts as a failed attempt."""
 

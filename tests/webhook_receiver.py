@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+import ssl
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 from typing import Any
 
 __all__ = ["Received", "Receiver", "receiver"]
@@ -34,8 +36,9 @@ class Receiver:
 
 
 @contextmanager
-def receiver(statuses: Sequence[int] = ()) -> Iterator[Receiver]:
-    """Serve on a free port of 127.0.0.1 until the block ends; yields the :class:`Receiver`."""
+def receiver(statuses: Sequence[int] = (), *, tls: tuple[Path, Path] | None = None) -> Iterator[Receiver]:
+    """Serve on a free port of 127.0.0.1 until the block ends; yields the :class:`Receiver`. ``tls``: (certificate
+    chain, key) PEM files to serve HTTPS with."""
     state: dict[str, Any] = {}
 
     class Handler(BaseHTTPRequestHandler):
@@ -53,8 +56,13 @@ def receiver(statuses: Sequence[int] = ()) -> Iterator[Receiver]:
             pass
 
     server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    if tls is not None:
+        context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        context.load_cert_chain(str(tls[0]), str(tls[1]))
+        server.socket = context.wrap_socket(server.socket, server_side=True)
     port = server.server_address[1]
-    state["receiver"] = Receiver(f"http://127.0.0.1:{port}/hooks/rff", port, list(statuses))
+    scheme = "https" if tls else "http"
+    state["receiver"] = Receiver(f"{scheme}://127.0.0.1:{port}/hooks/rff", port, list(statuses))
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:

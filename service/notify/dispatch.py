@@ -7,9 +7,10 @@ once when a worker starts) takes due deliveries one at a time::
              never take the same one); attempts += 1; next_attempt_at = now + claim (2 × timeout + 30 s): if this
              process dies while sending, the delivery is due again then; an attempt row, outcome ``sending``
     send     check the destination again (:mod:`service.notify.destinations`: allow-list, every resolved address)
-             and POST the event's stored body to a checked address (the ``Host`` header and TLS name stay the
-             URL's host), signed for this attempt (:mod:`service.notify.signing`); no redirects, no proxies, the
-             response body is never read
+             and POST the event's stored body to a checked address — the ``Host`` header, the TLS server name and
+             the certificate check stay the URL's host (against ``certifi``'s authorities, or
+             ``webhook_ca_bundle``'s) —, signed for this attempt (:mod:`service.notify.signing`); no redirects,
+             no proxies, the response body is never read
     record   (transaction 2) 2xx → ``delivered``; else, with attempts left, ``retry`` and the next attempt after
 
              d_n = min(webhook_backoff_max_s, webhook_backoff_base_s · 2^(n−1)),   wait ~ U(d_n / 2, d_n)
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import random
+import ssl
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timedelta
@@ -121,8 +123,12 @@ def _post(settings: Settings, destination: Destination, addresses: list[str], bo
           headers: dict[str, str]) -> int:
     """POST to the first of ``addresses`` that accepts a connection; the status code. Raises ``httpx`` errors."""
     extensions = {"sni_hostname": destination.host} if destination.scheme == "https" else {}
+    verify: ssl.SSLContext | bool = True
+    if settings.webhook_ca_bundle is not None:
+        verify = ssl.create_default_context(cafile=str(settings.webhook_ca_bundle))
     error: httpx.ConnectError | None = None
-    with httpx.Client(trust_env=False, follow_redirects=False, timeout=settings.webhook_timeout_s) as client:
+    with httpx.Client(trust_env=False, follow_redirects=False, timeout=settings.webhook_timeout_s,
+                      verify=verify) as client:
         for address in addresses:
             netloc = f"[{address}]" if ":" in address else address
             url = f"{destination.scheme}://{netloc}:{destination.port}{destination.target}"

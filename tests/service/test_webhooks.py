@@ -6,7 +6,8 @@ the event is written with the status change, signed with the Standard Webhooks s
 from __future__ import annotations
 
 import json
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -20,7 +21,7 @@ from service.models import ApiKey, DeletionRequest, Job, Tenant, WebhookDelivery
 from service.notify import destinations
 from service.notify.destinations import RefusedDestination
 from service.notify.dispatch import dispatch_due
-from service.notify.outbox import request_changed
+from service.notify.outbox import request_changed, requests_changed
 from service.notify.signing import request_secret
 from service.problems import PROBLEM_JSON
 from service.settings import Settings
@@ -296,3 +297,62 @@ def test_embedded_default_sqlite_outbox_and_dispatch(sqlite_settings: Settings) 
     secret = request_secret(settings, request_id)
     assert sorted(Webhook(secret).verify(g.body, g.headers)["data"]["status"] for g in got) == [
         "running", "running", "succeeded"]  # the first delivery failed once and was retried
+
+
+def _certificates(directory: Path, name: str) -> tuple[Path, Path, Path]:
+    """A private CA and a server certificate for ``name`` signed by it: (CA file, certificate, key)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    def subject(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    start = datetime.now(UTC) - timedelta(days=1)
+    ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
+    ca = (x509.CertificateBuilder().subject_name(subject("rff test CA")).issuer_name(subject("rff test CA"))
+          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+          .not_valid_before(start).not_valid_after(start + timedelta(days=2))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    leaf = (x509.CertificateBuilder().subject_name(subject(name)).issuer_name(ca.subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(start).not_valid_after(start + timedelta(days=2))
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName(name)]), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    paths = (directory / "ca.pem", directory / "server.pem", directory / "server.key")
+    paths[0].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    paths[1].write_bytes(leaf.public_bytes(serialization.Encoding.PEM))
+    paths[2].write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+    return paths
+
+
+def test_https_to_the_checked_address_verifies_the_certificate_of_the_urls_host(db: Settings, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    ca, cert, key = _certificates(tmp_path, "hooks.example.test")
+    settings = _dev(db, webhook_ca_bundle=ca)
+    _client, tenant = _env(settings, tmp_path)
+    with receiver(tls=(cert, key)) as rec:
+        with session_scope(settings) as s:  # registered by hand: no DNS on this machine names hooks.example.test
+            key_id = s.execute(select(ApiKey.id).where(ApiKey.tenant_id == tenant.id)).scalars().first()
+            good, bad = (DeletionRequest(tenant_id=tenant.id, api_key_id=key_id, reason="r", method="rff",
+                                         num_trajectories=1, status_callback_urls=[url])
+                         for url in (f"https://hooks.example.test:{rec.port}/tls",
+                                     f"https://other.example.test:{rec.port}/tls"))
+            s.add_all([good, bad])
+            s.flush()
+            s.add_all([Job(tenant_id=tenant.id, kind="unlearn", deletion_request_id=r.id, method="rff",
+                           status="cancelled") for r in (good, bad)])
+            s.flush()
+            requests_changed(s, [good.id, bad.id])
+            good_id, bad_id = good.id, bad.id
+        report = dispatch_due(settings, resolve=lambda host, port: ["127.0.0.1"])
+        got = rec.snapshot()
+    assert len(report.delivered) == 1 and len(report.retry) == 1
+    assert len(got) == 1 and got[0].headers["host"] == f"hooks.example.test:{rec.port}"
+    assert Webhook(request_secret(settings, good_id)).verify(got[0].body, got[0].headers)["data"]["request_id"] == \
+        good_id
+    with session_scope(settings) as s:  # the certificate names hooks.example.test, not other.example.test
+        failed = s.execute(select(WebhookDelivery).where(WebhookDelivery.request_id == bad_id)).scalar_one()
+        assert "certificate" in failed.last_error.lower() or "ssl" in failed.last_error.lower(), failed.last_error
