@@ -474,6 +474,8 @@ class DeletionRequestOut(BaseModel):
     job_counts: dict[str, int]
     jobs: list[JobRef]
     links: dict[str, str]
+    status_callback_urls: list[str] = Field(default_factory=list,
+                                            description="Where the request's status changes are POSTed (signed).")
 
 
 class CertificateOut(BaseModel):

@@ -1,7 +1,10 @@
 """The callbacks' transactional outbox: an event is written in the transaction that changes a request's status.
 
 Code that changes a job's status calls :func:`request_changed` (``job`` attached to its session) or
-:func:`requests_changed` (a Core ``UPDATE``); that only notes the request on the session. Just before the
+:func:`requests_changed` (a Core ``UPDATE``); that only notes the request on the session. The callers: the
+worker's lease (``worker.lease.take``: running), its results (``worker.results._succeed``) and failures
+(``worker.claim.fail_in_session``, the sweeper's poison jobs included), and the API's cancellation
+(``DELETE /v1/jobs/{id}``). A requeue (back to pending) calls nothing. Just before the
 session commits (a ``before_commit`` listener), for each noted request, in ID order:
 
 1. the request row is locked (``SELECT … FOR UPDATE``): two transactions finishing jobs of one request take turns,

@@ -88,7 +88,9 @@ def test_cancelled_request_calls_back_signed_and_verifiable(db: Settings, tmp_pa
     with pytest.raises(Exception, match="signature"):  # another request's secret does not verify it
         Webhook(_request(client, tenant, [rec.url]).json()["status_callback_secret"]).verify(got[0].body,
                                                                                              got[0].headers)
-    log = client.get(f"/v1/deletion-requests/{request_id}/deliveries", headers=tenant.headers("auditor")).json()
+    shown = client.get(f"/v1/deletion-requests/{request_id}", headers=tenant.headers("auditor")).json()
+    assert shown["status_callback_urls"] == [rec.url] and shown["status"] == "cancelled"
+    log = client.get(shown["links"]["deliveries"], headers=tenant.headers("auditor")).json()
     (delivery,) = log["deliveries"]
     assert delivery["webhook_id"] == event.id and delivery["status"] == "delivered"
     assert [(a["attempt"], a["outcome"], a["status_code"]) for a in delivery["attempt_log"]] == [(1, "delivered",

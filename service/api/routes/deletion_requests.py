@@ -116,7 +116,9 @@ def _out(session: Session, request: DeletionRequest) -> DeletionRequestOut:
         created_at=request.created_at, job_counts=counts, jobs=[job_ref(j) for j in jobs],
         links={"self": f"/v1/deletion-requests/{request.id}",
                "certificate": f"/v1/deletion-requests/{request.id}/certificate",
-               "audit_events": f"/v1/audit-events?request_id={request.id}"})
+               "audit_events": f"/v1/audit-events?request_id={request.id}",
+               "deliveries": f"/v1/deletion-requests/{request.id}/deliveries"},
+        status_callback_urls=list(request.status_callback_urls or []))
 
 
 @router.get("", response_model=PageOf[DeletionRequestOut], operation_id="listDeletionRequests",
