@@ -52,6 +52,7 @@ from service.models import (
     new_id,
     utcnow,
 )
+from service.notify.outbox import request_changed
 from service.security import canonical_json
 
 __all__ = ["DecisionRefused", "Retried", "accept", "attention_summary", "decision_group", "retry"]
@@ -151,6 +152,7 @@ def accept(session: Session, job: Job, *, actor: str, key_id: str, note: str | N
         _event(session, j, actor, held, decision)
         j.attention = {**(j.attention or {}), "decision": decision}
         j.status, j.phase = JobStatus.PENDING, "accepted"
+        request_changed(j)
         if j is primary:
             j.enqueued_at = now
     session.flush()
@@ -201,6 +203,7 @@ def retry(session: Session, job: Job, *, actor: str, key_id: str, method: str | 
         _event(session, old, actor, held, decision)
         old.attention = {**(old.attention or {}), "decision": decision}
         old.status, old.phase, old.finished_at = JobStatus.RETRIED, "retried", now
+        request_changed(old)  # the outbox sees the request's status over its jobs at commit (the new one included)
         old.result = {**(old.result or {}), "retried_as_job_id": new.id}
     session.flush()
     for new in created:

@@ -467,6 +467,7 @@ def _hold(session: Session, settings: Settings, store: ArtifactStore, plan: RunP
     for job in jobs:
         job.status, job.phase, job.progress, job.eta_s = JobStatus.NEEDS_ATTENTION, "needs-attention", 1.0, None
         job.finished_at, job.lease_expires_at, job.error = None, None, None
+        request_changed(job)  # the request now needs attention: its status callback, in this transaction
         job.output_version_id = held.id
         job.attention = normalise({
             "reason": ATTENTION_UTILITY_LOSS, "detail": detail, "since": now.isoformat(),
@@ -578,6 +579,7 @@ def acceptance_failed(settings: Settings, job_id: str, reason: str) -> None:
             attention["actions"] = [a for a in attention.get("actions", []) if a.get("action") != "accept"]
             job.attention = normalise(attention)
             job.status, job.phase = JobStatus.NEEDS_ATTENTION, "needs-attention"
+            request_changed(job)
             append_event(session, tenant_id=job.tenant_id, event_type="job.decision_failed",
                          actor=job_actor(primary.id), model_id=job.model_id, request_id=job.deletion_request_id,
                          job_id=job.id, payload={"action": "accept", "reason": reason})
