@@ -858,7 +858,7 @@ def forget_ids_for_job(session: Session, job: Job) -> tuple[str, ...]:
 
 def needed_dataset_versions(session: Session, dataset_id: str, *, finishing_jobs: Sequence[str] = ()) -> set[str]:
     """Dataset versions of ``dataset_id`` some consumer still needs: the newest version of any model, or an
-    unfinished job other than ``finishing_jobs``."""
+    unfinished job other than ``finishing_jobs`` and other than a purge job."""
     from service.models import JobStatus
 
     versions = set(session.execute(select(DatasetVersion.id).where(DatasetVersion.dataset_id == dataset_id)).scalars())
@@ -866,7 +866,9 @@ def needed_dataset_versions(session: Session, dataset_id: str, *, finishing_jobs
               .group_by(ModelVersion.model_id).subquery())
     needed = set(session.execute(select(ModelVersion.dataset_version_id).join(
         newest, (ModelVersion.model_id == newest.c.model_id) & (ModelVersion.version == newest.c.v))).scalars())
-    jobs = select(Job.dataset_version_id).where(Job.status.in_((JobStatus.PENDING, JobStatus.RUNNING)))
+    # A purge job (service.erasure.purge.PURGE) reads nothing it would need kept: it removes the data itself.
+    jobs = select(Job.dataset_version_id).where(Job.status.in_((JobStatus.PENDING, JobStatus.RUNNING)),
+                                                Job.kind != "purge")
     if finishing_jobs:
         jobs = jobs.where(Job.id.not_in(list(finishing_jobs)))
     needed.update(session.execute(jobs).scalars())

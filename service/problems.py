@@ -77,8 +77,16 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "already-deleted": ("Trajectories already deleted",
                         "Some named trajectories were already erased by an earlier deletion request ('deleted')."),
     "no-model-holds-trajectories": ("No model holds these trajectories",
-                                    "No current model version was trained on data holding the named "
-                                    "trajectories, so there is nothing to unlearn."),
+                                    "The request names a model whose newest version was not trained on data "
+                                    "holding the named trajectories, so there is nothing to unlearn on it (omit "
+                                    "model_id to erase every copy)."),
+    "data-in-use": ("The data is still in use",
+                    "A job still needs the data (pending or running on the dataset), or a model version is trained "
+                    "on it ('jobs', 'model_versions'); wait for the jobs, or erase the trajectories with a deletion "
+                    "request, which unlearns them from the models."),
+    "dataset-deleted": ("Dataset deleted",
+                        "Every version of the dataset was purged and its trajectories erased; only keyed hashes "
+                        "remain."),
     "trajectory-deleted": ("Trajectory deleted",
                            "The trajectory was erased by a deletion request; only its keyed hash remains."),
     "conflict": ("Conflict", "The request conflicts with the current state of the resource."),
@@ -132,6 +140,10 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
                              "The dataset version the model was trained on no longer exists, so it cannot be "
                              "unlearned; retrain it on the current dataset version."),
     "unknown-job-kind": ("Unknown job kind", "The job row names a kind the worker does not run."),
+    "model-trained-meanwhile": ("A model was trained on the data meanwhile",
+                                "A purge job found a model version trained on the data it was to purge (trained "
+                                "after the request was accepted); nothing was purged. A new deletion request "
+                                "unlearns it from that model."),
 }
 
 

@@ -15,9 +15,10 @@ In order, under row locks (the model row first, then the job rows: the order eve
    (``merged_into_job_id``); one computation over the union of their forget IDs serves them all;
 5. lease: ``running``, owner, expiry, ``attempts += 1``, ``job.started`` / ``job.merged`` audit events.
 
-A job whose request names no trajectory the model's data still holds (another job already removed them) is
-completed right here without computation; a job that cannot run (no model version, purged training data, bad
-config) fails here with a problem. Either way nothing is leased.
+A ``purge`` job (a deletion request's copies in data no model is trained on) is handed to :mod:`worker.purge`,
+which needs no model lock and no lease. A job whose request names no trajectory the model's data still holds
+(another job already removed them) is completed right here without computation; a job that cannot run (no model
+version, purged training data, bad config) fails here with a problem. Either way nothing is leased.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from sqlalchemy.orm import Session
 
 from service.audit_log import append_event
 from service.db import session_scope
+from service.erasure.purge import PURGE
 from service.lineage import (
     forget_ids_for_job,
     holdout_ids_for_version,
@@ -89,7 +91,8 @@ class RunPlan:
 @dataclass(frozen=True)
 class Claim:
     """The decision: ``run`` (with a plan), ``skip`` (nothing to do), ``defer`` (model busy: retry later),
-    ``failed`` (failed at claim time) or ``completed`` (nothing left to compute)."""
+    ``failed`` (failed at claim time), ``completed`` (nothing left to compute) or ``purge`` (a purge job:
+    :func:`worker.purge.run_purge` decides and does it)."""
 
     action: str
     job_id: str
@@ -151,6 +154,8 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
             return Claim("failed", job_id, "lease expired after the last allowed attempt")
         if job.status not in (JobStatus.PENDING, JobStatus.RUNNING):
             return Claim("skip", job_id, f"job has unexpected status {job.status!r}")
+        if job.kind == PURGE:  # no model, no lease: worker.purge runs it in a transaction of its own
+            return Claim("purge", job_id, "a purge job")
         if job.model_id is None:
             fail_in_session(session, job, problem("job-input-rejected", "the job names no model"), now)
             return Claim("failed", job_id, "no model")
@@ -164,7 +169,7 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
         if job.kind == TRAIN:
             return _claim_train(session, settings, job, owner, now)
         fail_in_session(session, job, problem("unknown-job-kind", f"job kind {job.kind!r} is not one of: "
-                                                                  f"{UNLEARN}, {TRAIN}"), now)
+                                                                  f"{UNLEARN}, {TRAIN}, {PURGE}"), now)
         return Claim("failed", job_id, "unknown kind")
 
 

@@ -21,7 +21,8 @@ from worker.specs import JobConfigError
 __all__ = ["JOB_PROBLEMS", "JOB_PROBLEM_SLUGS", "poison_problem", "problem", "problem_for_exception"]
 
 JOB_PROBLEM_SLUGS = ("invalid-job-config", "job-input-rejected", "job-error", "job-timeout", "job-lease-expired",
-                     "model-has-no-version", "training-data-purged", "unknown-job-kind")
+                     "model-has-no-version", "training-data-purged", "unknown-job-kind",
+                     "model-trained-meanwhile")
 JOB_PROBLEMS: dict[str, str] = {slug: PROBLEM_TYPES[slug][0] for slug in JOB_PROBLEM_SLUGS}
 """slug → title of every problem a job can end with (titles and descriptions live in service.problems, which
 the API serves at ``/problems/<slug>``)."""

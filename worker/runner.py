@@ -3,6 +3,7 @@
 ::
 
     claim_job (one transaction: idempotence, per-model serialisation, rebase, merge, lease)
+      │ purge → worker.purge.run_purge (one transaction, no lease; blobs deleted after it)
       │ run
       ├─ Heartbeat thread renews the lease every lease_s / 3
       ├─ materialise the base checkpoint and the dataset version into temporary directories
@@ -50,6 +51,7 @@ from worker.eta import PhaseTimings, load_phase_timings
 from worker.lease import Heartbeat, LeaseLost, make_owner
 from worker.problems import problem_for_exception
 from worker.progress import ProgressRecorder
+from worker.purge import run_purge
 from worker.results import (
     BaseSuperseded,
     Written,
@@ -100,6 +102,10 @@ def _timings(settings: Settings, plan: RunPlan) -> PhaseTimings | None:
 def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> Outcome:
     """Run (or decline) one delivery of job ``job_id``."""
     claim: Claim = claim_job(settings, job_id, make_owner(task_id))
+    if claim.action == "purge":
+        done = run_purge(settings, job_id)
+        log.info("purge job %s: %s (%s)", job_id, done.action, done.reason)
+        return Outcome(done.action, job_id, done.reason, retry_in_s=done.retry_in_s)
     if claim.action != "run":
         log.info("job %s: %s (%s)", job_id, claim.action, claim.reason)
         return Outcome(claim.action, job_id, claim.reason, retry_in_s=claim.retry_in_s, merged=claim.merged)

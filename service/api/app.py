@@ -41,7 +41,7 @@ from service.api.intake import Accepted, Intake, accept_batch, newly_accepted
 from service.api.json_body import openapi_request_body
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import MAX_PAGE_TOKEN_CHARS, PAGE_TOKEN_PATTERN, PageTokenCodec
-from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
+from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models, trajectories
 from service.api.schemas import STORABLE_PATTERN
 from service.api.url_text import UrlTextMiddleware
 from service.audit_chainer import AuditChainer
@@ -74,7 +74,7 @@ make every model trained on them forget, and audit the result.
 # full template: what the metrics label requests by. The busiest route's router first: a request is matched against
 # the routes in order.
 _ROUTERS = (deletion_requests.router, jobs.router, api_keys.router, datasets.router, audit.router, models.router,
-            models.versions_router, health.router)
+            models.versions_router, trajectories.router, health.router)
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:

@@ -5,12 +5,14 @@ A request is accepted, or refused with a problem *before* anything is written:
 * 422 ``unknown-trajectories`` when some IDs are in none of the tenant's datasets (another tenant's IDs are
   unknown too), listing them (capped) with their count;
 * 409 ``already-deleted`` when some were already erased, naming the requests that erased them;
-* 422 ``no-model-holds-trajectories`` when no current model version is trained on data holding them; with
-  ``model_id``, 422 unless that model's newest version holds every one of them.
+* with ``model_id``, 422 ``no-model-holds-trajectories`` unless that model's newest version holds every one of
+  them (such a request is about that model only: other copies are left alone).
 
-Without ``model_id`` the request fans out to one unlearning job per current model version (each model's newest
-version) whose dataset version holds any of them ("forget me everywhere"). Named IDs that no current model
-version holds are listed in the answer (``trajectories_not_held``): no job unlearns or purges them.
+Without ``model_id`` the request covers **every copy** of the IDs in the tenant's datasets (or in ``dataset_id``):
+one unlearning job per current model version (each model's newest version) whose dataset version holds any of
+them ("forget me everywhere"), and one ``purge`` job per dataset holding a copy that no current model version is
+trained on (:mod:`service.erasure.purge`: the raw data is purged directly, there is nothing to unlearn). Those
+copies are listed in the answer (``trajectories_not_held``). The request is complete when all its jobs are.
 
 **Batches.** Each API process hands requests to a :class:`service.batching.BatchRunner`, whose threads take
 every request waiting and run :func:`accept_batch` on them: one idempotency claim for all (committed on its own),
@@ -49,9 +51,11 @@ from service.audit_log import append_event, take_deferred
 from service.auth import Principal
 from service.bulk import insert_tables
 from service.db import dialect_of, single_write_session
+from service.erasure.purge import PURGE
 from service.models import (
     AuditOutbox,
     Dataset,
+    DatasetVersion,
     DeletionRequest,
     DeletionRequestTrajectory,
     Job,
@@ -158,11 +162,7 @@ def _versions(session: Session, body: DeletionRequestCreate, found: Sequence[Tra
     holding any of ``found``, each with the rows of ``found`` it holds (prefetched for the batch)."""
     versions = [v for v, _ in rows]
     held = {t.id for _, ts in rows for t in ts}
-    if body.model_id is None:
-        if not versions:
-            raise ProblemError(422, "no-model-holds-trajectories",
-                               f"No current model version is trained on data holding any of the {len(found)} named "
-                               "trajectories, so there is nothing to unlearn.")
+    if body.model_id is None:  # the copies no model holds are purged directly (see the module docstring)
         return versions, list(found), [t for t in found if t.id not in held]
     model = session.get(Model, body.model_id)
     assert model is not None  # checked by the caller
@@ -206,8 +206,8 @@ class NewJob:
     id: str
     tenant_id: str
     deletion_request_id: str
-    model_id: str
-    base_version_id: str
+    model_id: str | None
+    base_version_id: str | None
     dataset_version_id: str
     method: str
     config: dict[str, Any]
@@ -242,11 +242,25 @@ class _Rows:
                       then=idempotency.record_many_statement(dialect_of(session), answers))
 
 
+def _line_heads(session: Session, dataset_ids: set[str]) -> dict[str, str]:
+    """``{dataset id: ID of its newest version}`` (one query for the batch; only for datasets with copies to
+    purge)."""
+    heads: dict[str, tuple[int, str]] = {}
+    if dataset_ids:
+        for dv_id, ds_id, number in session.execute(select(DatasetVersion.id, DatasetVersion.dataset_id,
+                                                           DatasetVersion.version)
+                                                    .where(DatasetVersion.dataset_id.in_(sorted(dataset_ids)))):
+            if ds_id not in heads or number > heads[ds_id][0]:
+                heads[ds_id] = (number, dv_id)
+    return {ds: dv for ds, (_, dv) in heads.items()}
+
+
 def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRequestCreate,
-           versions: Sequence[ModelVersion], found: Sequence[Trajectory], not_held: Sequence[Trajectory]
-           ) -> tuple[idempotency.StoredResponse, list[NewJob]]:
+           versions: Sequence[ModelVersion], found: Sequence[Trajectory], not_held: Sequence[Trajectory],
+           heads: dict[str, str]) -> tuple[idempotency.StoredResponse, list[NewJob]]:
     """Queue the request's rows (request, named trajectories, jobs) on ``rows`` and its audit events on the
-    session; the 202 answer and the jobs (transient: for the answer and the enqueue)."""
+    session; the 202 answer and the jobs (transient: for the answer and the enqueue). ``heads``: the newest
+    version of each dataset of ``not_held`` (each gets a purge job)."""
     # Stamped in this transaction (saves a second commit per request): if the send after the commit fails, the
     # sweeper re-sends the job once enqueue_grace_s has passed, exactly as for a message lost later.
     now = utcnow()
@@ -261,6 +275,10 @@ def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRe
                    base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
                    config=dict(method_config), enqueued_at=now)
             for v in versions]
+    jobs += [NewJob(id=new_id(), tenant_id=principal.tenant_id, deletion_request_id=request_id, model_id=None,
+                    base_version_id=None, dataset_version_id=heads[ds], method=PURGE, config={}, enqueued_at=now,
+                    kind=PURGE)
+             for ds in dict.fromkeys(t.dataset_id for t in not_held)]
     rows.jobs += [job.row() for job in jobs]
     append_event(session, tenant_id=principal.tenant_id, event_type="deletion_request.received",
                  actor=principal.actor, request_id=request_id, model_id=body.model_id,
@@ -269,12 +287,13 @@ def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRe
                           "selector": selector, "dataset_id": body.dataset_id,
                           "num_trajectories": len(found), "not_held_count": len(not_held),
                           "job_ids": [j.id for j in jobs], "model_version_ids": [v.id for v in versions],
+                          "purged_dataset_ids": sorted({t.dataset_id for t in not_held}),
                           "reason_sha256": hashlib.sha256(body.reason.encode()).hexdigest()})
     for job in jobs:
         append_event(session, tenant_id=principal.tenant_id, event_type="job.created", actor=principal.actor,
                      request_id=request_id, job_id=job.id, model_id=job.model_id,
                      model_version_id=job.base_version_id, defer=True,
-                     payload={"kind": "unlearn", "method": job.method, "dataset_version_id": job.dataset_version_id})
+                     payload={"kind": job.kind, "method": job.method, "dataset_version_id": job.dataset_version_id})
     not_held_ids = list(dict.fromkeys(t.external_id or t.id_key for t in not_held))
     accepted = DeletionRequestAccepted(
         request_id=request_id, status="accepted", num_trajectories=len(found), jobs=[job_ref(j) for j in jobs],
@@ -385,15 +404,18 @@ def _accept_in(session: Session, settings: Settings, items: Sequence[Intake], ru
         holding.update(zip(group, lists, strict=True))
     records: list[tuple[str, str, idempotency.StoredResponse]] = []
     rows = _Rows()
+    decided: dict[int, tuple[list[ModelVersion], list[Trajectory], list[Trajectory]]] = {}
     with session.no_autoflush:  # the lookups above loaded rows only; nothing to flush while checking
         for i in list(live):
-            it = items[i]
             try:
-                versions, covered, not_held = _versions(session, it.body, found[i], holding[i])
+                decided[i] = _versions(session, items[i].body, found[i], holding[i])
             except ProblemError as exc:
                 refuse(i, exc)
-                continue
-            response, jobs = _write(session, rows, it.principal, it.body, versions, covered, not_held)
+        heads = _line_heads(session, {t.dataset_id for i in live for t in decided[i][2]})
+        for i in live:
+            it = items[i]
+            versions, covered, not_held = decided[i]
+            response, jobs = _write(session, rows, it.principal, it.body, versions, covered, not_held, heads)
             outcomes[i] = Accepted(response, jobs=jobs, trajectories=len(covered))
             if it.key is not None:
                 records.append((it.principal.tenant_id, it.key, response))

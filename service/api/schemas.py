@@ -59,10 +59,12 @@ __all__ = [
     "PageOf",
     "ProblemDetails",
     "ProblemTypeOut",
+    "PurgeOut",
     "Selector",
     "StoredStr",
     "TrainRequest",
     "TrajectoryOut",
+    "TrajectoryWhereabouts",
     "unstorable",
 ]
 
@@ -273,6 +275,96 @@ class TrajectoryOut(BaseModel):
     links: dict[str, str]
 
 
+class PurgeOut(BaseModel):
+    """What ``DELETE /v1/datasets/{id}`` or ``DELETE /v1/datasets/{id}/trajectories/{trajectory_id}`` purged."""
+
+    dataset_id: str
+    dataset_deleted: bool = Field(description="True when every version of the dataset was purged.")
+    new_dataset_version_id: str | None = Field(
+        description="The line's new version without the trajectory (null when the whole dataset went).")
+    erased_count: int
+    erased_trajectory_keys: list[str] = Field(description="Keyed hashes of the erased trajectories (capped list).")
+    purged_dataset_version_ids: list[str]
+    retained_dataset_version_ids: list[str] = Field(
+        description="Older versions still needed by a consumer; they keep their data (empty when none).")
+    blobs_deleted: int
+    audit_event_type: str
+    links: dict[str, str]
+
+
+# ---------------------------------------------------------------------------------------------- where is this ID
+class HeldInVersion(BaseModel):
+    id: str
+    version: int
+    purged: bool = Field(description="True once this version's data was removed from the store.")
+
+
+class RemovalOut(BaseModel):
+    """The model version that no longer holds the trajectory, and the job and evidence behind it."""
+
+    model_version_id: str
+    version: int
+    method: str
+    job_id: str | None
+    deletion_request_id: str | None
+    certificate_id: str | None
+    verdict: dict[str, Any] | None = Field(description="The certificate's verdict (evidence['verdict']).")
+    evidence: dict[str, Any] = Field(description="The certificate's auditor and evaluation summaries.")
+
+
+class ModelWhereabouts(BaseModel):
+    model_id: str
+    model_name: str
+    trained_versions: list[HeldInVersion] = Field(
+        description="The model versions trained on data holding the trajectory (held-out versions excluded); "
+                    "'purged': their weights were removed.")
+    current_version_id: str
+    currently_trained_on: bool = Field(description="Whether the model's newest version is one of them.")
+    removed_in: RemovalOut | None = Field(description="The version that removed it from the model (null: none).")
+
+
+class DatasetWhereabouts(BaseModel):
+    dataset_id: str
+    dataset_name: str
+    id_key: str = Field(description="The keyed hash of the ID in this dataset (what the audit log records).")
+    status: Literal["active", "deleted"]
+    added_in_version: int
+    deleted_in_version: int | None
+    deleted_at: datetime | None
+    versions: list[HeldInVersion] = Field(description="The dataset versions that held it.")
+    raw_data_remains: bool = Field(description="The raw ID or a version holding its data is still stored.")
+    models: list[ModelWhereabouts]
+
+
+class RequestJobOut(BaseModel):
+    id: str
+    kind: str
+    status: str
+    model_id: str | None
+    dataset_version_id: str | None
+    certificate_id: str | None
+    verdict: dict[str, Any] | None
+
+
+class RequestWhereabouts(BaseModel):
+    id: str
+    status: str
+    created_at: datetime
+    jobs: list[RequestJobOut]
+    links: dict[str, str]
+
+
+class TrajectoryWhereabouts(BaseModel):
+    """Everything the service knows of one trajectory ID across the caller's datasets."""
+
+    trajectory_id: str | None = Field(description="The ID asked about (null when looked up by keyed hash).")
+    raw_data_remains: bool = Field(description="Raw data of the ID is still stored in some dataset.")
+    trained_weights_remain: bool = Field(
+        description="Some model version trained on it still has its weights (live or not yet purged).")
+    datasets: list[DatasetWhereabouts]
+    deletion_requests: list[RequestWhereabouts] = Field(description="The requests naming it, oldest first.")
+
+
 # ---------------------------------------------------------------------------------------------- models
 class ModelCreate(_Strict):
     name: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
@@ -436,8 +528,8 @@ class DeletionRequestAccepted(BaseModel):
     num_trajectories: int
     jobs: list[JobRef]
     trajectories_not_held: list[str] = Field(
-        description="Named IDs with a copy in data no current model version is trained on: no job unlearns or "
-                    "purges that copy (capped list).")
+        description="Named IDs with a copy in data no current model version is trained on: a purge job of the "
+                    "request removes that copy directly, with nothing to unlearn (capped list).")
     trajectories_not_held_count: int
     links: dict[str, str]
 

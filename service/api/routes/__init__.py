@@ -1,2 +1,3 @@
-"""One router per resource: api_keys, datasets, models (and model versions), deletion_requests, jobs, audit, and
+"""One router per resource: api_keys, datasets, models (and model versions), deletion_requests, jobs, audit,
+trajectories ("where is this ID?"), and
 the unversioned operational endpoints in health."""

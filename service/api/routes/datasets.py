@@ -8,6 +8,16 @@ before any array is, so a compressed bomb costs no memory). The environment the 
 settled at upload, from the file or the ``env_id`` form field, so a file naming none (every D4RL file) is refused
 here rather than failing its training job later. Trajectory lookups go by keyed hash, so
 a deleted trajectory (whose raw ID is gone) still answers precisely: 410 Gone, naming the request that erased it.
+
+**Deleting** (operator scope; :mod:`service.erasure.purge`, one transaction, blobs deleted after the commit, the
+sweeper finishing what a crash left): ``DELETE /v1/datasets/{id}/trajectories/{trajectory_id}`` takes one
+trajectory out of the dataset's line (a new version without it) and purges every older version no consumer needs;
+``DELETE /v1/datasets/{id}`` purges every version and erases every row (the dataset stays as a tombstone: its
+history and lookups point at it; a second DELETE is 410). Both answer 409 ``data-in-use`` while a job is pending or
+running on the dataset, or while a model version is trained on the data — for a trajectory, the newest version of
+a model whose data holds it (a deletion request unlearns it from the model, then purges); for a dataset, any model
+version trained on it whose weights still exist. A dataset with a trained model is therefore never deleted from
+under it: its trajectories are erased with deletion requests, which unlearn them.
 """
 
 from __future__ import annotations
@@ -24,9 +34,10 @@ from service import lineage
 from service.api.common import dataset_out, dataset_version_out, deletion_provenance, get_owned, problems
 from service.api.deps import Operator, PageDep, Reader, SessionDep, StateDep
 from service.api.pagination import paginate
-from service.api.schemas import DatasetCreated, DatasetDetail, DatasetOut, PageOf, TrajectoryOut
+from service.api.schemas import DatasetCreated, DatasetDetail, DatasetOut, PageOf, PurgeOut, TrajectoryOut
 from service.api.uploads import staged_upload
 from service.audit_log import append_event
+from service.erasure.purge import Blockers, Purged, blockers, purge_dataset, purge_rows
 from service.models import Dataset, DatasetVersion, Trajectory, TrajectoryStatus
 from service.problems import ProblemError
 from service.security import trajectory_key
@@ -231,3 +242,103 @@ def get_trajectory(
                            id_key=row.id_key, deleted_by_request_id=request_id, deleted_in_version=version,
                            deleted_at=row.deleted_at.isoformat() if row.deleted_at else None)
     return _trajectory_out(row, _numbers(session, ds.id))
+
+
+_LIST_CAP = 100
+
+
+def _in_use(what: str, found: Blockers) -> ProblemError:
+    parts = []
+    if found.jobs:
+        parts.append(f"{len(found.jobs)} unfinished job(s) on the dataset ("
+                     + ", ".join(f"{j.kind} job {j.id} ({j.status})" for j in found.jobs[:5]) + ")")
+    if found.models:
+        parts.append(f"{len(found.models)} model version(s) trained on it ("
+                     + ", ".join(f"{mv.id} (model {mv.model_id} v{mv.version})" for mv in found.models[:5]) + ")")
+    hint = (" Erase its trajectories with POST /v1/deletion-requests instead: that unlearns them from the models "
+            "and purges the data." if found.models else " Retry once the jobs are finished.")
+    return ProblemError(409, "data-in-use", f"{what} is still in use: {'; '.join(parts)}; nothing was deleted."
+                        + hint, jobs=[{"id": j.id, "kind": j.kind, "status": j.status} for j in found.jobs],
+                        model_versions=[{"id": mv.id, "model_id": mv.model_id, "version": mv.version}
+                                        for mv in found.models])
+
+
+def _purge_out(ds: Dataset, purged: Purged, event_type: str) -> PurgeOut:
+    after = purged.dataset_version_after
+    return PurgeOut(dataset_id=ds.id, dataset_deleted=after is None,
+                    new_dataset_version_id=None if after is None else after.id,
+                    erased_count=len(purged.erased_keys), erased_trajectory_keys=purged.erased_keys[:_LIST_CAP],
+                    purged_dataset_version_ids=purged.purged_dataset_version_ids,
+                    retained_dataset_version_ids=purged.retained_dataset_version_ids,
+                    blobs_deleted=len(purged.doomed_blobs), audit_event_type=event_type,
+                    links={"dataset": f"/v1/datasets/{ds.id}",
+                           "audit_events": "/v1/audit-events?event_type=" + event_type})
+
+
+def _commit_purge(session: Session, state: StateDep, purged: Purged) -> None:
+    """Record the doomed blobs, commit, then delete them (a crash in between: the sweeper does)."""
+    lineage.schedule_blob_deletions(session, purged.doomed_blobs, job_id=None)
+    session.commit()
+    if purged.doomed_blobs:
+        try:
+            lineage.drain_blob_deletions(session, state.store)
+            session.commit()
+        except Exception:  # committed: the purge stands; the sweeper's next sweep deletes the blobs
+            session.rollback()
+
+
+@router.delete("/{dataset_id}", response_model=PurgeOut, operation_id="deleteDataset",
+               summary="Delete a dataset: purge every version and erase every trajectory (operator scope)",
+               responses=problems(401, 403, 404, 409, 410))
+def delete_dataset(dataset_id: str, principal: Operator, session: SessionDep, state: StateDep) -> PurgeOut:
+    ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
+    newest = lineage.newest_dataset_version(session, ds.id, lock=True)
+    if newest is None or newest.bundle is None:
+        raise ProblemError(410, "dataset-deleted", f"Dataset {ds.name!r} was already deleted.", dataset_id=ds.id)
+    found = blockers(session, ds, None)
+    if found:
+        raise _in_use(f"Dataset {ds.name!r}", found)
+    purged = purge_dataset(session, tenant_id=principal.tenant_id, dataset=ds, request_id=None, job_id=None,
+                           actor=principal.actor)
+    append_event(session, tenant_id=principal.tenant_id, event_type="dataset.deleted", actor=principal.actor,
+                 trajectory_keys=purged.erased_keys,
+                 payload={"dataset_id": ds.id, "erased_count": len(purged.erased_keys),
+                          "purged_dataset_versions": purged.purged_dataset_version_ids,
+                          "blobs_deleted": len(purged.doomed_blobs)})
+    _commit_purge(session, state, purged)
+    return _purge_out(ds, purged, "dataset.deleted")
+
+
+@router.delete("/{dataset_id}/trajectories/{trajectory_id:path}", response_model=PurgeOut,
+               operation_id="deleteTrajectory",
+               summary="Delete one trajectory: a new dataset version without it, older data purged (operator scope)",
+               responses=problems(401, 403, 404, 409, 410))
+def delete_trajectory(
+    dataset_id: str, principal: Operator, session: SessionDep, state: StateDep,
+    trajectory_id: Annotated[str, Path(min_length=1, max_length=500, description="The trajectory's ID (may hold "
+                                                                                "slashes).")],
+) -> PurgeOut:
+    ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
+    lineage.newest_dataset_version(session, ds.id, lock=True)  # one purge or derivation of the line at a time
+    key = trajectory_key(state.settings.secret_key, ds.id, trajectory_id)
+    row = session.execute(select(Trajectory).where(Trajectory.dataset_id == ds.id, Trajectory.id_key == key,
+                                                   Trajectory.tenant_id == principal.tenant_id)).scalar_one_or_none()
+    if row is None:
+        raise ProblemError(404, "not-found", f"Dataset {ds.name!r} holds no trajectory {trajectory_id!r}.",
+                           resource="trajectory", id=trajectory_id)
+    if row.status == TrajectoryStatus.DELETED:
+        raise ProblemError(410, "trajectory-deleted", f"Trajectory {trajectory_id!r} was already deleted.",
+                           id_key=row.id_key, deleted_at=row.deleted_at.isoformat() if row.deleted_at else None)
+    found = blockers(session, ds, [row])
+    if found:
+        raise _in_use(f"Trajectory {trajectory_id!r} of dataset {ds.name!r}", found)
+    purged = purge_rows(session, state.store, state.settings, tenant_id=principal.tenant_id, dataset=ds, rows=[row],
+                        request_id=None, job_id=None, actor=principal.actor)
+    after = purged.dataset_version_after
+    append_event(session, tenant_id=principal.tenant_id, event_type="trajectory.deleted", actor=principal.actor,
+                 trajectory_keys=[row.id_key],
+                 payload={"dataset_id": ds.id, "new_dataset_version_id": None if after is None else after.id,
+                          "purged_dataset_versions": purged.purged_dataset_version_ids,
+                          "erased_count": len(purged.erased_keys), "blobs_deleted": len(purged.doomed_blobs)})
+    _commit_purge(session, state, purged)
+    return _purge_out(ds, purged, "trajectory.deleted")
