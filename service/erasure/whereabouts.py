@@ -102,10 +102,10 @@ def _models(session: Session, row: Trajectory, holding: dict[str, DatasetVersion
 
 def _requests(session: Session, rows: Sequence[Trajectory], status_of: Callable[[Sequence[str]], str]
               ) -> list[dict[str, Any]]:
-    requests = list(session.execute(select(DeletionRequest).join(
-        DeletionRequestTrajectory, DeletionRequestTrajectory.request_id == DeletionRequest.id).where(
-        DeletionRequestTrajectory.trajectory_id.in_([t.id for t in rows])).distinct()
-        .order_by(DeletionRequest.created_at, DeletionRequest.id)).scalars())
+    naming = select(DeletionRequestTrajectory.request_id).where(
+        DeletionRequestTrajectory.trajectory_id.in_([t.id for t in rows]))
+    requests = list(session.execute(select(DeletionRequest).where(DeletionRequest.id.in_(naming))
+                                    .order_by(DeletionRequest.created_at, DeletionRequest.id)).scalars())
     out = []
     for request in requests:
         jobs = list(session.execute(select(Job).where(Job.deletion_request_id == request.id)
