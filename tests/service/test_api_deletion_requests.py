@@ -190,12 +190,17 @@ def test_model_id_targets_one_model_and_must_hold_every_id(env) -> None:  # type
     assert body["errors"][0]["location"] == ["body", "model_id"] and "no model" in body["errors"][0]["message"]
 
 
-def test_no_model_holding_the_ids_is_422(env) -> None:  # type: ignore[no-untyped-def]
-    upload_npz(env["client"], env["tenant"], env["tmp"], "orphan", ["o1", "o2"])
-    body = _problem(_post(env, {"trajectory_ids": ["o1"], "reason": "r"}), 422)
-    assert body["type"] == "/problems/no-model-holds-trajectories"
-    assert "No current model version" in body["detail"]
-    assert _count(env, DeletionRequest) == 0 and env["recorder"].sent == []
+def test_ids_no_model_holds_get_a_purge_job(env) -> None:  # type: ignore[no-untyped-def]
+    orphan = upload_npz(env["client"], env["tenant"], env["tmp"], "orphan", ["o1", "o2"])
+    r = _post(env, {"trajectory_ids": ["o1"], "reason": "r"})
+    assert r.status_code == 202, r.text
+    [job] = r.json()["jobs"]
+    assert (job["kind"], job["model_id"], job["dataset_version_id"]) == ("purge", None,
+                                                                       orphan["latest_version"]["id"])
+    assert r.json()["trajectories_not_held"] == ["o1"] and env["recorder"].sent == [job["id"]]
+    with session_scope(env["settings"]) as s:
+        created = s.execute(select(AuditOutbox.payload).where(AuditOutbox.job_id == job["id"])).scalar_one()
+        assert created == {"kind": "purge", "method": "purge", "dataset_version_id": job["dataset_version_id"]}
 
 
 def test_ids_no_model_holds_are_reported_in_the_answer(env) -> None:  # type: ignore[no-untyped-def]
@@ -384,3 +389,4 @@ def test_an_id_in_two_datasets_is_covered_where_the_model_holds_it(env) -> None:
     r = _post(env, {"trajectory_ids": ["u1/ep0"], "reason": "r"})  # everywhere: both copies, one not held
     assert r.status_code == 202 and r.json()["num_trajectories"] == 2
     assert r.json()["trajectories_not_held"] == ["u1/ep0"] and r.json()["trajectories_not_held_count"] == 1
+    assert sorted(j["kind"] for j in r.json()["jobs"]) == ["purge", "unlearn"]  # the copy is purged directly

@@ -105,9 +105,9 @@ def test_keys_are_scoped_per_tenant(env) -> None:  # type: ignore[no-untyped-def
     upload_npz(env["client"], other, env["settings"].data_dir, "ds", ["p1", "p2"])
     assert _post(env, BODY, "shared-key").status_code == 202
     r = _post(env, BODY, "shared-key", tenant=other)
-    # the other tenant's own first use: no replay of tenant A's answer (their data holds no model: 422)
-    assert r.status_code == 422 and "idempotent-replayed" not in r.headers
-    assert r.json()["type"] == "/problems/no-model-holds-trajectories"
+    # the other tenant's own first use: no replay of tenant A's answer (their data holds no model: a purge job)
+    assert r.status_code == 202 and "idempotent-replayed" not in r.headers
+    assert [j["kind"] for j in r.json()["jobs"]] == ["purge"]
 
 
 @pytest.mark.parametrize(("key", "reason"), [("k" * 256, "256 characters"), ("", "empty"), ("a b", "visible ASCII"),
