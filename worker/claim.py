@@ -155,6 +155,10 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
         if job.status not in (JobStatus.PENDING, JobStatus.RUNNING):
             return Claim("skip", job_id, f"job has unexpected status {job.status!r}")
         if job.kind == PURGE:  # no model, no lease: worker.purge runs it in a transaction of its own
+            if job.attempts >= settings.max_attempts:  # every delivery so far died inside the purge
+                fail_in_session(session, job, poison_problem(job.attempts, settings.max_attempts, None), now)
+                return Claim("failed", job_id, "the purge was tried the allowed number of times")
+            job.attempts += 1  # committed before the purge runs, so a delivery that kills its worker counts
             return Claim("purge", job_id, "a purge job")
         if job.model_id is None:
             fail_in_session(session, job, problem("job-input-rejected", "the job names no model"), now)

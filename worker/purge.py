@@ -14,11 +14,14 @@ the job row, then the dataset row, and decides from what still needs the data
   versions' bundles emptied, raw IDs nulled), a ``purge.completed`` audit event and the job's certificate
   anchored on it, the job succeeded, the doomed blobs recorded in ``blob_deletions`` — all one transaction.
 
-After the commit the blobs are deleted (:func:`service.lineage.drain_blob_deletions`); a crash before that leaves
+After the commit the blobs are deleted (:func:`service.lineage.drain_blob_deletions`, by ``worker.runner`` as after an
+unlearning run, with the same ``RFF_TEST_PAUSE_AFTER_COMMIT`` hook); a crash before that leaves
 the records to the sweeper, a crash before the commit leaves the job pending (the message is redelivered, or the
 sweeper re-sends it) and the blobs the rolled-back write stored unreferenced (removed at once on an error, by the
 sweeper's collection after a kill). No lease is taken: the transaction's row locks are the job's ownership, so a
-second delivery waits and then finds the job finished.
+second delivery waits and then finds the job finished. Each delivery's claim counts an attempt (committed before
+the purge starts; a deferral gives it back), so a purge that kills its worker every time fails as a poison job
+after ``max_attempts``, as a leased job does.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from sqlalchemy.orm import Session
 from service.audit_log import append_event
 from service.db import session_scope
 from service.erasure.purge import PURGE, Purged, blockers, purge_rows
-from service.lineage import drain_blob_deletions, schedule_blob_deletions
+from service.lineage import schedule_blob_deletions
 from service.models import (
     Certificate,
     Dataset,
@@ -70,6 +73,8 @@ class PurgeOutcome:
     action: str
     reason: str
     retry_in_s: float | None = None
+    blobs_scheduled: bool = False
+    """The committed purge recorded blobs to delete: the caller deletes them now (``worker.runner``)."""
 
 
 def _dataset_ref(version: DatasetVersion | None) -> dict[str, Any] | None:
@@ -162,9 +167,9 @@ def _purge_in(session: Session, settings: Settings, store: ArtifactStore, job_id
         return PurgeOutcome("failed", "a model was trained on the data meanwhile"), False
     if blocking is not None and blocking.jobs:
         job.enqueued_at = now  # the re-send below is this job's message now: the sweeper must not add one
+        job.attempts = max(0, job.attempts - 1)  # waiting is not a crash (the claim counted this delivery)
         return PurgeOutcome("defer", f"dataset {dataset.id} is in use by job {blocking.jobs[0].id}",
                             retry_in_s=defer_delay_s(settings)), False
-    job.attempts += 1
     job.started_at = now
     purged = None
     if live:
@@ -189,7 +194,8 @@ def _purge_in(session: Session, settings: Settings, store: ArtifactStore, job_id
 
 
 def run_purge(settings: Settings, job_id: str) -> PurgeOutcome:
-    """One delivery of purge job ``job_id`` (see the module docstring)."""
+    """One delivery of purge job ``job_id`` (see the module docstring), up to its commit: the caller then deletes
+    the blobs it recorded (:func:`service.lineage.drain_blob_deletions`)."""
     store = ArtifactStore.from_settings(settings)
     written: set[str] = set()
     now = utcnow()
@@ -204,11 +210,4 @@ def run_purge(settings: Settings, job_id: str) -> PurgeOutcome:
             if jobs and jobs[0].status == JobStatus.PENDING:
                 fail_in_session(session, jobs[0], problem_for_exception(exc, phase="purging"), utcnow())
         return PurgeOutcome("failed", f"{type(exc).__name__}: {exc}")
-    if scheduled:
-        try:
-            with session_scope(settings) as session:
-                removed = drain_blob_deletions(session, store, job_id=job_id)
-            log.info("purge job %s: deleted %d purged blob(s)", job_id, len(removed))
-        except Exception:
-            log.exception("purge job %s: could not delete the purged blobs; the sweeper will", job_id)
-    return outcome
+    return PurgeOutcome(outcome.action, outcome.reason, outcome.retry_in_s, blobs_scheduled=scheduled)

@@ -105,6 +105,9 @@ def run_job(settings: Settings, job_id: str, *, task_id: str | None = None) -> O
     if claim.action == "purge":
         done = run_purge(settings, job_id)
         log.info("purge job %s: %s (%s)", job_id, done.action, done.reason)
+        if done.blobs_scheduled:
+            _pause_after_commit()
+            _delete_purged(settings, ArtifactStore.from_settings(settings), job_id)
         return Outcome(done.action, job_id, done.reason, retry_in_s=done.retry_in_s)
     if claim.action != "run":
         log.info("job %s: %s (%s)", job_id, claim.action, claim.reason)

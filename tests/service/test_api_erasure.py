@@ -1,8 +1,9 @@
 """Erasure of every copy, through the API on the real PostgreSQL: a request for IDs held only in datasets without a
-model is accepted and purged by its purge jobs (run here with :func:`worker.purge.run_purge`, which needs no
-torch); ``DELETE /v1/datasets/{id}`` and ``DELETE /v1/datasets/{id}/trajectories/{trajectory_id}`` with their 409s,
-410s and audit events; ``GET /v1/trajectories/{id}`` before and after, by keyed hash, and across tenants. The
-request over four datasets with a trained model, run by a real worker, is in tests/worker/test_worker_erasure.py.
+model is accepted and purged by its purge jobs (run here with :func:`worker.runner.run_job`, which imports torch
+only for unlearning and training runs); ``DELETE /v1/datasets/{id}`` and
+``DELETE /v1/datasets/{id}/trajectories/{trajectory_id}`` with their 409s, 410s and audit events;
+``GET /v1/trajectories/{id}`` before and after, by keyed hash, and across tenants. The request over four datasets
+with a trained model, run by a real worker, is in tests/worker/test_worker_erasure.py.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import pytest
 from sqlalchemy import func, select
 from test_api_support import add_model, make_client, make_tenant, module_database, upload_npz
 
-import worker.purge
+import worker.runner
 from service.audit_chainer import chain_all
 from service.audit_log import verify_chain
 from service.db import session_scope
@@ -30,7 +31,7 @@ from service.models import (
 from service.problems import PROBLEM_JSON
 from service.security import trajectory_key
 from service.storage import ArtifactStore
-from worker.purge import run_purge
+from worker.runner import run_job
 
 IDS = ["p1/ep0", "p1/ep1", "p2/ep0", "p3/ep0"]
 
@@ -104,8 +105,8 @@ def test_an_id_held_only_in_datasets_without_a_model_is_accepted_and_purged(env)
     assert body["num_trajectories"] == 3 and body["trajectories_not_held_count"] == 2  # p1/ep0 twice, p2/ep0 once
     assert env["recorder"].sent == [j["id"] for j in jobs]
     for job in jobs:
-        assert run_purge(settings, job["id"]).action == "succeeded"
-        assert run_purge(settings, job["id"]).action == "skip"  # a redelivery does nothing
+        assert run_job(settings, job["id"]).action == "succeeded"
+        assert run_job(settings, job["id"]).action == "skip"  # a redelivery does nothing
 
     assert _active(settings, tenant.id, "p1/ep0") == 0 and _active(settings, tenant.id, "p2/ep0") == 0
     for ds in ("a", "b"):
@@ -179,13 +180,13 @@ def test_a_purge_job_waits_for_a_training_job_and_fails_for_a_model_trained_mean
         s.add(train)
         s.flush()
         train_id = train.id
-    outcome = run_purge(settings, purge_id)
+    outcome = run_job(settings, purge_id)
     assert outcome.action == "defer" and train_id in outcome.reason and outcome.retry_in_s
     assert _active(settings, tenant.id, "only-b") == 1
     with session_scope(settings) as s:
         s.get(Job, train_id).status = "succeeded"
     add_model(settings, tenant, "late", env["b"]["latest_version"]["id"], env["tmp"])  # what the training wrote
-    outcome = run_purge(settings, purge_id)
+    outcome = run_job(settings, purge_id)
     assert outcome.action == "failed"
     with session_scope(settings) as s:
         job = s.get(Job, purge_id)
@@ -301,8 +302,8 @@ def test_the_sweeper_finishes_a_purge_whose_blob_deletion_failed(env, monkeypatc
     def lost(*args, **kwargs):  # type: ignore[no-untyped-def]
         raise ConnectionError("the store went away after the commit")
 
-    monkeypatch.setattr(worker.purge, "drain_blob_deletions", lost)
-    assert run_purge(settings, job_id).action == "succeeded"  # committed; the deletion is left to the sweeper
+    monkeypatch.setattr(worker.runner, "drain_blob_deletions", lost)
+    assert run_job(settings, job_id).action == "succeeded"  # committed; the deletion is left to the sweeper
     doomed = v1 - _referenced(settings)
     with session_scope(settings) as s:
         recorded = set(s.execute(select(BlobDeletion.digest).where(BlobDeletion.job_id == job_id)).scalars())

@@ -8,14 +8,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from sqlalchemy import func, select
 from worker_harness import (
     WorkerProcess,
+    count,
     seed,
     store_blobs,
     tiny_dataset,
     unlearn_config,
     wait_finished,
+    wait_for,
     worker_settings,
 )
 
@@ -28,9 +31,10 @@ from service.db import session_scope
 from service.erasure.purge import purge_rows
 from service.erasure.whereabouts import find_rows, whereabouts
 from service.lineage import referenced_blobs, register_dataset_version, schedule_blob_deletions
-from service.models import Certificate, Dataset, DatasetVersion, Job, Trajectory, TrajectoryStatus
+from service.models import BlobDeletion, Certificate, Dataset, DatasetVersion, Job, Trajectory, TrajectoryStatus
 from service.queue import enqueue_job
 from service.storage import ArtifactStore
+from worker.runner import run_job
 from worker.sweeper import sweep
 
 
@@ -115,3 +119,73 @@ def test_a_request_purges_every_copy_of_an_id_in_four_datasets(pg_settings, tmp_
     assert model["currently_trained_on"] is False and model["removed_in"]["deletion_request_id"] == request_id
     assert model["removed_in"]["certificate_id"] and model["removed_in"]["verdict"] is not None
     assert [r["status"] for r in after["deletion_requests"]] == ["succeeded"]
+
+
+def _model_less(settings, seeded, name: str):  # type: ignore[no-untyped-def]
+    """A dataset without a model (the tiny data under another seed) and a request's purge job for ``traj-02``."""
+    store = ArtifactStore(settings.resolved_artifact_root)
+    with session_scope(settings) as s:
+        ds = Dataset(tenant_id=seeded.tenant_id, name=name)
+        s.add(ds)
+        s.flush()
+        dv = register_dataset_version(s, store, settings, tenant_id=seeded.tenant_id, dataset=ds,
+                                      data=tiny_dataset(seed=99), source_format="native", parent=None, job_id=None,
+                                      actor="test")
+        dataset_id, v1 = ds.id, set(dv.bundle.values())
+    principal = Principal(key_id=seeded.api_key_id, tenant_id=seeded.tenant_id, scopes=frozenset({"requester"}))
+    body = DeletionRequestCreate(trajectory_ids=["traj-02"], reason="r", dataset_id=dataset_id)
+    [outcome] = accept_batch(settings, [Intake(principal=principal, body=body, key=None, instance="/t")])
+    assert not isinstance(outcome, BaseException), outcome
+    [job] = outcome.jobs
+    assert job.kind == "purge"
+    return dataset_id, v1, job.id
+
+
+def test_a_worker_killed_after_a_purge_commits_leaves_the_blobs_to_the_sweeper(pg_settings, tmp_path: Path  # type: ignore[no-untyped-def]
+                                                                               ) -> None:
+    settings = worker_settings(pg_settings)
+    seeded = seed(settings, with_model_version=False)
+    _, v1, job_id = _model_less(settings, seeded, "orphan")
+    marker = tmp_path / "committed"
+    worker = WorkerProcess(settings, tmp_path, env={"RFF_TEST_PAUSE_AFTER_COMMIT": str(marker)}).start()
+    try:
+        enqueue_job(settings, job_id)
+        wait_for(marker.exists, what="the purge commit", on_timeout=worker.log_tail)
+        worker.kill()  # SIGKILL after the commit, before any blob is deleted
+    finally:
+        worker.stop()
+    with session_scope(settings) as s:
+        job = s.get(Job, job_id)
+        assert job.status == "succeeded" and job.attempts == 1
+        recorded = set(s.execute(select(BlobDeletion.digest).where(BlobDeletion.job_id == job_id)).scalars())
+        doomed = v1 - referenced_blobs(s)
+    assert doomed and recorded == doomed and doomed <= store_blobs(settings)
+    report = sweep(settings)
+    assert doomed <= set(report.blobs_collected) and not doomed & store_blobs(settings)
+    assert count(settings, BlobDeletion) == 0
+
+
+@pytest.mark.parametrize("backend", ["pg_settings", "sqlite_settings"])
+def test_a_failed_purge_write_fails_the_job_and_removes_its_new_blobs(backend: str, request: pytest.FixtureRequest,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    settings = worker_settings(request.getfixturevalue(backend))
+    seeded = seed(settings, with_model_version=False)
+    dataset_id, v1, job_id = _model_less(settings, seeded, "orphan")
+    before = store_blobs(settings)
+
+    import worker.purge
+
+    def disk_full(*_: object, **__: object) -> None:  # the last write of the transaction, after the new bundle
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(worker.purge, "schedule_blob_deletions", disk_full)
+    outcome = run_job(settings, job_id)
+    assert outcome.action == "failed", outcome
+    with session_scope(settings) as s:
+        job = s.get(Job, job_id)
+        assert job.status == "failed" and "No space left on device" in job.error["detail"]
+        versions = s.execute(select(DatasetVersion).where(DatasetVersion.dataset_id == dataset_id)).scalars().all()
+        assert [v.version for v in versions] == [1] and versions[0].bundle is not None  # nothing purged
+        assert s.execute(select(func.count()).select_from(Trajectory).where(
+            Trajectory.dataset_id == dataset_id, Trajectory.status == TrajectoryStatus.ACTIVE)).scalar_one() == 12
+    assert store_blobs(settings) == before and v1 <= before  # the new version's blobs are gone again
