@@ -313,3 +313,29 @@ def test_the_sweeper_finishes_a_purge_whose_blob_deletion_failed(env, monkeypatc
         assert s.execute(select(func.count()).select_from(BlobDeletion).where(BlobDeletion.job_id == job_id)
                          ).scalar_one() == 0
     assert not doomed & _blobs(settings)
+
+
+def test_the_embedded_default_sqlite(sqlite_settings, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The same routes and purge job on SQLite: a model-less request purged, a trajectory and a dataset deleted,
+    the lookup after."""
+    client, _ = make_client(sqlite_settings)
+    tenant = make_tenant(sqlite_settings)
+    env = {"client": client, "tenant": tenant}
+    a = upload_npz(client, tenant, tmp_path, "a", IDS)
+    b = upload_npz(client, tenant, tmp_path, "b", IDS[:2], seed=1)
+    r = client.post("/v1/deletion-requests", json={"trajectory_ids": ["p1/ep0"], "reason": "r"},
+                    headers=tenant.headers("requester"))
+    assert r.status_code == 202, r.text
+    for job in r.json()["jobs"]:
+        assert run_job(sqlite_settings, job["id"]).action == "succeeded"
+    assert _active(sqlite_settings, tenant.id, "p1/ep0") == 0
+    r = client.delete(f"/v1/datasets/{a['id']}/trajectories/p2/ep0", headers=tenant.headers("operator"))
+    assert r.status_code == 200 and r.json()["erased_count"] == 1, r.text
+    assert _bundles(sqlite_settings, a["id"])[:-1] == [None, None]
+    r = client.delete(f"/v1/datasets/{b['id']}", headers=tenant.headers("operator"))
+    assert r.status_code == 200 and r.json()["dataset_deleted"] is True, r.text
+    located = _locate(env, "p1/ep0").json()
+    assert located["raw_data_remains"] is False and len(located["datasets"]) == 2
+    assert located["deletion_requests"][0]["status"] == "succeeded"
+    with session_scope(sqlite_settings) as s:
+        assert s.execute(select(func.count()).select_from(BlobDeletion)).scalar_one() == 0
