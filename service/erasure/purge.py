@@ -80,7 +80,6 @@ class Purged:
     purged_dataset_version_ids: list[str]
     retained_dataset_version_ids: list[str]
     """Older versions a consumer (a model version, an unfinished job) still needs: they keep their bundle."""
-    purged_model_version_ids: list[str]
     doomed_blobs: list[str]
     """Digests to delete from the store after the commit (already recorded by the caller's scheduling)."""
 
@@ -162,15 +161,15 @@ def purge_rows(session: Session, store: ArtifactStore, settings: Settings, *, te
                   erased_keys=sorted(t.id_key for t in live if t.status == TrajectoryStatus.DELETED),
                   purged_dataset_version_ids=[dv.id for dv in older if dv.bundle is None],
                   retained_dataset_version_ids=[dv.id for dv in older if dv.bundle is not None],
-                  purged_model_version_ids=[], doomed_blobs=doomed)
+                  doomed_blobs=doomed)
 
 
 def purge_dataset(session: Session, *, tenant_id: str, dataset: Dataset, request_id: str | None, job_id: str | None,
-                  actor: str, models: Sequence[ModelVersion] = ()) -> Purged:
+                  actor: str) -> Purged:
     """Purge every version of ``dataset`` and erase every live row (raw ID nulled; ``deleted_in`` stays unset:
-    no version lacks them, every version is gone), and the weights of ``models`` (model versions trained on it);
-    one ``dataset.purged`` audit event. The dataset row stays, as the tombstone its history and the lookups
-    point at. The caller checked :func:`blockers` and schedules the returned blobs."""
+    no version lacks them, every version is gone); one ``dataset.purged`` audit event. The dataset row stays, as
+    the tombstone its history and the lookups point at. The caller checked :func:`blockers` and schedules the
+    returned blobs."""
     now = utcnow()
     newest = newest_dataset_version(session, dataset.id, lock=True)
     assert newest is not None  # every dataset is created with its version 1
@@ -188,23 +187,14 @@ def purge_dataset(session: Session, *, tenant_id: str, dataset: Dataset, request
     for t in live:
         t.status, t.external_id = TrajectoryStatus.DELETED, None
         t.deleted_at = t.deleted_at or now
-    purged_models = []
-    for mv in models:
-        if mv.reference_bundle:
-            candidates.update(mv.reference_bundle.values())
-            mv.reference_bundle = None
-        if mv.bundle:
-            candidates.update(mv.bundle.values())
-            mv.bundle, mv.purged_at = {}, now
-            purged_models.append(mv.id)
     session.flush()
     doomed = sorted(candidates - referenced_blobs(session))
     erased = sorted(t.id_key for t in live)
     append_event(session, tenant_id=tenant_id, event_type="dataset.purged", actor=actor, job_id=job_id,
                  request_id=request_id, trajectory_keys=erased,
                  payload={"dataset_id": dataset.id, "purged_dataset_versions": purged_versions,
-                          "purged_model_versions": purged_models, "erased_count": len(erased),
+                          "erased_count": len(erased),
                           "blobs_deleted": len(doomed)})
     return Purged(dataset_version_before=newest, dataset_version_after=None, erased_keys=erased,
                   purged_dataset_version_ids=purged_versions, retained_dataset_version_ids=[],
-                  purged_model_version_ids=purged_models, doomed_blobs=doomed)
+                  doomed_blobs=doomed)

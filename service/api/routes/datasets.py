@@ -219,6 +219,17 @@ def list_trajectories(
                                  next_page_token=result.next_page_token)
 
 
+def _row_by_id(session: Session, state: StateDep, ds: Dataset, trajectory_id: str) -> Trajectory:
+    """The dataset's row of ``trajectory_id``, found by keyed hash (so a deleted one is found too), else 404."""
+    key = trajectory_key(state.settings.secret_key, ds.id, trajectory_id)
+    row = session.execute(select(Trajectory).where(Trajectory.dataset_id == ds.id, Trajectory.id_key == key,
+                                                   Trajectory.tenant_id == ds.tenant_id)).scalar_one_or_none()
+    if row is None:
+        raise ProblemError(404, "not-found", f"Dataset {ds.name!r} holds no trajectory {trajectory_id!r}.",
+                           resource="trajectory", id=trajectory_id)
+    return row
+
+
 @router.get("/{dataset_id}/trajectories/{trajectory_id:path}", response_model=TrajectoryOut,
             operation_id="getTrajectory", summary="Look a trajectory up by its ID",
             responses=problems(401, 403, 404, 410))
@@ -228,12 +239,7 @@ def get_trajectory(
                                                                                 "slashes).")],
 ) -> TrajectoryOut:
     ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
-    key = trajectory_key(state.settings.secret_key, ds.id, trajectory_id)
-    row = session.execute(select(Trajectory).where(Trajectory.dataset_id == ds.id, Trajectory.id_key == key,
-                                                   Trajectory.tenant_id == principal.tenant_id)).scalar_one_or_none()
-    if row is None:
-        raise ProblemError(404, "not-found", f"Dataset {ds.name!r} holds no trajectory {trajectory_id!r}.",
-                           resource="trajectory", id=trajectory_id)
+    row = _row_by_id(session, state, ds, trajectory_id)
     if row.status == TrajectoryStatus.DELETED:
         request_id, version = deletion_provenance(session, [row])[row.id]
         by = f"by request {request_id}" if request_id else "by a deletion request"
@@ -320,12 +326,7 @@ def delete_trajectory(
 ) -> PurgeOut:
     ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
     lineage.newest_dataset_version(session, ds.id, lock=True)  # one purge or derivation of the line at a time
-    key = trajectory_key(state.settings.secret_key, ds.id, trajectory_id)
-    row = session.execute(select(Trajectory).where(Trajectory.dataset_id == ds.id, Trajectory.id_key == key,
-                                                   Trajectory.tenant_id == principal.tenant_id)).scalar_one_or_none()
-    if row is None:
-        raise ProblemError(404, "not-found", f"Dataset {ds.name!r} holds no trajectory {trajectory_id!r}.",
-                           resource="trajectory", id=trajectory_id)
+    row = _row_by_id(session, state, ds, trajectory_id)
     if row.status == TrajectoryStatus.DELETED:
         raise ProblemError(410, "trajectory-deleted", f"Trajectory {trajectory_id!r} was already deleted.",
                            id_key=row.id_key, deleted_at=row.deleted_at.isoformat() if row.deleted_at else None)
