@@ -23,13 +23,13 @@ Purging (:func:`purge_trajectories`) happens once no consumer needs the old data
 finishes, the forgotten trajectories leave the dataset's line (``deleted_in`` = the new version) at once. Their raw
 data — the bundles of the older dataset versions and the trajectory rows' raw IDs — is removed as soon as no
 *consumer* still needs an older version that holds them, a consumer being the newest version of some model or an
-unfinished job. "Forget me everywhere" over two models trained on the same data thus purges when the second
-model's job finishes, not the first (the second still needs the forget set to unlearn it). A model nobody asked
-to unlearn keeps its training data alive, and the rows say so (live, with ``deleted_in`` set). Purged rows keep
-only the keyed hash. Ancestor model versions whose weights were trained on the data are emptied too. The blobs to
-delete are *returned*: the caller removes them from the store only after its transaction commits, so a crash
-never leaves the database pointing at missing files; blobs left behind by a crash or a failed write are collected
-by :func:`collect_garbage` (the sweeper runs it).
+unfinished job (but a purge job, which needs nothing kept: :mod:`service.erasure.purge`). "Forget me everywhere"
+over two models trained on the same data thus purges when the second model's job finishes, not the first (the
+second still needs the forget set to unlearn it). A model nobody asked to unlearn keeps its training data alive,
+and the rows say so (live, with ``deleted_in`` set). Purged rows keep only the keyed hash. Ancestor model versions
+whose weights were trained on the data are emptied too. The blobs to delete are *returned*: the caller removes them
+from the store only after its transaction commits, so a crash never leaves the database pointing at missing files;
+blobs left behind by a crash or a failed write are collected by :func:`collect_garbage` (the sweeper runs it).
 
 A derived version with the same content as the newest (the second model's job of "forget everywhere", whose
 trajectories the first job already dropped) is not duplicated: the job lands on the newest version.
