@@ -23,13 +23,13 @@ Purging (:func:`purge_trajectories`) happens once no consumer needs the old data
 finishes, the forgotten trajectories leave the dataset's line (``deleted_in`` = the new version) at once. Their raw
 data — the bundles of the older dataset versions and the trajectory rows' raw IDs — is removed as soon as no
 *consumer* still needs an older version that holds them, a consumer being the newest version of some model or an
-unfinished job. "Forget me everywhere" over two models trained on the same data thus purges when the second
-model's job finishes, not the first (the second still needs the forget set to unlearn it). A model nobody asked
-to unlearn keeps its training data alive, and the rows say so (live, with ``deleted_in`` set). Purged rows keep
-only the keyed hash. Ancestor model versions whose weights were trained on the data are emptied too. The blobs to
-delete are *returned*: the caller removes them from the store only after its transaction commits, so a crash
-never leaves the database pointing at missing files; blobs left behind by a crash or a failed write are collected
-by :func:`collect_garbage` (the sweeper runs it).
+unfinished job (but a purge job, which needs nothing kept: :mod:`service.erasure.purge`). "Forget me everywhere"
+over two models trained on the same data thus purges when the second model's job finishes, not the first (the
+second still needs the forget set to unlearn it). A model nobody asked to unlearn keeps its training data alive,
+and the rows say so (live, with ``deleted_in`` set). Purged rows keep only the keyed hash. Ancestor model versions
+whose weights were trained on the data are emptied too. The blobs to delete are *returned*: the caller removes them
+from the store only after its transaction commits, so a crash never leaves the database pointing at missing files;
+blobs left behind by a crash or a failed write are collected by :func:`collect_garbage` (the sweeper runs it).
 
 A derived version with the same content as the newest (the second model's job of "forget everywhere", whose
 trajectories the first job already dropped) is not duplicated: the job lands on the newest version.
@@ -928,7 +928,7 @@ def forget_ids_for_job(session: Session, job: Job) -> tuple[str, ...]:
 
 def needed_dataset_versions(session: Session, dataset_id: str, *, finishing_jobs: Sequence[str] = ()) -> set[str]:
     """Dataset versions of ``dataset_id`` some consumer still needs: the newest version of any model, or an
-    unfinished job other than ``finishing_jobs``."""
+    unfinished job other than ``finishing_jobs`` and other than a purge job."""
     from service.models import JobStatus
 
     versions = set(session.execute(select(DatasetVersion.id).where(DatasetVersion.dataset_id == dataset_id)).scalars())
@@ -936,9 +936,11 @@ def needed_dataset_versions(session: Session, dataset_id: str, *, finishing_jobs
     needed = set(session.execute(select(ModelVersion.dataset_version_id).join(
         newest, (ModelVersion.model_id == newest.c.model_id) & (ModelVersion.version == newest.c.v))).scalars())
     # a job waiting for a person (its held version is built on its base's data) needs that data as much as one
-    # that runs: accepting it derives the next version from it
+    # that runs: accepting it derives the next version from it. A purge job (service.erasure.purge.PURGE) reads
+    # nothing it would need kept: it removes the data itself.
     jobs = select(Job.dataset_version_id).where(Job.status.in_((JobStatus.PENDING, JobStatus.RUNNING,
-                                                                JobStatus.NEEDS_ATTENTION)))
+                                                                JobStatus.NEEDS_ATTENTION)),
+                                                Job.kind != "purge")
     if finishing_jobs:
         jobs = jobs.where(Job.id.not_in(list(finishing_jobs)))
     needed.update(session.execute(jobs).scalars())

@@ -64,7 +64,7 @@ __all__ = ["JOB_DURATION_BUCKETS", "PHASE_BUCKETS", "UNMATCHED_ROUTE", "Metrics"
 
 UNMATCHED_ROUTE = "<unmatched>"
 _JOB_STATUSES = JobStatus.ALL
-_KINDS = ("unlearn", "train")
+_KINDS = ("unlearn", "train", "purge")
 _DELIVERY_STATUSES = ("pending", "delivered", "failed", "abandoned")
 _ATTEMPT_OUTCOMES = ("delivered", "retry", "failed", "interrupted")
 JOB_DURATION_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0, 21600.0)

@@ -19,7 +19,9 @@ While the model has a version ``held`` by the utility gate (:mod:`worker.gate`),
 waits (``defer``, as for a busy model): no run may start from the held version (it is not live) nor from its base
 (the held version would then be a fork if accepted). A pending job carrying an operator's ``accept`` decision is
 answered ``accept``: the runner applies it (:func:`worker.results.write_accepted`), no computation.
-A job in ``needs_attention`` is skipped (a person decides, not a redelivery).
+A job in ``needs_attention`` is skipped (a person decides, not a redelivery). A ``purge`` job (a deletion
+request's copies in data no model is trained on) is handed to :mod:`worker.purge`, which needs no model lock and
+no lease.
 
 A job whose request names no trajectory the model's data still holds (another job already removed them) is
 completed right here without computation; a job that cannot run (no model version, purged training data, bad
@@ -39,6 +41,7 @@ from sqlalchemy.orm import Session
 
 from service.audit_log import append_event
 from service.db import session_scope
+from service.erasure.purge import PURGE
 from service.lineage import (
     forget_ids_for_job,
     held_model_version,
@@ -97,8 +100,9 @@ class RunPlan:
 @dataclass(frozen=True)
 class Claim:
     """The decision: ``run`` (with a plan), ``skip`` (nothing to do), ``defer`` (model busy or a version held for
-    a decision: retry later), ``failed`` (failed at claim time), ``completed`` (nothing left to compute) or
-    ``accept`` (apply an operator's acceptance of a held run)."""
+    a decision: retry later), ``failed`` (failed at claim time), ``completed`` (nothing left to compute),
+    ``accept`` (apply an operator's acceptance of a held run) or ``purge`` (a purge job:
+    :func:`worker.purge.run_purge` decides and does it)."""
 
     action: str
     job_id: str
@@ -163,6 +167,12 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
             return Claim("failed", job_id, "lease expired after the last allowed attempt")
         if job.status not in (JobStatus.PENDING, JobStatus.RUNNING):
             return Claim("skip", job_id, f"job has unexpected status {job.status!r}")
+        if job.kind == PURGE:  # no model, no lease: worker.purge runs it in a transaction of its own
+            if job.attempts >= settings.max_attempts:  # every delivery so far died inside the purge
+                fail_in_session(session, job, poison_problem(job.attempts, settings.max_attempts, None), now)
+                return Claim("failed", job_id, "the purge was tried the allowed number of times")
+            job.attempts += 1  # committed before the purge runs, so a delivery that kills its worker counts
+            return Claim("purge", job_id, "a purge job")
         if job.model_id is None:
             fail_in_session(session, job, problem("job-input-rejected", "the job names no model"), now)
             return Claim("failed", job_id, "no model")
@@ -185,7 +195,7 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
         if job.kind == TRAIN:
             return _claim_train(session, settings, job, owner, now)
         fail_in_session(session, job, problem("unknown-job-kind", f"job kind {job.kind!r} is not one of: "
-                                                                  f"{UNLEARN}, {TRAIN}"), now)
+                                                                  f"{UNLEARN}, {TRAIN}, {PURGE}"), now)
         return Claim("failed", job_id, "unknown kind")
 
 
