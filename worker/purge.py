@@ -87,23 +87,17 @@ def _dataset_ref(version: DatasetVersion | None) -> dict[str, Any] | None:
 
 def _certify(session: Session, job: Job, dataset: Dataset, rows: list[Trajectory], purged: Purged | None,
              head: DatasetVersion, now: datetime) -> Certificate:
-    """The job's ``purge.completed`` event, then its certificate anchored on that event."""
+    """The job's certificate body, then its ``purge.completed`` event committing to the body's hash (as
+    :func:`worker.results._certify` does for unlearning, so the signed log covers the body)."""
     request = session.get(DeletionRequest, job.deletion_request_id) if job.deletion_request_id else None
     erased = [] if purged is None else purged.erased_keys
     earlier = sorted(t.id_key for t in rows if t.id_key not in set(erased))
+    before = head if purged is None else purged.dataset_version_before
     after = head if purged is None else purged.dataset_version_after
     removed = {"purged_dataset_version_ids": [] if purged is None else purged.purged_dataset_version_ids,
                "retained_dataset_version_ids": [] if purged is None else purged.retained_dataset_version_ids,
                "dataset_purged_whole": purged is not None and purged.dataset_version_after is None}
     certificate_id = new_id()
-    event = append_event(
-        session, tenant_id=job.tenant_id, event_type="purge.completed", actor=job_actor(job.id),
-        trajectory_keys=erased, request_id=job.deletion_request_id, job_id=job.id,
-        payload={"certificate_id": certificate_id, "dataset_id": dataset.id,
-                 "dataset_version_before": (head if purged is None else purged.dataset_version_before).id,
-                 "dataset_version_after": None if after is None else after.id, "erased_count": len(erased),
-                 "erased_earlier_count": len(earlier), **removed})
-    assert event is not None
     body = normalise({
         "format": CERTIFICATE_FORMAT,
         "kind": PURGE,
@@ -118,15 +112,21 @@ def _certify(session: Session, job: Job, dataset: Dataset, rows: list[Trajectory
                          "keyed_hashes": sorted(t.id_key for t in rows), "erased_by_this_job": erased,
                          "erased_earlier": earlier},
         "model": None,
-        "dataset": {"id": dataset.id, "name": dataset.name,
-                    "before": _dataset_ref(head if purged is None else purged.dataset_version_before),
+        "dataset": {"id": dataset.id, "name": dataset.name, "before": _dataset_ref(before),
                     "after": _dataset_ref(after), **removed},
         "method": {"name": PURGE, "config": {}},
         "verdict": NO_MODEL_VERDICT,
-        "audit_event": {"seq": event.seq, "hash": event.hash, "event_type": event.event_type},
     })
+    digest = body_sha256(body)
+    event = append_event(
+        session, tenant_id=job.tenant_id, event_type="purge.completed", actor=job_actor(job.id),
+        trajectory_keys=erased, request_id=job.deletion_request_id, job_id=job.id,
+        payload={"certificate_id": certificate_id, "certificate_sha256": digest, "dataset_id": dataset.id,
+                 "dataset_version_before": before.id, "dataset_version_after": None if after is None else after.id,
+                 "erased_count": len(erased), "erased_earlier_count": len(earlier), **removed})
+    assert event is not None
     certificate = Certificate(id=certificate_id, tenant_id=job.tenant_id, deletion_request_id=job.deletion_request_id,
-                              job_id=job.id, body=body, body_sha256=body_sha256(body), audit_seq=event.seq,
+                              job_id=job.id, body=body, body_sha256=digest, audit_seq=event.seq,
                               audit_hash=event.hash, created_at=now)
     session.add(certificate)
     return certificate

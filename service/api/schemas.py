@@ -310,8 +310,10 @@ class HeldInVersion(BaseModel):
     id: str
     version: int
     purged: bool = Field(description="True once this version's data was removed from the store.")
-    status: str | None = Field(default=None, description="Model versions only: ready, held (by the utility gate, "
-                                                         "never served) or discarded.")
+
+
+class TrainedVersion(HeldInVersion):
+    status: str = Field(description="ready, held (by the utility gate: never served) or discarded.")
 
 
 class RemovalOut(BaseModel):
@@ -330,7 +332,7 @@ class RemovalOut(BaseModel):
 class ModelWhereabouts(BaseModel):
     model_id: str
     model_name: str
-    trained_versions: list[HeldInVersion] = Field(
+    trained_versions: list[TrainedVersion] = Field(
         description="The model versions trained on data holding the trajectory (held-out versions excluded); "
                     "'purged': their weights were removed.")
     current_version_id: str
