@@ -7,6 +7,9 @@
   requests (replays of an idempotent request are not counted again) and the trajectories they named.
 * ``rff_intake_batch_size``: how many deletion requests each intake batch took (:mod:`service.api.intake`);
   large batches under load are what keeps the per-request cost down.
+* ``rff_rate_limited_total{route}``: requests answered 429 because their API key exceeded its rate limit
+  (:mod:`service.api.rate_limit`), by route template; ``rff_rate_limiter_errors_total``: times the limiter's
+  counters could not be reached (requests then pass unlimited for a few seconds).
 * ``rff_jobs_enqueued_total{kind}`` / ``rff_job_enqueue_failures_total{kind}``: messages sent to the broker.
 * ``rff_jobs{status, kind}``: jobs by status, computed from the database at scrape time (the database is the
   system of record, so the gauge is right even across API restarts and with several API processes);
@@ -233,6 +236,12 @@ class Metrics:
         self.enqueue_failures = Counter("rff_job_enqueue_failures_total",
                                         "Job messages that could not be sent (the sweeper re-sends them).", ["kind"],
                                         registry=self.registry)
+        self.rate_limited = Counter("rff_rate_limited_total",
+                                    "Requests answered 429: their API key exceeded its rate limit.", ["route"],
+                                    registry=self.registry)
+        self.rate_limiter_errors = Counter("rff_rate_limiter_errors_total",
+                                           "Times the rate limiter's counters could not be reached (requests then "
+                                           "pass unlimited for a few seconds).", registry=self.registry)
         self.registry.register(_JobsCollector(settings))
 
     def render(self) -> bytes:

@@ -107,6 +107,10 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
                              "(leave env_id out to use the file's)."),
     "certificate-not-issued": ("Certificate not issued yet",
                                "The deletion certificate is written when the request's job succeeds."),
+    "rate-limited": ("Too many requests",
+                     "The API key sent more requests than its rate limit allows (RFF_RATE_LIMIT, per key). Wait the "
+                     "seconds the Retry-After header (and retry_after_s) gives, then retry; a job's or request's "
+                     "status is cheapest polled with If-None-Match (304 while nothing changed)."),
     "service-unavailable": ("Service unavailable", "A dependency (database or broker) is not reachable."),
     "storage-unavailable": ("Artifact store unavailable",
                             "The artifact store refused a write (read-only, full, or not permitted); nothing of the "

@@ -184,6 +184,28 @@ class Settings(BaseSettings):
     audit_chain_min_interval_s: float = Field(default=0.25, ge=0)
     """After chaining something, the chainer waits this long before its next round (larger batches under load)."""
 
+    rate_limit_enabled: bool = True
+    """Whether each API key's requests are rate limited (``rate_limit``). Only requests that present a key are
+    counted: ``/healthz``, ``/readyz``, ``/metrics``, the OpenAPI document and the problem pages are never limited
+    (service.api.rate_limit)."""
+
+    rate_limit: str = "100/second;3000/minute"
+    """The limits of one API key, in the ``limits`` library's notation: ``N/second`` (``minute``, ``hour``,
+    ``day``; also ``N per 10 minutes``), several joined by ``;``, each enforced. A request past any of them is
+    answered 429 ``rate-limited`` with ``Retry-After``. The default lets a key burst to 100 requests in a second and
+    sustain 50 a second."""
+
+    rate_limit_strategy: Literal["sliding-window-counter", "fixed-window", "moving-window"] = \
+        "sliding-window-counter"
+    """How the ``limits`` library counts: ``sliding-window-counter`` (the current and the previous window's counts,
+    weighted: no burst of twice the limit at a window's edge, two counters per key), ``fixed-window`` (one
+    counter per key and window: the cheapest) or ``moving-window`` (every request's time: exact, the most work)."""
+
+    rate_limit_storage_url: str | None = None
+    """Where the rate-limit counters live, as a ``limits`` storage URI (``redis://redis:6379/1``, ``memory://``).
+    None: the broker's Redis when ``broker_url`` is a Redis URL (every API process of the deployment shares each
+    key's counters), else in-process memory (the embedded default: each API process counts on its own)."""
+
     eval_episodes: int = Field(default=3, ge=0)
     """Episodes rolled out for the before/after evaluation of every unlearning job (0: no evaluation)."""
 
@@ -221,6 +243,14 @@ class Settings(BaseSettings):
         if self.env == "production" and self.artifact_s3_secret_access_key and \
                 PLACEHOLDER_SECRET in self.artifact_s3_secret_access_key:
             raise ValueError("RFF_ARTIFACT_S3_SECRET_ACCESS_KEY is a placeholder; set a real secret in production")
+        if self.rate_limit_enabled:
+            from limits import parse_many
+
+            try:
+                parse_many(self.rate_limit)
+            except ValueError as exc:
+                raise ValueError(f"RFF_RATE_LIMIT {self.rate_limit!r} is not a rate limit such as "
+                                 f"'100/second;3000/minute' ({exc})") from exc
         if self.page_size_default > self.page_size_max:
             raise ValueError("RFF_PAGE_SIZE_DEFAULT must not exceed RFF_PAGE_SIZE_MAX")
         return self
@@ -236,6 +266,16 @@ class Settings(BaseSettings):
         if self.broker_url:
             return self.broker_url
         return f"sqla+sqlite:///{(self.data_dir / 'broker.sqlite3').resolve()}"
+
+    @property
+    def resolved_rate_limit_storage_url(self) -> str:
+        """``rate_limit_storage_url``, else the broker's Redis, else in-process memory."""
+        if self.rate_limit_storage_url:
+            return self.rate_limit_storage_url
+        broker = self.resolved_broker_url
+        if broker.startswith(("redis://", "rediss://", "redis+unix://")):
+            return broker
+        return "memory://"
 
     @property
     def resolved_artifact_root(self) -> Path:

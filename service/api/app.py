@@ -35,12 +35,14 @@ from fastapi.routing import APIRoute
 from service import idempotency
 from service.api.auth_cache import AuthCache
 from service.api.common import ERROR_DESCRIPTIONS, enqueue_committed
+from service.api.conditional import ConditionalGetMiddleware
 from service.api.deps import SECURITY_SCHEMES, AppState
 from service.api.gc_tuning import tune_gc
 from service.api.intake import Accepted, Intake, accept_batch, newly_accepted
 from service.api.json_body import openapi_request_body
 from service.api.limits import MULTIPART_OVERHEAD, BodyLimitMiddleware
 from service.api.pagination import MAX_PAGE_TOKEN_CHARS, PAGE_TOKEN_PATTERN, PageTokenCodec
+from service.api.rate_limit import KeyRateLimiter
 from service.api.routes import api_keys, audit, datasets, deletion_requests, health, jobs, models
 from service.api.schemas import STORABLE_PATTERN
 from service.api.url_text import UrlTextMiddleware
@@ -85,6 +87,7 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     _declare_security(doc)
     _declare_json_bodies(doc)
+    _declare_conditional_get(doc)
     _declare_error_responses(doc)
     problem_ref = {"$ref": "#/components/schemas/ProblemDetails"}
     for operations in doc.get("paths", {}).values():
@@ -154,8 +157,32 @@ def _error_codes(operation: dict[str, Any]) -> set[int]:
     if any(p.get("in") == "header" or p.get("name") == "page_token" for p in parameters):
         codes.add(400)  # a malformed Idempotency-Key; a page token not issued by the service
     if "security" in operation:
-        codes |= {401, 403, 503}  # the key is checked against the database
+        codes |= {401, 403, 429, 503}  # the key is checked against the database and its rate limit
     return codes
+
+
+_RETRY_AFTER = {"Retry-After": {"description": "Seconds to wait before retrying", "required": True,
+                                "schema": {"type": "integer", "minimum": 1}}}
+_ETAG = {"ETag": {"description": "Strong entity tag of the representation: send it back in If-None-Match",
+                  "schema": {"type": "string"}}}
+_IF_NONE_MATCH = {"name": "If-None-Match", "in": "header", "required": False, "schema": {"type": "string"},
+                  "description": "The ETag of the representation the client holds (or several, or `*`): 304 with no "
+                                 "body while it is still current (service.api.conditional)."}
+
+
+def _declare_conditional_get(doc: dict[str, Any]) -> None:
+    """On every ``/v1`` read (:class:`service.api.conditional.ConditionalGetMiddleware`): the ``If-None-Match``
+    parameter, the ``ETag`` of the 200 answer, and the 304."""
+    for path, operations in doc.get("paths", {}).items():
+        operation = operations.get("get")
+        if operation is None or not path.startswith("/v1/"):
+            continue
+        operation.setdefault("parameters", []).append(dict(_IF_NONE_MATCH))
+        responses = operation.setdefault("responses", {})
+        if "200" in responses:
+            responses["200"].setdefault("headers", {}).update(_ETAG)
+        responses["304"] = {"description": "Not Modified: the representation still has the ETag named in "
+                                           "If-None-Match (no body)", "headers": dict(_ETAG)}
 
 
 def _declare_error_responses(doc: dict[str, Any]) -> None:
@@ -167,6 +194,9 @@ def _declare_error_responses(doc: dict[str, Any]) -> None:
             responses = operation.setdefault("responses", {})
             for code in _error_codes(operation):
                 responses.setdefault(str(code), {"description": ERROR_DESCRIPTIONS[code]})
+            for code in ("429", "503"):
+                if code in responses:
+                    responses[code].setdefault("headers", {}).update(_RETRY_AFTER)
             operation["responses"] = dict(sorted(responses.items()))
             for parameter in operation.get("parameters", []):
                 if parameter.get("in") == "header" and parameter.get("name") == idempotency.HEADER:
@@ -234,13 +264,15 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
     send = enqueue_jobs if enqueue is None else one_by_one(enqueue)
     state = app.state.rff = AppState(settings=settings, enqueue=send, metrics=metrics,
                                      codec=PageTokenCodec(settings.secret_key), intake=intake,
-                                     auth_cache=AuthCache(settings.auth_cache_s))
+                                     auth_cache=AuthCache(settings.auth_cache_s),
+                                     rate_limiter=KeyRateLimiter(settings, metrics))
     install_problem_handlers(app, (settings.data_dir, settings.resolved_artifact_root), routes=_api_routes())
 
     for router in _ROUTERS:
         app.include_router(router)
 
-    # Added inner to outer: metrics sees every answer, the 413s of the body limit included.
+    # Added inner to outer: metrics sees every answer, the 413s of the body limit and the 304s included.
+    app.add_middleware(ConditionalGetMiddleware, prefix="/v1/")
     app.add_middleware(UrlTextMiddleware, routes=_api_routes())
     app.add_middleware(BodyLimitMiddleware, default_limit=settings.max_request_bytes,
                        upload_limit=settings.max_upload_bytes + MULTIPART_OVERHEAD, upload_routes=UPLOAD_ROUTES)

@@ -39,6 +39,7 @@ from service.problems import ProblemError
 
 __all__ = [
     "ERROR_DESCRIPTIONS",
+    "POLL_AFTER_S",
     "JobRow",
     "dataset_out",
     "dataset_version_out",
@@ -65,8 +66,13 @@ ERROR_DESCRIPTIONS = {
     410: "The resource was deleted",
     413: "Request body too large",
     422: "Validation failed (the problem lists each field)",
+    429: "The API key exceeded its rate limit (Retry-After says when to retry)",
     503: "A dependency is unavailable (the database, the broker, or the artifact store for writes)",
 }
+
+POLL_AFTER_S = "5"
+"""``Retry-After`` of a job or deletion request that has not finished (its 200 and its 304): how soon another poll
+is worth it. A poll with ``If-None-Match`` costs little either way (service.api.conditional)."""
 
 
 def problems(*codes: int) -> dict[int | str, dict[str, Any]]:
@@ -186,7 +192,9 @@ def job_out(job: Job, *, has_certificate: bool = False) -> JobOut:
     timings: dict[str, Any] = {
         "created_at": job.created_at, "enqueued_at": job.enqueued_at, "started_at": job.started_at,
         "finished_at": end, "queued_s": _seconds(job.created_at, job.started_at),
-        "run_s": _seconds(job.started_at, end if end is not None else (utcnow() if job.started_at else None)),
+        # Finished jobs only: a running job's elapsed time is the clock's (now − started_at), and a representation
+        # that changed with the clock would have a new ETag on every poll (service.api.conditional).
+        "run_s": _seconds(job.started_at, end),
         "phases_s": _phase_seconds(job),
     }
     progress = float(job.progress or 0.0)

@@ -18,10 +18,11 @@ from sqlalchemy.orm import Session
 
 from service.api.auth_cache import AuthCache
 from service.api.pagination import PageTokenCodec, effective_page_size
+from service.api.rate_limit import KeyRateLimiter
 from service.auth import Principal, authenticate
 from service.batching import BatchRunner
 from service.db import autocommit_connection, get_sessionmaker
-from service.metrics import Metrics
+from service.metrics import UNMATCHED_ROUTE, Metrics
 from service.problems import ProblemError
 from service.queue import EnqueueMany
 from service.settings import Settings
@@ -46,6 +47,7 @@ __all__ = [
     "authenticates",
     "get_principal",
     "require",
+    "unlimited_principal",
 ]
 
 READ_SCOPES = ("requester", "operator", "auditor")
@@ -63,6 +65,8 @@ class AppState:
     intake: BatchRunner[Any, Any]
     """Where deletion requests go (:mod:`service.api.intake`); started on first use."""
     auth_cache: AuthCache
+    rate_limiter: KeyRateLimiter
+    """Each key's request rate (:mod:`service.api.rate_limit`), checked once its key authenticated."""
     _store: ArtifactStore | None = None
 
     @property
@@ -129,7 +133,17 @@ def _presented_key(request: Request) -> str | None:
 
 
 async def get_principal(request: Request) -> Principal:
-    """The caller, from its key (cached for ``auth_cache_s``); 401 with a challenge when the key is missing or bad."""
+    """The caller, from its key (cached for ``auth_cache_s``); 401 with a challenge when the key is missing or bad,
+    429 when the key is past its rate limit (:mod:`service.api.rate_limit`)."""
+    principal = await unlimited_principal(request)
+    state: AppState = request.app.state.rff
+    route = request.scope.get("route")
+    state.rate_limiter.check(principal, getattr(route, "path", UNMATCHED_ROUTE))
+    return principal
+
+
+async def unlimited_principal(request: Request) -> Principal:
+    """:func:`get_principal` without the rate limit: for ``/readyz``, which a key may call but never spends it on."""
     state: AppState = request.app.state.rff
     raw = _presented_key(request)
     if not raw or not raw.strip():

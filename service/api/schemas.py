@@ -494,8 +494,9 @@ class JobOut(BaseModel):
     output_version_id: str | None
     merged_into_job_id: str | None
     timings: dict[str, Any] = Field(
-        description="created_at / enqueued_at / started_at / finished_at, queued_s and run_s, and phases_s: the "
-                    "seconds each phase took (finished jobs; from the phase history in result.phases)")
+        description="created_at / enqueued_at / started_at / finished_at, queued_s and run_s (null until the job "
+                    "finished: a running job has run since started_at), and phases_s: the seconds each phase took "
+                    "(finished jobs; from the phase history in result.phases)")
     error: dict[str, Any] | None
     result: dict[str, Any] | None
     links: dict[str, str]

@@ -88,7 +88,9 @@ def test_job_status_monitor(env) -> None:  # type: ignore[no-untyped-def]
             "running", "unlearning", 0.25, 90.0, 1, started)
     job = env["client"].get(f"/v1/jobs/{job_id}", headers=h).json()
     assert (job["phase"], job["progress_percent"], job["eta_s"], job["attempts"]) == ("unlearning", 25.0, 90.0, 1)
-    assert job["timings"]["run_s"] >= 30 and job["timings"]["queued_s"] is not None
+    # Elapsed so far is the clock's, not the representation's (its ETag holds between polls): run_s waits for the end.
+    assert job["timings"]["run_s"] is None and job["timings"]["queued_s"] is not None
+    assert job["timings"]["started_at"] is not None
     with session_scope(env["settings"]) as s:
         row = s.get(Job, job_id)
         row.status, row.finished_at, row.output_version_id = "succeeded", started + timedelta(seconds=42), \

@@ -11,12 +11,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service import idempotency
 from service.api.common import (
+    POLL_AFTER_S,
     get_owned,
     job_ref,
     problems,
@@ -138,8 +139,12 @@ def list_deletion_requests(principal: Reader, session: SessionDep, state: StateD
 
 @router.get("/{request_id}", response_model=DeletionRequestOut, operation_id="getDeletionRequest",
             summary="A deletion request and the status of its jobs", responses=problems(401, 403, 404))
-def get_deletion_request(request_id: str, principal: Reader, session: SessionDep) -> DeletionRequestOut:
-    return _out(session, get_owned(session, DeletionRequest, request_id, principal.tenant_id, "deletion request"))
+def get_deletion_request(request_id: str, principal: Reader, session: SessionDep,
+                         response: Response) -> DeletionRequestOut:
+    out = _out(session, get_owned(session, DeletionRequest, request_id, principal.tenant_id, "deletion request"))
+    if out.status in ("pending", "running"):
+        response.headers["Retry-After"] = POLL_AFTER_S  # how soon polling is worth it
+    return out
 
 
 def _job_state(job: Job) -> str:

@@ -20,7 +20,7 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import text
 
 from service.api.common import problems
-from service.api.deps import StateDep, get_principal
+from service.api.deps import StateDep, unlimited_principal
 from service.api.schemas import Health, ProblemTypeOut
 from service.db import get_engine
 from service.problems import PROBLEM_TYPES, PathRedactor, ProblemError, problem_response, problem_type_uri
@@ -81,7 +81,7 @@ async def _sees_detail(request: Request) -> bool:
     if not request.headers.get("authorization") and not request.headers.get("x-api-key"):
         return False
     try:
-        principal = await get_principal(request)
+        principal = await unlimited_principal(request)  # readiness probes are never rate limited
     except Exception:  # a bad key (401) or an unreachable database: the anonymous answer, never an error
         return False
     return principal.has_any(_DETAIL_SCOPES)

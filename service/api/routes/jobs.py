@@ -14,7 +14,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from service.api.common import get_owned, job_out, problems
+from service.api.common import POLL_AFTER_S, get_owned, job_out, problems
 from service.api.deps import PageDep, Reader, RequesterOrOperator, SessionDep, StateDep
 from service.api.pagination import paginate
 from service.api.schemas import JobOut, PageOf
@@ -28,7 +28,6 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 StatusFilter = Literal["pending", "running", "succeeded", "failed", "cancelled"]
 KindFilter = Literal["unlearn", "train"]
-_POLL_AFTER_S = "5"
 
 
 def _has_certificate(session: Session, job: Job) -> bool:
@@ -40,7 +39,7 @@ def _has_certificate(session: Session, job: Job) -> bool:
 def get_job(job_id: str, principal: Reader, session: SessionDep, response: Response) -> JobOut:
     job = get_owned(session, Job, job_id, principal.tenant_id, "job")
     if job.status not in JobStatus.FINISHED:
-        response.headers["Retry-After"] = _POLL_AFTER_S  # how soon polling is worth it
+        response.headers["Retry-After"] = POLL_AFTER_S  # how soon polling is worth it
     return job_out(job, has_certificate=_has_certificate(session, job))
 
 
