@@ -13,13 +13,14 @@ on Redis and on the embedded broker, and the API process's resident memory.
    server's first requests compile statements, prepare them on new database connections and fill caches:
    measured cold, they alone were the p99.9 and the maximum, 250–350 ms, of a 10 s run); halfway through, the
    connections each server process holds are counted ("conns/process"). Every POST does the full work:
-   auth (cached for ``RFF_AUTH_CACHE_S``), idempotency claim, keyed-hash lookup, lineage query, request + job
-   rows and audit events (to the outbox; each API process's chainer moves them into the hash chain, and the
-   run checks that none is left behind), commit, enqueue to Redis. Requests are taken in batches by each API
-   process's intake threads (``service.api.intake``). Nothing consumes the queue during the load. Before each
-   run of the API the database is vacuumed and analyzed, as autovacuum keeps a production server: where it is off
-   (this machine's PostgreSQL), every round would otherwise run on the dead rows the rounds before it left (the
-   outbox's chained rows, the idempotency keys' superseded versions).
+   auth (cached for ``RFF_AUTH_CACHE_S``), the key's rate-limit count in Redis (its limit raised above the load),
+   idempotency claim, keyed-hash lookup, lineage query, request + job rows and audit events (to the outbox; each
+   API process's chainer moves them into the hash chain, and the run checks that none is left behind), commit,
+   enqueue to Redis. Requests are taken in batches by each API process's intake threads (``service.api.intake``).
+   Nothing consumes the queue during the load. Before each run of the API the database is vacuumed and analyzed,
+   as autovacuum keeps a production server: where it is off (this machine's PostgreSQL), every round would
+   otherwise run on the dead rows the rounds before it left (the outbox's chained rows, the idempotency keys'
+   superseded versions).
    The same load against ``benchmarks/api_floor_app.py`` (the same route and body schema under the same server,
    doing no work) gives the framework floor on this machine: the table reports each run as a fraction of it.
    With ``--baseline-ref REV``, each process count also runs the API of git revision ``REV`` (checked out in a
@@ -86,6 +87,8 @@ from service.serve import stop_process_groups, wait_ready  # noqa: E402
 PG_ADMIN = os.environ.get("RFF_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 REDIS_URL = os.environ.get("RFF_BENCH_REDIS_URL", "redis://127.0.0.1:6379/14")
 SECRET = "benchmark-secret-key-of-sufficient-length"
+UNREACHED_RATE_LIMIT = "1000000/second"
+"""The API key's rate limit under the load: every request still counted in Redis, none refused."""
 
 
 def _free_port() -> int:
@@ -513,7 +516,8 @@ def main() -> int:
     db_url = PG_ADMIN.rsplit("/", 1)[0] + "/" + dbname
     redis.Redis.from_url(REDIS_URL).flushdb()
     try:
-        env = _env(db_url, REDIS_URL, work / "svc")
+        # One key sends the whole load: its rate limit is raised above it (still counted in Redis on every request).
+        env = {**_env(db_url, REDIS_URL, work / "svc"), "RFF_RATE_LIMIT": UNREACHED_RATE_LIMIT}
         settings = Settings(env="test", database_url=db_url, broker_url=REDIS_URL, data_dir=work / "svc",
                             artifact_root=work / "svc" / "artifacts", secret_key=SECRET)
         from service.serve import migrate

@@ -87,8 +87,8 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     _declare_security(doc)
     _declare_json_bodies(doc)
-    _declare_conditional_get(doc)
     _declare_error_responses(doc)
+    _declare_conditional_get(doc)
     problem_ref = {"$ref": "#/components/schemas/ProblemDetails"}
     for operations in doc.get("paths", {}).values():
         for operation in operations.values():
@@ -183,6 +183,7 @@ def _declare_conditional_get(doc: dict[str, Any]) -> None:
             responses["200"].setdefault("headers", {}).update(_ETAG)
         responses["304"] = {"description": "Not Modified: the representation still has the ETag named in "
                                            "If-None-Match (no body)", "headers": dict(_ETAG)}
+        operation["responses"] = dict(sorted(responses.items()))
 
 
 def _declare_error_responses(doc: dict[str, Any]) -> None:

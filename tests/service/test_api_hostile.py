@@ -235,7 +235,7 @@ def test_every_error_status_is_documented_and_405_names_every_method(env) -> Non
                 assert {"401", "403", "503"} <= codes, (method, path)
             if "requestBody" in op:
                 assert {"400", "413", "422"} <= codes, (method, path)
-            if op.get("parameters"):
+            if any(p["in"] in ("path", "query") for p in op.get("parameters", [])):
                 assert "422" in codes, (method, path)
             for code, response in op["responses"].items():
                 if int(code) >= 400:

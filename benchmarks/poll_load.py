@@ -1,0 +1,283 @@
+"""Dashboard polling: ``--clients`` clients each polling one job's status (``GET /v1/jobs/{id}``) every
+``--period`` seconds against ONE API process, with and without ``If-None-Match``.
+
+1. A fresh PostgreSQL database is migrated and seeded as in ``benchmarks/api_load.py`` (a tenant, a dataset, a
+   model version), plus one job per client in a dashboard's mix (``--running`` running, the rest split between
+   pending and succeeded) and one API key per client (each client its own integration: the default rate limit,
+   100/second;3000/minute per key, is far above a key's 0.5 request a second, so no poll is refused; it still
+   counts every poll in Redis). While the load runs, a thread writes the running jobs' progress and ETA every
+   0.5 s, as the worker's progress recorder does (``worker/progress.py``'s throttle): those jobs have a new
+   representation (and ETag) on every poll, the others none.
+2. For each variant, a fresh API server as deployed (``rff-service api --workers 1``: one uvicorn process, its audit
+   chainer in the same process) on PostgreSQL with the broker and the rate-limit counters on Redis:
+
+   * ``plain``: every poll without ``If-None-Match`` (every answer a 200 with the body: the baseline);
+   * ``conditional``: each client sends back the ETag of the last 200 it got (a 304 while the job did not change);
+   * ``conditional-nolimit``: the same with ``RFF_RATE_LIMIT_ENABLED=false`` (what the per-key counting costs).
+
+   Each client starts at a random phase of the period (seeded), polls for ``--warmup`` seconds whose figures are
+   kept apart, then for ``--seconds``. Latency is measured by the client from the send to the whole answer; the
+   API's CPU is ``utime + stime`` of the server process (``/proc/<pid>/stat``) over the measured window, divided by
+   the polls answered in it. The clients (one asyncio loop of httpx, a keep-alive connection each) share the
+   machine's cores with the server, PostgreSQL and Redis.
+3. ``--rounds`` interleaved rounds of every variant (the order reversed on odd rounds): the table gives each
+   variant's median round (by CPU per poll) and the range of CPU per poll over the rounds, and its ratios against
+   ``plain`` in the same round.
+
+Prints a table and writes ``benchmarks/results/poll_load.json``.
+
+    python benchmarks/poll_load.py [--clients 200] [--period 2] [--seconds 60] [--warmup 5] [--running 20]
+                                   [--rounds 1] [--variants plain,conditional,conditional-nolimit]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import platform
+import random
+import shutil
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.api_load import PG_ADMIN, SECRET, _admin, _env, _free_port, _start_api, _stop, _vacuum, seed  # noqa: E402
+from rff_core.reporting import format_table, write_json  # noqa: E402
+
+REDIS_URL = os.environ.get("RFF_BENCH_REDIS_URL", "redis://127.0.0.1:6379/13")
+VARIANTS = {"plain": (False, True), "conditional": (True, True), "conditional-nolimit": (True, False)}
+"""name: (send If-None-Match, rate limiter on)."""
+PROGRESS_INTERVAL_S = 0.5
+"""How often the running jobs' progress is written (worker.progress.ProgressRecorder's throttle)."""
+
+
+def _jobs_and_keys(settings: Any, clients: int, running: int) -> tuple[list[str], list[str], list[str]]:
+    """One job (running, pending or succeeded) and one requester key per client; (job IDs, keys, running IDs)."""
+    from service.auth import create_api_key
+    from service.db import session_scope
+    from service.models import Job, JobStatus, Model, ModelVersion, utcnow
+
+    now = utcnow()
+    job_ids, keys, running_ids = [], [], []
+    with session_scope(settings) as s:
+        mv = s.query(ModelVersion).first()
+        model = s.get(Model, mv.model_id)
+        for i in range(clients):
+            status = (JobStatus.RUNNING if i < running else
+                      JobStatus.PENDING if i % 2 else JobStatus.SUCCEEDED)
+            job = Job(tenant_id=model.tenant_id, kind="unlearn", model_id=model.id, base_version_id=mv.id,
+                      dataset_version_id=mv.dataset_version_id, method="rff", config={"steps": 100},
+                      status=status, created_at=now - timedelta(seconds=600 - i), enqueued_at=now)
+            if status == JobStatus.RUNNING:
+                job.phase, job.progress, job.eta_s, job.started_at, job.attempts = "unlearning", 0.1, 300.0, now, 1
+            elif status == JobStatus.SUCCEEDED:
+                job.phase, job.progress, job.eta_s, job.attempts = "done", 1.0, 0.0, 1
+                job.started_at, job.finished_at = now - timedelta(seconds=300), now - timedelta(seconds=60)
+                job.result = {"gradient_steps": 100, "phases": [{"phase": "unlearning", "at_s": 0.0,
+                                                                 "progress": 0.02}]}
+            s.add(job)
+            s.flush()
+            job_ids.append(job.id)
+            if status == JobStatus.RUNNING:
+                running_ids.append(job.id)
+            _, key = create_api_key(s, settings, tenant_id=model.tenant_id, name=f"dashboard-{i}",
+                                    scopes=["requester"], actor="bench")
+            keys.append(key)
+    return job_ids, keys, running_ids
+
+
+class ProgressWriter(threading.Thread):
+    """Moves the running jobs' progress and ETA every :data:`PROGRESS_INTERVAL_S`, in one statement."""
+
+    def __init__(self, settings: Any, job_ids: list[str]) -> None:
+        super().__init__(daemon=True, name="progress-writer")
+        self.settings, self.job_ids = settings, job_ids
+        self.stop = threading.Event()
+        self.writes = 0
+
+    def run(self) -> None:
+        from sqlalchemy import update
+
+        from service.db import session_scope
+        from service.models import Job
+
+        while self.job_ids and not self.stop.wait(PROGRESS_INTERVAL_S):
+            with session_scope(self.settings) as s:
+                s.execute(update(Job).where(Job.id.in_(self.job_ids))
+                          .values(progress=Job.progress + 0.0001, eta_s=Job.eta_s - 0.5))
+            self.writes += 1
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+async def _poll(port: int, pid: int, keys: list[str], job_ids: list[str], *, period_s: float, warmup_s: float,
+                seconds: float, conditional: bool, seed_: int) -> dict[str, Any]:
+    import httpx
+
+    rng = random.Random(seed_)
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    measure_from, stop = t0 + warmup_s, t0 + warmup_s + seconds
+    latencies: list[float] = []
+    statuses: dict[int, int] = {}
+    body_bytes = 0
+    warm = {"polls": 0}
+    cpu: dict[str, float] = {}
+
+    async def window() -> None:
+        await asyncio.sleep(measure_from - loop.time())
+        cpu["start"], cpu["wall_start"] = _cpu_s(pid), time.perf_counter()
+        await asyncio.sleep(stop - loop.time())
+        cpu["end"], cpu["wall_end"] = _cpu_s(pid), time.perf_counter()
+
+    limits = httpx.Limits(max_connections=len(keys), max_keepalive_connections=len(keys))
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", limits=limits, timeout=60) as http:
+
+        async def client(i: int) -> None:
+            nonlocal body_bytes
+            etag: str | None = None
+            headers = {"Authorization": f"Bearer {keys[i]}"}
+            path = f"/v1/jobs/{job_ids[i]}"
+            due = t0 + rng.uniform(0, period_s)
+            while due < stop:
+                await asyncio.sleep(max(0.0, due - loop.time()))
+                sent = {**headers, "If-None-Match": etag} if conditional and etag else headers
+                t = time.perf_counter()
+                r = await http.get(path, headers=sent)
+                elapsed_ms = (time.perf_counter() - t) * 1e3
+                if r.status_code == 200:
+                    etag = r.headers.get("etag")
+                if due >= measure_from:
+                    latencies.append(elapsed_ms)
+                    statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+                    body_bytes += len(r.content)
+                else:
+                    warm["polls"] += 1
+                due += period_s
+
+        await asyncio.gather(window(), *(client(i) for i in range(len(keys))))
+    polls = len(latencies)
+    arr = np.array(latencies)
+    cpu_s = cpu["end"] - cpu["start"]
+    wall_s = cpu["wall_end"] - cpu["wall_start"]
+    return {"polls": polls, "warmup_polls": warm["polls"], "polls_per_s": polls / wall_s,
+            "statuses": {str(k): v for k, v in sorted(statuses.items())},
+            "share_304": statuses.get(304, 0) / polls, "p50_ms": float(np.percentile(arr, 50)),
+            "p99_ms": float(np.percentile(arr, 99)), "max_ms": float(arr.max()),
+            "api_cpu_s": cpu_s, "api_cpu_ms_per_poll": 1e3 * cpu_s / polls, "api_cores_busy": cpu_s / wall_s,
+            "body_bytes_per_poll": body_bytes / polls}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--clients", type=int, default=200)
+    parser.add_argument("--period", type=float, default=2.0, help="seconds between one client's polls")
+    parser.add_argument("--seconds", type=float, default=60.0, help="measured seconds per variant and round")
+    parser.add_argument("--warmup", type=float, default=5.0, help="seconds of polling before each measured window")
+    parser.add_argument("--running", type=int, default=20, help="jobs whose progress moves during the load")
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "poll_load.json"))
+    args = parser.parse_args()
+    variants = args.variants.split(",")
+    unknown = set(variants) - set(VARIANTS)
+    if unknown or "plain" not in variants:
+        raise SystemExit(f"--variants: one or more of {', '.join(VARIANTS)}, plain included")
+
+    import redis
+
+    from service.settings import Settings
+
+    work = Path(tempfile.mkdtemp(prefix="rff-poll-load-"))
+    dbname = f"rff_bench_{uuid.uuid4().hex[:8]}"
+    _admin(f'CREATE DATABASE "{dbname}"')
+    db_url = PG_ADMIN.rsplit("/", 1)[0] + "/" + dbname
+    redis.Redis.from_url(REDIS_URL).flushdb()
+    results: dict[str, Any] = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                                           "loadavg_at_start": os.getloadavg()},
+                               "settings": vars(args), "rounds": []}
+    writer: ProgressWriter | None = None
+    try:
+        env = _env(db_url, REDIS_URL, work / "svc")
+        settings = Settings(env="test", database_url=db_url, broker_url=REDIS_URL, data_dir=work / "svc",
+                            artifact_root=work / "svc" / "artifacts", secret_key=SECRET)
+        from service.serve import migrate
+
+        migrate(settings)
+        seed(settings, 50, work)
+        job_ids, keys, running_ids = _jobs_and_keys(settings, args.clients, args.running)
+        writer = ProgressWriter(settings, running_ids)
+        writer.start()
+        for round_index in range(args.rounds):
+            order = variants if round_index % 2 == 0 else list(reversed(variants))
+            rows: dict[str, Any] = {}
+            for name in order:
+                conditional, limiter = VARIANTS[name]
+                _vacuum(db_url)
+                port = _free_port()
+                api = _start_api({**env, "RFF_RATE_LIMIT_ENABLED": "true" if limiter else "false"}, port, 1)
+                try:
+                    row = asyncio.run(_poll(port, api.pid, keys, job_ids, period_s=args.period,
+                                            warmup_s=args.warmup, seconds=args.seconds, conditional=conditional,
+                                            seed_=round_index))
+                finally:
+                    _stop(api)
+                row.update(variant=name, if_none_match=conditional, rate_limiter=limiter,
+                           loadavg_after=os.getloadavg()[0])
+                rows[name] = row
+                print(f"round {round_index + 1} {name}: {row['polls']} polls, p99 {row['p99_ms']:.1f} ms, "
+                      f"304 {row['share_304']:.1%}, {row['api_cpu_ms_per_poll']:.3f} ms CPU/poll", flush=True)
+            for row in rows.values():
+                row["cpu_vs_plain"] = row["api_cpu_ms_per_poll"] / rows["plain"]["api_cpu_ms_per_poll"]
+                row["p99_vs_plain"] = row["p99_ms"] / rows["plain"]["p99_ms"]
+            results["rounds"].append(rows)
+        results["progress_writes"] = writer.writes
+    finally:
+        if writer is not None:
+            writer.stop.set()
+            writer.join(5)
+        from service.db import dispose_engines
+
+        dispose_engines()
+        _admin(f'DROP DATABASE IF EXISTS "{dbname}" WITH (FORCE)')
+        shutil.rmtree(work, ignore_errors=True)
+
+    median: dict[str, Any] = {}
+    table = []
+    for name in variants:
+        runs = sorted((r[name] for r in results["rounds"]), key=lambda r: r["api_cpu_ms_per_poll"])
+        best = median[name] = runs[(len(runs) - 1) // 2]
+        table.append({"variant": name, "If-None-Match": best["if_none_match"], "rate limiter": best["rate_limiter"],
+                      "polls/s": f"{best['polls_per_s']:.1f}", "p50 ms": f"{best['p50_ms']:.1f}",
+                      "p99 ms": f"{best['p99_ms']:.1f}", "answered 304": f"{best['share_304']:.1%}",
+                      "API CPU ms/poll": f"{best['api_cpu_ms_per_poll']:.3f}",
+                      "rounds' CPU ms/poll": "–".join(f"{runs[k]['api_cpu_ms_per_poll']:.3f}" for k in (0, -1)),
+                      "vs plain (CPU)": f"{best['cpu_vs_plain']:.2f}×",
+                      "API cores busy": f"{best['api_cores_busy']:.2f}",
+                      "body B/poll": f"{best['body_bytes_per_poll']:.0f}",
+                      "non-200/304": sum(v for k, v in best["statuses"].items() if k not in ("200", "304"))})
+    results["median"] = median
+    print(format_table(table, title=f"{args.clients} clients polling GET /v1/jobs/{{id}} every {args.period:g} s, one "
+                                    f"API process (PostgreSQL + Redis), {args.running} jobs running; median of "
+                                    f"{args.rounds} round(s) of {args.seconds:g} s"))
+    write_json(Path(args.out), results)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
