@@ -16,10 +16,13 @@
    * ``conditional-nolimit``: the same with ``RFF_RATE_LIMIT_ENABLED=false`` (what the per-key counting costs).
 
    Each client starts at a random phase of the period (seeded), polls for ``--warmup`` seconds whose figures are
-   kept apart, then for ``--seconds``. Latency is measured by the client from the send to the whole answer; the
-   API's CPU is ``utime + stime`` of the server process (``/proc/<pid>/stat``) over the measured window, divided by
-   the polls answered in it. The clients (one asyncio loop of httpx, a keep-alive connection each) share the
-   machine's cores with the server, PostgreSQL and Redis.
+   kept apart, then for ``--seconds``; it waits for each answer before its next poll (a client behind schedule
+   polls again at once). Latency is measured by the client from the send to the whole answer; the API's CPU is
+   ``utime + stime`` of the server process (``/proc/<pid>/stat``) over the measured window, divided by the polls
+   answered in it (the latencies are those polls' too). "kept up" says whether the server answered at least 95 %
+   of the offered rate (clients ÷ period) in the window. The clients (one asyncio loop, a hand-written HTTP/1.1
+   keep-alive connection each: httpx took a millisecond of CPU per request) share the machine's cores with the
+   server, PostgreSQL and Redis.
 3. ``--rounds`` interleaved rounds of every variant (the order reversed on odd rounds): the table gives each
    variant's median round (by CPU per poll) and the range of CPU per poll over the rounds, and its ratios against
    ``plain`` in the same round.
@@ -124,62 +127,86 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
+async def _request(reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                   head: bytes) -> tuple[int, bytes | None, int]:
+    """One HTTP/1.1 keep-alive exchange; (status, ETag, body bytes). A hand-written client: httpx spent about a
+    millisecond of CPU per request, on the cores the server needs."""
+    writer.write(head)
+    lines = (await reader.readuntil(b"\r\n\r\n")).split(b"\r\n")
+    status = int(lines[0].split(b" ", 2)[1])
+    length, etag = 0, None
+    for line in lines[1:]:
+        name, _, value = line.partition(b":")
+        name = name.strip().lower()
+        if name == b"content-length":
+            length = int(value)
+        elif name == b"etag":
+            etag = value.strip()
+    if length:
+        await reader.readexactly(length)
+    return status, etag, length
+
+
 async def _poll(port: int, pid: int, keys: list[str], job_ids: list[str], *, period_s: float, warmup_s: float,
                 seconds: float, conditional: bool, seed_: int) -> dict[str, Any]:
-    import httpx
-
     rng = random.Random(seed_)
     loop = asyncio.get_running_loop()
     t0 = loop.time()
     measure_from, stop = t0 + warmup_s, t0 + warmup_s + seconds
-    latencies: list[float] = []
-    statuses: dict[int, int] = {}
-    body_bytes = 0
-    warm = {"polls": 0}
+    answers: list[tuple[float, float, int, int]] = []  # (answered at, latency ms, status, body bytes)
     cpu: dict[str, float] = {}
 
     async def window() -> None:
         await asyncio.sleep(measure_from - loop.time())
-        cpu["start"], cpu["wall_start"] = _cpu_s(pid), time.perf_counter()
+        cpu["start"], cpu["from"] = _cpu_s(pid), time.perf_counter()
         await asyncio.sleep(stop - loop.time())
-        cpu["end"], cpu["wall_end"] = _cpu_s(pid), time.perf_counter()
+        cpu["end"], cpu["to"] = _cpu_s(pid), time.perf_counter()
 
-    limits = httpx.Limits(max_connections=len(keys), max_keepalive_connections=len(keys))
-    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", limits=limits, timeout=60) as http:
-
-        async def client(i: int) -> None:
-            nonlocal body_bytes
-            etag: str | None = None
-            headers = {"Authorization": f"Bearer {keys[i]}"}
-            path = f"/v1/jobs/{job_ids[i]}"
-            due = t0 + rng.uniform(0, period_s)
-            while due < stop:
+    async def client(i: int) -> None:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        head = (f"GET /v1/jobs/{job_ids[i]} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                f"Authorization: Bearer {keys[i]}\r\n").encode()
+        etag: bytes | None = None
+        due = t0 + rng.uniform(0, period_s)
+        try:
+            # One request at a time per client, as a dashboard waits for its answer: a client behind schedule
+            # sends its next poll at once, and none is sent after the window.
+            while due < stop and loop.time() < stop:
                 await asyncio.sleep(max(0.0, due - loop.time()))
-                sent = {**headers, "If-None-Match": etag} if conditional and etag else headers
+                condition = b"If-None-Match: " + etag + b"\r\n" if conditional and etag else b""
                 t = time.perf_counter()
-                r = await http.get(path, headers=sent)
-                elapsed_ms = (time.perf_counter() - t) * 1e3
-                if r.status_code == 200:
-                    etag = r.headers.get("etag")
-                if due >= measure_from:
-                    latencies.append(elapsed_ms)
-                    statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
-                    body_bytes += len(r.content)
-                else:
-                    warm["polls"] += 1
+                status, tag, length = await _request(reader, writer, head + condition + b"\r\n")
+                done = time.perf_counter()
+                if status == 200:
+                    etag = tag
+                answers.append((done, (done - t) * 1e3, status, length))
                 due += period_s
+        finally:
+            writer.close()
 
-        await asyncio.gather(window(), *(client(i) for i in range(len(keys))))
-    polls = len(latencies)
-    arr = np.array(latencies)
+    clients = [asyncio.ensure_future(client(i)) for i in range(len(keys))]
+    await window()
+    # Answers still owed at the window's end are waited for a little, then given up (counted as unanswered).
+    _, late = await asyncio.wait(clients, timeout=10.0)
+    for task in late:
+        task.cancel()
+    await asyncio.gather(*clients, return_exceptions=True)
+    inside = [a for a in answers if cpu["from"] <= a[0] <= cpu["to"]]
+    polls = len(inside)
+    arr = np.array([a[1] for a in inside])
+    statuses: dict[str, int] = {}
+    for a in inside:
+        statuses[str(a[2])] = statuses.get(str(a[2]), 0) + 1
     cpu_s = cpu["end"] - cpu["start"]
-    wall_s = cpu["wall_end"] - cpu["wall_start"]
-    return {"polls": polls, "warmup_polls": warm["polls"], "polls_per_s": polls / wall_s,
-            "statuses": {str(k): v for k, v in sorted(statuses.items())},
-            "share_304": statuses.get(304, 0) / polls, "p50_ms": float(np.percentile(arr, 50)),
+    wall_s = cpu["to"] - cpu["from"]
+    offered = len(keys) / period_s
+    return {"polls": polls, "warmup_polls": sum(a[0] < cpu["from"] for a in answers),
+            "unanswered_at_end": len(late), "offered_polls_per_s": offered, "polls_per_s": polls / wall_s,
+            "kept_up": polls / wall_s >= 0.95 * offered, "statuses": dict(sorted(statuses.items())),
+            "share_304": statuses.get("304", 0) / polls, "p50_ms": float(np.percentile(arr, 50)),
             "p99_ms": float(np.percentile(arr, 99)), "max_ms": float(arr.max()),
             "api_cpu_s": cpu_s, "api_cpu_ms_per_poll": 1e3 * cpu_s / polls, "api_cores_busy": cpu_s / wall_s,
-            "body_bytes_per_poll": body_bytes / polls}
+            "body_bytes_per_poll": sum(a[3] for a in inside) / polls}
 
 
 def main() -> int:
@@ -262,7 +289,8 @@ def main() -> int:
         runs = sorted((r[name] for r in results["rounds"]), key=lambda r: r["api_cpu_ms_per_poll"])
         best = median[name] = runs[(len(runs) - 1) // 2]
         table.append({"variant": name, "If-None-Match": best["if_none_match"], "rate limiter": best["rate_limiter"],
-                      "polls/s": f"{best['polls_per_s']:.1f}", "p50 ms": f"{best['p50_ms']:.1f}",
+                      "polls/s": f"{best['polls_per_s']:.1f}", "kept up": best["kept_up"],
+                      "p50 ms": f"{best['p50_ms']:.1f}",
                       "p99 ms": f"{best['p99_ms']:.1f}", "answered 304": f"{best['share_304']:.1%}",
                       "API CPU ms/poll": f"{best['api_cpu_ms_per_poll']:.3f}",
                       "rounds' CPU ms/poll": "–".join(f"{runs[k]['api_cpu_ms_per_poll']:.3f}" for k in (0, -1)),
