@@ -3,11 +3,13 @@
 
 1. A fresh PostgreSQL database is migrated and seeded as in ``benchmarks/api_load.py`` (a tenant, a dataset, a
    model version), plus one job per client in a dashboard's mix (``--running`` running, the rest split between
-   pending and succeeded) and one API key per client (each client its own integration: the default rate limit,
-   100/second;3000/minute per key, is far above a key's 0.5 request a second, so no poll is refused; it still
-   counts every poll in Redis). While the load runs, a thread writes the running jobs' progress and ETA every
-   0.5 s, as the worker's progress recorder does (``worker/progress.py``'s throttle): those jobs have a new
-   representation (and ETag) on every poll, the others none.
+   pending and succeeded) and ``--keys`` API keys the clients share round-robin (default 4, as four dashboard
+   back ends: 25 polls a second per key, inside the default rate limit of 100/second;3000/minute, which still
+   counts every poll in Redis). With one key per client, every poll of a key comes ``--period`` = 2 s after its
+   last, just as the API's 2 s auth cache (``RFF_AUTH_CACHE_S``) forgets it: every poll is a key lookup. While
+   the load runs, a thread writes the running jobs' progress and ETA every 0.5 s, as the worker's progress
+   recorder does (``worker/progress.py``'s throttle): those jobs have a new representation (and ETag) on every
+   poll, the others none.
 2. For each variant, a fresh API server as deployed (``rff-service api --workers 1``: one uvicorn process, its audit
    chainer in the same process) on PostgreSQL with the broker and the rate-limit counters on Redis:
 
@@ -30,7 +32,7 @@
 Prints a table and writes ``benchmarks/results/poll_load.json``.
 
     python benchmarks/poll_load.py [--clients 200] [--period 2] [--seconds 60] [--warmup 5] [--running 20]
-                                   [--rounds 1] [--variants plain,conditional,conditional-nolimit]
+                                   [--keys 4] [--rounds 1] [--variants plain,conditional,conditional-nolimit]
 """
 
 from __future__ import annotations
@@ -65,8 +67,9 @@ PROGRESS_INTERVAL_S = 0.5
 """How often the running jobs' progress is written (worker.progress.ProgressRecorder's throttle)."""
 
 
-def _jobs_and_keys(settings: Any, clients: int, running: int) -> tuple[list[str], list[str], list[str]]:
-    """One job (running, pending or succeeded) and one requester key per client; (job IDs, keys, running IDs)."""
+def _jobs_and_keys(settings: Any, clients: int, running: int, keys_n: int) -> tuple[list[str], list[str], list[str]]:
+    """One job (running, pending or succeeded) per client and ``keys_n`` requester keys, client ``i`` using key
+    ``i mod keys_n``; (job IDs, each client's key, running job IDs)."""
     from service.auth import create_api_key
     from service.db import session_scope
     from service.models import Job, JobStatus, Model, ModelVersion, utcnow
@@ -94,10 +97,11 @@ def _jobs_and_keys(settings: Any, clients: int, running: int) -> tuple[list[str]
             job_ids.append(job.id)
             if status == JobStatus.RUNNING:
                 running_ids.append(job.id)
-            _, key = create_api_key(s, settings, tenant_id=model.tenant_id, name=f"dashboard-{i}",
-                                    scopes=["requester"], actor="bench")
-            keys.append(key)
-    return job_ids, keys, running_ids
+            if i < keys_n:
+                _, key = create_api_key(s, settings, tenant_id=model.tenant_id, name=f"dashboard-{i}",
+                                        scopes=["requester"], actor="bench")
+                keys.append(key)
+    return job_ids, [keys[i % keys_n] for i in range(clients)], running_ids
 
 
 class ProgressWriter(threading.Thread):
@@ -216,6 +220,9 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=60.0, help="measured seconds per variant and round")
     parser.add_argument("--warmup", type=float, default=5.0, help="seconds of polling before each measured window")
     parser.add_argument("--running", type=int, default=20, help="jobs whose progress moves during the load")
+    parser.add_argument("--keys", type=int, default=4,
+                        help="API keys the clients share round-robin (4: 25 polls/s per key, within the default rate "
+                             "limit; one per client makes every poll miss the 2 s auth cache)")
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "poll_load.json"))
@@ -246,7 +253,7 @@ def main() -> int:
 
         migrate(settings)
         seed(settings, 50, work)
-        job_ids, keys, running_ids = _jobs_and_keys(settings, args.clients, args.running)
+        job_ids, keys, running_ids = _jobs_and_keys(settings, args.clients, args.running, args.keys)
         writer = ProgressWriter(settings, running_ids)
         writer.start()
         for round_index in range(args.rounds):
@@ -300,8 +307,8 @@ def main() -> int:
                       "non-200/304": sum(v for k, v in best["statuses"].items() if k not in ("200", "304"))})
     results["median"] = median
     print(format_table(table, title=f"{args.clients} clients polling GET /v1/jobs/{{id}} every {args.period:g} s, one "
-                                    f"API process (PostgreSQL + Redis), {args.running} jobs running; median of "
-                                    f"{args.rounds} round(s) of {args.seconds:g} s"))
+                                    f"API process (PostgreSQL + Redis), {args.running} jobs running, {args.keys} keys; "
+                                    f"median of {args.rounds} round(s) of {args.seconds:g} s"))
     write_json(Path(args.out), results)
     print(f"wrote {args.out}")
     return 0

@@ -23,6 +23,9 @@ __all__ = ["autocommit_connection", "dialect_of", "dispose_engines", "get_engine
 
 _SQLITE_BUSY_MS = 30_000
 _NO_BEGIN = "rff_no_begin"
+POOL_SIZE = 40
+"""Pooled connections per process (anyio's default thread limiter is 40 too); 10 more may overflow."""
+
 _engines: dict[tuple[int, str], Engine] = {}
 _makers: dict[tuple[int, str], sessionmaker[Session]] = {}
 
@@ -74,7 +77,7 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         # under load every request beyond pool_size paid a new connection (a PostgreSQL backend fork). The pool
         # opens connections lazily, so a lightly used process (a worker) keeps few. Connections are recycled
         # rather than pinged on every checkout (a round trip each).
-        kwargs.setdefault("pool_size", 40)
+        kwargs.setdefault("pool_size", POOL_SIZE)
         kwargs.setdefault("max_overflow", 10)
         kwargs.setdefault("pool_recycle", 1800)
     return create_engine(url, **kwargs)

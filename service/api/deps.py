@@ -8,8 +8,10 @@ key answers 401 with ``WWW-Authenticate``.
 
 from __future__ import annotations
 
+import asyncio
+import weakref
 from collections.abc import AsyncIterator, Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Query, Request
@@ -21,7 +23,7 @@ from service.api.pagination import PageTokenCodec, effective_page_size
 from service.api.rate_limit import KeyRateLimiter
 from service.auth import Principal, authenticate
 from service.batching import BatchRunner
-from service.db import autocommit_connection, get_sessionmaker
+from service.db import POOL_SIZE, autocommit_connection, get_sessionmaker
 from service.metrics import UNMATCHED_ROUTE, Metrics
 from service.problems import ProblemError
 from service.queue import EnqueueMany
@@ -68,6 +70,17 @@ class AppState:
     rate_limiter: KeyRateLimiter
     """Each key's request rate (:mod:`service.api.rate_limit`), checked once its key authenticated."""
     _store: ArtifactStore | None = None
+    _slots: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, asyncio.Semaphore] = field(
+        default_factory=weakref.WeakKeyDictionary)
+
+    def session_slots(self) -> asyncio.Semaphore:
+        """The running event loop's bound on requests holding a database session (see :func:`get_session`); one
+        per loop, as an asyncio semaphore belongs to one (a test client may run each request in a loop of its own)."""
+        loop = asyncio.get_running_loop()
+        slots = self._slots.get(loop)
+        if slots is None:
+            slots = self._slots[loop] = asyncio.Semaphore(POOL_SIZE)
+        return slots
 
     @property
     def store(self) -> ArtifactStore:
@@ -93,20 +106,29 @@ async def get_settings(state: StateDep) -> Settings:
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-async def get_session(settings: SettingsDep) -> AsyncIterator[Session]:
+async def get_session(state: StateDep) -> AsyncIterator[Session]:
     """One session per request; routes commit explicitly, anything uncommitted is rolled back on close.
 
     Creating a session does no I/O (it connects on first use), so only closing one that holds a connection
     (a rollback and a pool check-in) goes to the thread pool.
+
+    At most :data:`service.db.POOL_SIZE` requests of an event loop hold a session at once; the others wait here,
+    holding neither a thread nor a connection. Without the bound, more requests in flight than threads deadlocked:
+    a sync route's session keeps its connection until the response is sent, and FastAPI validates the route's
+    answer in the thread pool first, so finished requests held every pooled connection while waiting for a thread,
+    and every thread was a route waiting for a connection, until the pool's 30 s timeout (200 dashboards polling
+    one API process on a loaded machine). With the bound the sessions need at most the pool; the overflow is left
+    to the key lookups, which hold a thread while they wait for a connection.
     """
-    session = get_sessionmaker(settings)()
-    try:
-        yield session
-    finally:
-        if session.in_transaction():
-            await run_in_threadpool(session.close)
-        else:
-            session.close()
+    async with state.session_slots():
+        session = get_sessionmaker(state.settings)()
+        try:
+            yield session
+        finally:
+            if session.in_transaction():
+                await run_in_threadpool(session.close)
+            else:
+                session.close()
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

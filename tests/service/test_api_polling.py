@@ -261,3 +261,25 @@ def test_the_document_declares_conditional_get_and_429(sqlite_settings: Settings
     assert "429" in post["responses"] and "304" not in post["responses"]
     assert "429" not in doc["paths"]["/healthz"]["get"]["responses"]
     assert "304" not in doc["paths"]["/healthz"]["get"]["responses"]
+
+
+def test_more_concurrent_polls_than_threads_and_pooled_connections(pg_settings: Settings, tmp_path: Path) -> None:
+    # 200 dashboards polling at once on one process: more requests in flight than the route thread pool (40) and the
+    # database pool (40 + 10). A sync route's session holds its connection until the answer, which FastAPI validates
+    # in the thread pool, is sent: unbounded, the finished requests held every connection waiting for a thread while
+    # every thread waited for a connection (until the pool's 30 s timeout: 500s). service.api.deps.get_session.
+    import asyncio
+
+    import httpx
+
+    world = _world(_limited(pg_settings, "1000/second"), tmp_path)  # one key: above the default 100/second
+    job_id = _request(world, ["a"])["jobs"][0]["id"]
+    app = world["client"].app
+    headers = world["tenant"].headers("requester")
+
+    async def burst() -> list[int]:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t") as client:
+            answers = await asyncio.gather(*(client.get(f"/v1/jobs/{job_id}", headers=headers) for _ in range(200)))
+        return [a.status_code for a in answers]
+
+    assert asyncio.run(burst()) == [200] * 200
