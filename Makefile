@@ -34,6 +34,7 @@ bench: install
 	$(BIN)/python benchmarks/train_throughput.py
 	$(BIN)/python benchmarks/unlearn_speed.py
 	$(BIN)/python benchmarks/api_load.py
+	$(BIN)/python benchmarks/poll_load.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
