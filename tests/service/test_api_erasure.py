@@ -274,7 +274,8 @@ def test_lookup_with_a_model_and_tenant_isolation(env) -> None:  # type: ignore[
     got = _locate(env, "p1/ep0", scope="requester").json()
     models = {m["model_id"]: m for d in got["datasets"] for m in d["models"]}
     assert models[model_id]["currently_trained_on"] is True and models[model_id]["removed_in"] is None
-    assert models[model_id]["trained_versions"] == [{"id": version_id, "version": 1, "purged": False, "status": "ready"}]
+    assert models[model_id]["trained_versions"] == [
+        {"id": version_id, "version": 1, "purged": False, "status": "ready"}]
     assert got["trained_weights_remain"] is True and got["raw_data_remains"] is True
 
     other = make_tenant(settings)
