@@ -69,7 +69,7 @@ def log_key(state: StateDep) -> PlainTextResponse:
     return PlainTextResponse(f"{log_signer(state.settings).verifier}\n")
 
 
-@router.get("/audit/checkpoint", response_class=PlainTextResponse, operation_id="getAuditCheckpoint",
+@router.get("/audit/checkpoint", operation_id="getAuditCheckpoint",
             summary="The audit log's signed checkpoint (C2SP tlog-checkpoint; auditor scope)",
             responses={**_NOTE, **problems(400, 401, 403)})
 def checkpoint(principal: Auditor, session: SessionDep, state: StateDep,
