@@ -5,8 +5,12 @@ default audit and evaluation settings, then only HTTP, as a user would:
 
 1. upload a fixed dataset (``--trajectories`` × ``--length`` steps of HalfCheetah's shape, seeded) and train a
    model on it (``--train-steps``): the freshly trained version;
-2. the **first** deletion request on that version (``--forget`` trajectories), then a **later** one on the
-   version it produced: each job's phases (``timings.phases_s``), total run time and request-to-certificate time;
+2. the **first** deletion request on that version (``--forget`` trajectories); its result enqueues the
+   **reference-set follow-up** (a ``references`` job that builds the membership audit's reference set of the
+   version the request produced, ``worker.references``), which is followed to its end and reported in a column of
+   its own; then a **later** request on the produced version, sent after the follow-up finished (so it only
+   scores, and reuses the first request's "after" evaluation as its "before"): each job's phases
+   (``timings.phases_s``), total run time and request-to-certificate time;
 3. while each job runs, its ``eta_s`` is polled; the ETA error at 25 / 50 / 75 % of the job's run time is
    ``|eta − actual remaining| / actual remaining``.
 
@@ -95,6 +99,20 @@ def eta_errors(samples: list[tuple[float, str, float, float | None]]) -> dict[st
     return out
 
 
+def _evaluations(client: httpx.Client, job: dict[str, Any]) -> dict[str, str]:
+    """Per subject of a deletion job's certificate: episodes, mean return with its 95 % interval, reused or not."""
+    certificate = (job.get("links") or {}).get("certificate")
+    if not certificate:
+        return {}
+    out = {}
+    for row in (client.get(certificate).json().get("certificates") or [{}])[0].get("body", {}).get("evaluations", []):
+        ci = row.get("ci95_mean_return")
+        interval = f" [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else ""
+        out[row["subject"]] = (f"{row.get('episodes')} ep, {row.get('mean_return', float('nan')):.0f}{interval}"
+                               + (", reused" if row.get("reused") else ""))
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--trajectories", type=int, default=60)
@@ -141,7 +159,16 @@ def main() -> int:
                 r.raise_for_status()
                 job = _follow(client, r.headers["location"], args.timeout)
                 job["_request_to_done_s"] = time.monotonic() - t0
+                job["_evaluations"] = _evaluations(client, job)
                 runs[label] = job
+                follow_up = (job.get("result") or {}).get("reference_job_id")
+                if label == "first request" and follow_up:
+                    # the produced version's reference set, built after the request; the later request waits
+                    # for it to finish so that it measures a request that only scores
+                    t1 = time.monotonic()
+                    built = _follow(client, f"/v1/jobs/{follow_up}", args.timeout)
+                    built["_request_to_done_s"] = time.monotonic() - t1
+                    runs["reference follow-up"] = built
     finally:
         stop_process_groups([proc], 60.0)
 
@@ -156,6 +183,10 @@ def main() -> int:
     rows.append({"phase": "run (s)", **{label: job["timings"]["run_s"] for label, job in runs.items()}})
     rows.append({"phase": "request → done (s)", **{label: round(job.get("_request_to_done_s", 0.0), 1) or None
                                                    for label, job in runs.items()}})
+    evaluations = {label: job.get("_evaluations", {}) for label, job in runs.items()}
+    for subject in ("before", "after"):
+        rows.append({"phase": f"evaluation {subject}", **{label: evaluations[label].get(subject)
+                                                         for label in runs}})
     errors = {label: eta_errors(job["_samples"]) for label, job in runs.items()}
     for share in ("25%", "50%", "75%"):
         rows.append({"phase": f"ETA error at {share}", **{label: errors[label][share] for label in runs}})
@@ -164,7 +195,9 @@ def main() -> int:
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "machine": platform.processor() or
         platform.machine(), "cores": os.cpu_count(), "args": vars(args),
         "jobs": {label: {"status": job["status"], "timings": job["timings"], "eta_errors": errors[label],
-                         "request_to_done_s": job.get("_request_to_done_s"),
+                         "request_to_done_s": job.get("_request_to_done_s"), "evaluations": evaluations[label],
+                         "reference_set": (job.get("result") or {}).get("reference_set")
+                         or ((job.get("result") or {}).get("verdict") or {}).get("reference_set"),
                          "result_keys": sorted((job.get("result") or {}).keys())} for label, job in runs.items()},
         "goals": {"first_request_s": 60, "later_request_s": 20, "eta_error": 0.3},
     })

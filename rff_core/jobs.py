@@ -1,4 +1,5 @@
-"""The two job functions the service's worker calls: train an agent, or make an agent forget trajectories.
+"""The job functions the service's worker calls: train an agent, make an agent forget trajectories, or build the
+membership audit's reference set of an existing model version (:func:`reference_set_job`).
 
 Each takes a frozen spec of plain paths and JSON-able values, reports :class:`JobProgress` through an optional
 callback, and returns a frozen output whose paths point at files it wrote under ``spec.out_dir``. Nothing here
@@ -20,8 +21,11 @@ knows about databases or queues; the worker turns the outputs into rows.
   built and saved there), the audit of D_f and a D_r sample against the held-out set before and after, and the
   verdict (``rff_core.audit.verdict``: the power control on the agent before, the equivalence rule on D_f
   after) in ``result["verdict"]["membership"]``;
-* optional evaluations (``spec.eval_episodes`` > 0) roll both agents out in the dataset's environment; the utility
-  gate on their per-episode (normalised where defined) returns is ``result["verdict"]["utility"]``.
+* optional evaluations (``spec.eval_episodes`` > 0) roll both agents out in the dataset's environment (seed 100,
+  ``eval_episodes`` per task; each reports its episodes, per-episode returns and a Student-t 95 % interval of the
+  mean); the agent *before* is not rolled out again when ``spec.evaluation_before`` is that same computation (an
+  earlier job's evaluation of the same weights: the previous request's "after"). The utility gate on their
+  per-episode (normalised where defined) returns is ``result["verdict"]["utility"]``.
 
 Audit reports name trajectories; ``spec.redact`` (e.g. a keyed hash) maps every trajectory ID appearing in the
 returned JSON, so a caller that must not keep raw IDs (the audit log) never receives them.
@@ -43,6 +47,7 @@ import dataclasses
 import json
 import math
 import shutil
+import statistics
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -64,10 +69,13 @@ __all__ = [
     "DEFAULT_AUDIT",
     "REFERENCE_DIR",
     "JobProgress",
+    "ReferenceJobOutput",
+    "ReferenceJobSpec",
     "TrainJobOutput",
     "TrainJobSpec",
     "UnlearnJobOutput",
     "UnlearnJobSpec",
+    "reference_set_job",
     "train_job",
     "unlearn_job",
 ]
@@ -92,6 +100,10 @@ DEFAULT_AUDIT: dict[str, Any] = {
 
 REFERENCE_DIR = "references"
 """Where :func:`train_job` saves the model version's reference set under its ``out_dir``."""
+
+_EVAL_SEED = 100
+"""Seed of every job evaluation (environment resets and the agent's sampling): the same weights evaluated by two
+jobs give the same numbers, so one job's "after" is the next job's "before"."""
 
 
 @dataclass(frozen=True)
@@ -144,11 +156,50 @@ def _suite_name(dataset: TrajectoryDataset) -> str | None:
         return None
 
 
+def _mean_ci95(values: Any) -> list[float] | None:
+    """Student-t 95 % interval of the mean of ``values`` (None for fewer than 2)."""
+    from scipy import stats
+
+    x = [float(v) for v in values or () if v is not None]
+    if len(x) < 2:
+        return None
+    mean = sum(x) / len(x)
+    half = float(stats.t.ppf(0.975, len(x) - 1)) * statistics.stdev(x) / math.sqrt(len(x))
+    return [mean - half, mean + half]
+
+
+def _evaluation_key(dataset: TrajectoryDataset, episodes: int, seed: int) -> dict[str, Any]:
+    """What makes two evaluations of the same weights the same computation: the suite, the episode count, the seed
+    of the rollouts and the agent's sampling, and the return range normalising multi-task scores (fitted on the
+    dataset, so it can change when trajectories leave it)."""
+    from rff_core.commands import task_return_range
+
+    suite = get_suite(dataset.env_id)
+    return_range = dataclasses.asdict(task_return_range(dataset)) if suite.multi_task else None
+    return {"suite": suite.name, "episodes": episodes, "seed": seed,
+            "return_range": json.loads(json.dumps(return_range)) if return_range is not None else None}
+
+
 def _evaluate(agent: Any, dataset: TrajectoryDataset, episodes: int, seed: int) -> dict[str, Any]:
+    """Seeded rollouts of ``agent``: the returns per episode, their mean and its 95 % interval (``episodes`` per
+    task, so ``len(episode_returns)`` is the sample size of the interval)."""
     from rff_core.commands import evaluate_agent
 
-    return {"suite": get_suite(dataset.env_id).name, "episodes": episodes,
-            **evaluate_agent(agent, dataset, episodes=episodes, generator_seed=seed, seed=seed)}
+    metrics = {**_evaluation_key(dataset, episodes, seed),
+               **evaluate_agent(agent, dataset, episodes=episodes, generator_seed=seed, seed=seed)}
+    metrics["ci95_mean_return"] = _mean_ci95(metrics.get("episode_returns"))
+    metrics["ci95_mean_normalized"] = _mean_ci95(metrics.get("episode_normalized"))
+    return metrics
+
+
+def _reusable(stored: Mapping[str, Any] | None, dataset: TrajectoryDataset, episodes: int,
+              seed: int) -> bool:
+    """Whether ``stored`` (an earlier evaluation of the same weights) is the evaluation :func:`_evaluate` would
+    compute now: the same key (:func:`_evaluation_key`) and per-episode returns present."""
+    if not stored or not stored.get("episode_returns"):
+        return False
+    key = _evaluation_key(dataset, episodes, seed)
+    return all(stored.get(k) == v for k, v in key.items())
 
 
 # ---------------------------------------------------------------------------------------------------- training
@@ -235,13 +286,70 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
     evaluation = None
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
-        evaluation = _evaluate(agent, dataset, spec.eval_episodes, seed=100)
+        evaluation = _evaluate(agent, dataset, spec.eval_episodes, seed=_EVAL_SEED)
     checkpoint = run_dir / CHECKPOINT_DIR
     report("evaluating", 1.0, "done")
     return TrainJobOutput(checkpoint_dir=checkpoint, config=agent.config.to_dict(),
                           holdout_ids=tuple(split.holdout.ids), evaluation=evaluation, gradient_steps=result.steps,
                           wall_time_s=time.perf_counter() - start, reference_dir=reference_dir,
                           reference_seconds=reference_seconds)
+
+
+# ----------------------------------------------------------------------------------------------- reference set
+@dataclass(frozen=True)
+class ReferenceJobSpec:
+    """Build the membership audit's reference set for a model version that exists already (e.g. an unlearned one,
+    whose parent's set trained on data it no longer holds): the population is the version's whole dataset version,
+    the template the version's own agent (architecture and hyperparameters; its weights are not used)."""
+
+    checkpoint_dir: Path
+    dataset_dir: Path
+    out_dir: Path
+    references: Mapping[str, Any]
+    """``ReferenceConfig`` fields, e.g. ``{"count": 8, "steps": 1000}`` (as :attr:`TrainJobSpec.references`)."""
+    device: str = "auto"
+    threads: int = 0
+
+
+@dataclass(frozen=True)
+class ReferenceJobOutput:
+    reference_dir: Path
+    fingerprint: str
+    count: int
+    steps: int
+    population_size: int
+    train_seconds: float
+    score_seconds: float
+    wall_time_s: float
+
+
+def reference_set_job(spec: ReferenceJobSpec, progress: ProgressFn | None = None) -> ReferenceJobOutput:
+    """Train the reference agents from scratch on their halves of the dataset and save the set under
+    ``spec.out_dir/references`` (replacing what a crashed attempt left there)."""
+    from rff_core.audit.membership import ReferenceSet
+    from rff_core.audit.membership import reference_config as make_reference_config
+
+    _threads(spec.threads)
+    start = time.perf_counter()
+    config = make_reference_config(**dict(spec.references))  # validates before any work
+    report = _Progress(progress, {"loading": 1, "references": 99})
+    report("loading")
+    dataset = TrajectoryDataset.load(spec.dataset_dir)
+    agent, _, _ = load_agent(spec.checkpoint_dir, device=resolve_device(spec.device))
+    total = config.count * config.steps
+
+    def step(k: int, done: int) -> None:
+        if done % max(1, config.steps // 20) == 0:
+            report("references", (k * config.steps + done) / total, f"reference {k + 1}/{config.count}")
+
+    report("references", 0.0, f"reference 1/{config.count}")
+    references = ReferenceSet.build(agent, dataset, config, progress=step)
+    path = references.save(Path(spec.out_dir) / REFERENCE_DIR, overwrite=True)
+    report("references", 1.0, "done")
+    return ReferenceJobOutput(reference_dir=path, fingerprint=references.fingerprint, count=config.count,
+                              steps=config.steps, population_size=len(references.population),
+                              train_seconds=references.train_seconds, score_seconds=references.score_seconds,
+                              wall_time_s=time.perf_counter() - start)
 
 
 # -------------------------------------------------------------------------------------------------- unlearning
@@ -263,6 +371,10 @@ class UnlearnJobSpec:
     threads: int = 0
     redact: Callable[[str], str] | None = None
     """Maps trajectory IDs in the returned JSON (reports, result record); None keeps them."""
+    evaluation_before: Mapping[str, Any] | None = None
+    """An earlier evaluation of the checkpoint's weights (e.g. the "after" of the job that produced them). Used as
+    the "before" evaluation instead of rolling the agent out again when it is the same computation (same suite,
+    episodes, seed and return range: ``_reusable``); its keys are kept, with ``"reused": True`` added."""
 
 
 @dataclass(frozen=True)
@@ -506,8 +618,16 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
     evaluations: list[dict[str, Any]] = []
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
-        for subject, agent in (("before", agent_before), ("after", agent_after)):
-            evaluations.append({"subject": subject, "metrics": _evaluate(agent, dataset, spec.eval_episodes, 100)})
+        if _reusable(spec.evaluation_before, dataset, spec.eval_episodes, _EVAL_SEED):
+            assert spec.evaluation_before is not None
+            evaluations.append({"subject": "before", "metrics": {**dict(spec.evaluation_before), "reused": True}})
+        else:
+            report("evaluating", 0.0, "rolling out the agent before")
+            evaluations.append({"subject": "before",
+                                "metrics": _evaluate(agent_before, dataset, spec.eval_episodes, _EVAL_SEED)})
+        report("evaluating", 0.5, "rolling out the agent after")
+        evaluations.append({"subject": "after",
+                            "metrics": _evaluate(agent_after, dataset, spec.eval_episodes, _EVAL_SEED)})
         result.setdefault("verdict", {})["utility"] = _utility(evaluations, options)
 
     report("writing")

@@ -22,7 +22,8 @@ __all__ = ["CERTIFICATE_FORMAT", "auditor_summary", "body_sha256", "evaluation_s
 
 CERTIFICATE_FORMAT = "rff-deletion-certificate/1"
 
-_EVAL_KEYS = ("suite", "episodes", "mean_return", "std_return", "mean_normalized")
+_EVAL_KEYS = ("suite", "episodes", "mean_return", "std_return", "mean_normalized", "ci95_mean_return",
+              "ci95_mean_normalized", "reused", "evaluated_by_job_id")
 
 
 def normalise(value: Any) -> Any:

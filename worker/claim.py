@@ -15,9 +15,12 @@ In order, under row locks (the model row first, then the job rows: the order eve
    (``merged_into_job_id``); one computation over the union of their forget IDs serves them all;
 5. lease: ``running``, owner, expiry, ``attempts += 1``, ``job.started`` / ``job.merged`` audit events.
 
-A job whose request names no trajectory the model's data still holds (another job already removed them) is
-completed right here without computation; a job that cannot run (no model version, purged training data, bad
-config) fails here with a problem. Either way nothing is leased.
+An unlearning job whose base version's reference set is still being built by its follow-up (a ``references`` job,
+:mod:`worker.references`) is deferred like one behind a busy model: it waits for the set instead of building
+it again. A ``references`` job whose version already has its set, or no longer needs one (superseded, purged),
+ends here without work. A job whose request names no trajectory the model's data still holds (another job
+already removed them) is completed right here without computation; a job that cannot run (no model version,
+purged training data, bad config) fails here with a problem. Either way nothing is leased.
 """
 
 from __future__ import annotations
@@ -64,6 +67,8 @@ log = logging.getLogger(__name__)
 
 UNLEARN = "unlearn"
 TRAIN = "train"
+REFERENCES = "references"
+"""The follow-up that builds an unlearned version's reference set (:mod:`worker.references`)."""
 
 
 @dataclass(frozen=True)
@@ -163,8 +168,10 @@ def claim_job(settings: Settings, job_id: str, owner: str, *, now: datetime | No
             return _claim_unlearn(session, settings, job, owner, now)
         if job.kind == TRAIN:
             return _claim_train(session, settings, job, owner, now)
+        if job.kind == REFERENCES:
+            return _claim_references(session, settings, job, owner, now)
         fail_in_session(session, job, problem("unknown-job-kind", f"job kind {job.kind!r} is not one of: "
-                                                                  f"{UNLEARN}, {TRAIN}"), now)
+                                                                  f"{UNLEARN}, {TRAIN}, {REFERENCES}"), now)
         return Claim("failed", job_id, "unknown kind")
 
 
@@ -232,6 +239,15 @@ def _claim_unlearn(session: Session, settings: Settings, job: Job, owner: str, n
             "longer exists, so this model cannot be unlearned — retrain it on the current dataset version"), now)
         return Claim("failed", job.id, "training data purged")
 
+    from worker.references import waiting_for  # references imports claim: import here, not at the top
+
+    follow_up = waiting_for(session, settings, job, base)
+    if follow_up is not None:
+        # the base's reference set is being built right now by its follow-up: wait for it rather than build it
+        # again inside this job (worker.references, "A request that arrives before the follow-up finished")
+        job.enqueued_at = now
+        return Claim("defer", job.id, f"waiting for job {follow_up} to build the reference set of model version "
+                                      f"{base.id}", retry_in_s=defer_delay_s(settings))
     erased_but_trained = _erased_members(session, job, dv)
     if erased_but_trained:
         # The model was trained on trajectories whose rows another job already purged (raw IDs gone): this run
@@ -282,6 +298,24 @@ def _claim_train(session: Session, settings: Settings, job: Job, owner: str, now
     plan = RunPlan(job_id=job.id, tenant_id=job.tenant_id, kind=TRAIN, method=job.method,
                    config=dict(job.config or {}), owner=owner, attempt=job.attempts, group=(job.id,),
                    model_id=job.model_id, dataset_version=dv)  # type: ignore[arg-type]
+    return Claim("run", job.id, "claimed", plan=plan)
+
+
+def _claim_references(session: Session, settings: Settings, job: Job, owner: str, now: datetime) -> Claim:
+    from worker.references import finish_obsolete, obsolete_reason
+
+    version = session.get(ModelVersion, job.base_version_id) if job.base_version_id else None
+    obsolete = obsolete_reason(session, version)
+    if obsolete is not None:
+        finish_obsolete(session, job, obsolete[1], now, status=obsolete[0])
+        return Claim("completed", job.id, obsolete[1])
+    assert version is not None and version.dataset_version_id is not None
+    dv = session.get(DatasetVersion, version.dataset_version_id)
+    assert dv is not None
+    _lease_group(session, settings, [job], owner, now, base_version_id=version.id, dataset_version_id=dv.id)
+    plan = RunPlan(job_id=job.id, tenant_id=job.tenant_id, kind=REFERENCES, method=job.method,
+                   config=dict(job.config or {}), owner=owner, attempt=job.attempts, group=(job.id,),
+                   model_id=job.model_id, dataset_version=dv, base_version=version)  # type: ignore[arg-type]
     return Claim("run", job.id, "claimed", plan=plan)
 
 

@@ -9,7 +9,8 @@ version writes nothing either, :class:`BaseSuperseded`):
    them; :class:`~service.lineage.LineMoved` when the line dropped something the model still holds);
 2. the new model version (``register_model_version``: parent = base, method, resolved config, weights SHA-256;
    aliases that pointed at the base move to it) — registered *before* the purge, so blobs it shares with the
-   purged versions are seen as still in use;
+   purged versions are seen as still in use; with it the follow-up job that builds its reference set
+   (:mod:`worker.references`, sent after the commit), and the open follow-ups of the versions it supersedes end;
 3. the purge, once per deletion request of the run (``purge_trajectories``): trajectory rows marked deleted
    (raw ID nulled), the bundles of the older dataset versions and of the model versions trained on the data
    (the base and its ancestors on this dataset) emptied; it returns the blob digests to delete;
@@ -105,6 +106,8 @@ class Written:
     output_dataset_version_id: str | None
     certificate_ids: tuple[str, ...]
     doomed_blobs: tuple[str, ...]
+    followups: tuple[str, ...] = ()
+    """Jobs this transaction created, to send after the commit (the new version's reference set)."""
 
 
 def _locked_run(session: Session, plan: RunPlan) -> list[Job]:
@@ -290,6 +293,13 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
                                    method=output.method, config=normalise(config),
                                    holdout_ids=plan.holdout_ids, job_id=primary.id, actor=actor,
                                    written=written)
+    # the new version's reference set: a follow-up job (worker.references); the open follow-ups of the versions
+    # superseded here end first, so that no pending job keeps their data from the purge
+    from worker.references import create_reference_job, supersede_reference_jobs
+
+    supersede_reference_jobs(session, [base.id, *(m.id for m in superseded)], by_job_id=primary.id, now=now)
+    followup = create_reference_job(session, settings, version=after, dataset_version=dv_after, created_by=primary,
+                                    now=now)
     holding = list(session.execute(select(DatasetVersion).where(
         DatasetVersion.dataset_id == dataset.id, DatasetVersion.version < dv_after.version,
         DatasetVersion.bundle.is_not(None)).order_by(DatasetVersion.version)).scalars())
@@ -354,11 +364,12 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
             "weights_sha256_after": output.weights_sha256_after,
             "gradient_steps": result.get("gradient_steps"), "unlearning_skipped": unlearning["skipped"],
             "wall_time_s": output.wall_time_s, "phases": phases, "blobs_purged": len(doomed),
-            "verdict": verdict,
+            "verdict": verdict, "reference_job_id": followup.id if followup is not None else None,
         }, after.id)
     schedule_blob_deletions(session, sorted(doomed), job_id=primary.id)
     session.flush()
-    return Written(after.id, dv_after.id, tuple(certificate_ids), tuple(sorted(doomed)))
+    return Written(after.id, dv_after.id, tuple(certificate_ids), tuple(sorted(doomed)),
+                   (followup.id,) if followup is not None else ())
 
 
 def write_train_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,

@@ -6,8 +6,11 @@
       │ run
       ├─ Heartbeat thread renews the lease every lease_s / 3
       ├─ materialise the base checkpoint and the dataset version into temporary directories
-      ├─ rff_core.jobs.unlearn_job / train_job, with a ProgressRecorder writing phase / progress / ETA
-      ├─ success → results.write_*_results (ONE transaction), then the purged blobs it recorded are deleted
+      ├─ rff_core.jobs.unlearn_job / train_job / reference_set_job, with a ProgressRecorder writing phase /
+      │  progress / ETA
+      ├─ success → results.write_*_results / references.write_reference_results (ONE transaction), then the
+      │  purged blobs it recorded are deleted; the jobs it created (an unlearned version's reference-set
+      │  follow-up) or that wait for it (:mod:`worker.references`) are sent (``Outcome.send``)
       ├─ exception → results.fail_run: job failed with a problem, ``job.failed``, nothing else
       └─ lease lost → nothing written (the new holder decides)
 
@@ -39,17 +42,21 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy import select
+
 from service.db import session_scope
 from service.lineage import LineMoved, drain_blob_deletions, materialize_dataset_version, materialize_model_version
+from service.models import Evaluation
 from service.reference_sets import materialize_reference_set
 from service.security import trajectory_key
 from service.settings import Settings
 from service.storage import ArtifactStore
-from worker.claim import TRAIN, Claim, RunPlan, claim_job
+from worker.claim import REFERENCES, TRAIN, Claim, RunPlan, claim_job
 from worker.eta import PhaseTimings, load_phase_timings
 from worker.lease import Heartbeat, LeaseLost, make_owner
 from worker.problems import problem_for_exception
 from worker.progress import ProgressRecorder
+from worker.references import write_reference_results
 from worker.results import (
     BaseSuperseded,
     Written,
@@ -76,6 +83,8 @@ class Outcome:
     retry_in_s: float | None = None
     output_version_id: str | None = None
     merged: tuple[str, ...] = ()
+    send: tuple[str, ...] = ()
+    """Jobs to send now: the follow-ups the result created, or the jobs waiting for the set a follow-up built."""
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -116,6 +125,13 @@ def run_claimed(settings: Settings, plan: RunPlan) -> Outcome:
     try:
         with _work_dir(store, job_id) as work:
             recorder.phase("materializing", 0.0)
+            if plan.kind == REFERENCES:
+                references = _compute_references(settings, store, plan, work, recorder)
+                recorder.phase("writing-results", 0.98)
+                heartbeat.stop()
+                done = write_reference_results(settings, store, plan, references, recorder.history)
+                return Outcome("succeeded" if done.action == "stored" else "completed", job_id, done.reason,
+                               output_version_id=done.version_id, send=done.wake)
             if plan.kind == TRAIN:
                 options = train_options(plan.config)
                 output = _compute_train(settings, store, plan, options, work, recorder)
@@ -175,7 +191,7 @@ def _pause_after_commit() -> None:
 
 def _succeeded(plan: RunPlan, written: Written) -> Outcome:
     return Outcome("succeeded", plan.job_id, "results written", output_version_id=written.output_version_id,
-                   merged=plan.group[1:])
+                   merged=plan.group[1:], send=written.followups)
 
 
 def _compute_unlearn(settings: Settings, store: ArtifactStore, plan: RunPlan, work: Path,
@@ -205,8 +221,38 @@ def _compute_unlearn(settings: Settings, store: ArtifactStore, plan: RunPlan, wo
                               holdout_ids=plan.holdout_ids, method=plan.method, method_config=options.method_config,
                               out_dir=work / "out", seed=options.seed, device=settings.device, audit=options.audit,
                               audit_overrides=audit_overrides, eval_episodes=options.eval_episodes,
-                              threads=settings.worker_threads, redact=redact)
+                              threads=settings.worker_threads, redact=redact,
+                              evaluation_before=_stored_evaluation(settings, plan, options.eval_episodes))
         return unlearn_job(spec, progress=recorder)
+
+
+def _stored_evaluation(settings: Settings, plan: RunPlan, episodes: int) -> dict[str, Any] | None:
+    """The newest stored evaluation of the run's base version with ``episodes`` episodes — typically the "after"
+    of the job that produced it — as a candidate for this run's "before" (rff_core reuses it only when it is the
+    same computation, ``UnlearnJobSpec.evaluation_before``), naming the job that rolled it out."""
+    if episodes <= 0 or plan.base_version is None:
+        return None
+    with session_scope(settings) as session:
+        rows = session.execute(select(Evaluation.metrics, Evaluation.job_id).where(
+            Evaluation.model_version_id == plan.base_version.id, Evaluation.tenant_id == plan.tenant_id)
+            .order_by(Evaluation.id.desc())).all()
+    for metrics, job_id in rows:
+        if (metrics or {}).get("episodes") == episodes:
+            return {"evaluated_by_job_id": job_id, **metrics}
+    return None
+
+
+def _compute_references(settings: Settings, store: ArtifactStore, plan: RunPlan, work: Path,
+                        recorder: ProgressRecorder) -> Any:
+    from rff_core.jobs import ReferenceJobSpec, reference_set_job  # torch: only here, in the child
+
+    assert plan.base_version is not None
+    with ExitStack() as stack:
+        checkpoint = stack.enter_context(materialize_model_version(store, plan.base_version))
+        data = stack.enter_context(materialize_dataset_version(store, plan.dataset_version))
+        spec = ReferenceJobSpec(checkpoint_dir=checkpoint, dataset_dir=data, out_dir=work / "out",
+                                references=dict(plan.config), device=settings.device, threads=settings.worker_threads)
+        return reference_set_job(spec, progress=recorder)
 
 
 def _compute_train(settings: Settings, store: ArtifactStore, plan: RunPlan, options: Any, work: Path,

@@ -1,7 +1,8 @@
 """The two Celery tasks, thin on purpose: each takes IDs only and hands over to a plain function.
 
 * ``rff.run_job(job_id)`` → :func:`worker.runner.run_job`; a job deferred because its model is busy (or handed
-  back to rebase) is re-sent here with a countdown — the job row, not the message, carries the state.
+  back to rebase) is re-sent here with a countdown — the job row, not the message, carries the state; the jobs a
+  run asks to send (``Outcome.send``: a follow-up it created, jobs waiting for it) are sent at once.
 * ``rff.sweep()`` → :func:`worker.sweeper.sweep`.
 
 The job modules are imported inside the task bodies: importing them pulls in torch, which must happen in the
@@ -33,6 +34,11 @@ def run_job(self: Task, job_id: str) -> dict[str, Any]:
     if outcome.action in ("defer", "requeued"):
         for job in (outcome.job_id, *(outcome.merged if outcome.action == "requeued" else ())):
             self.apply_async(args=[job], countdown=outcome.retry_in_s or 0.0, queue=settings.long_queue)
+    for job in outcome.send:
+        try:
+            self.apply_async(args=[job], queue=settings.long_queue)
+        except Exception:  # committed and pending: the sweeper re-sends it after enqueue_grace_s
+            log.exception("could not send job %s; the sweeper will", job)
     return outcome.as_dict()
 
 

@@ -1,4 +1,4 @@
-"""rff_core.jobs: the worker's two entry points, on a tiny HalfCheetah-shaped dataset."""
+"""rff_core.jobs: the worker's entry points, on a tiny HalfCheetah-shaped dataset."""
 
 from __future__ import annotations
 
@@ -10,7 +10,16 @@ import pytest
 
 from rff_core.agents.checkpoint import load_agent, weights_sha256
 from rff_core.data import Episode, TrajectoryDataset
-from rff_core.jobs import JobProgress, TrainJobSpec, UnlearnJobSpec, train_job, unlearn_job
+from rff_core.jobs import (
+    JobProgress,
+    ReferenceJobSpec,
+    TrainJobSpec,
+    UnlearnJobSpec,
+    _reusable,
+    reference_set_job,
+    train_job,
+    unlearn_job,
+)
 
 TINY_AGENT = {"hidden_dim": 16, "batch_size": 16, "ema_start_step": 0, "ema_every": 1}
 TINY_RFF = {"steps": 4, "fisher_batches": 1, "fisher_batch_size": 16, "tau_batches": 1, "td_warmup_steps": 2}
@@ -105,3 +114,54 @@ def test_bad_inputs_fail_before_any_work(trained, tmp_path: Path) -> None:
                                    audit_overrides={"trajauditor_pairing": "mine"},
                                    **{**base, "out_dir": tmp_path / "p"}))
     assert not (tmp_path / "p").exists()
+
+
+def test_reference_set_job_builds_the_set_a_later_unlearn_job_only_loads(trained, tmp_path: Path) -> None:
+    data_dir, checkpoint, holdout = trained
+    events: list[JobProgress] = []
+    built = reference_set_job(ReferenceJobSpec(checkpoint_dir=checkpoint, dataset_dir=data_dir, out_dir=tmp_path / "r",
+                                               references={"count": 4, "steps": 2}, device="cpu"), events.append)
+    assert built.count == 4 and built.steps == 2 and built.population_size == 10  # the whole dataset version
+    assert (built.reference_dir / "referenceset.json").is_file()
+    assert [e.fraction for e in events] == sorted(e.fraction for e in events) and events[-1].fraction == 1.0
+    assert {"loading", "references"} == {e.phase for e in events}
+    out = unlearn_job(UnlearnJobSpec(
+        checkpoint_dir=checkpoint, dataset_dir=data_dir, forget_ids=("driver-2",), holdout_ids=holdout, method="rff",
+        method_config=TINY_RFF, out_dir=tmp_path / "u", device="cpu",
+        audit_overrides={**TINY_AUDIT, "membership": True, "reference_count": 4, "reference_steps": 2,
+                         "reference_dir": str(built.reference_dir)}))
+    reference_set = out.result["verdict"]["reference_set"]
+    assert reference_set["built_in_this_job"] is False and reference_set["fingerprint"] == built.fingerprint
+    with pytest.raises(ValueError, match="reference count must be >= 4"):
+        reference_set_job(ReferenceJobSpec(checkpoint_dir=checkpoint, dataset_dir=data_dir, out_dir=tmp_path / "x",
+                                           references={"count": 2, "steps": 2}, device="cpu"))
+
+
+def test_the_before_evaluation_reuses_an_earlier_one_of_the_same_weights_only_when_it_is_the_same(
+        trained, tmp_path: Path) -> None:
+    data_dir, checkpoint, holdout = trained
+    common = {"dataset_dir": data_dir, "holdout_ids": holdout, "method": "rff", "method_config": TINY_RFF,
+              "device": "cpu", "audit": False, "eval_episodes": 2}
+    first = unlearn_job(UnlearnJobSpec(checkpoint_dir=checkpoint, forget_ids=("driver-2",), out_dir=tmp_path / "a",
+                                       **common))
+    after = {e["subject"]: e["metrics"] for e in first.evaluations}["after"]
+    assert after["episodes"] == 2 and after["seed"] == 100 and len(after["episode_returns"]) == 2
+    low, high = after["ci95_mean_return"]  # the Student-t interval of the mean over the episodes
+    assert low <= after["mean_return"] <= high and low < high
+    # the next job on the version the first produced: its "before" is the first job's "after", not rolled out again
+    reused = unlearn_job(UnlearnJobSpec(checkpoint_dir=first.checkpoint_dir, forget_ids=("driver-3",),
+                                        out_dir=tmp_path / "b", evaluation_before=after, dataset_dir=data_dir,
+                                        **{k: v for k, v in common.items() if k != "dataset_dir"}))
+    before = {e["subject"]: e["metrics"] for e in reused.evaluations}["before"]
+    assert before == {**after, "reused": True}
+    # rolled out afresh it gives the same numbers (same weights, same seeds): the reuse changes nothing but time
+    fresh = unlearn_job(UnlearnJobSpec(checkpoint_dir=first.checkpoint_dir, forget_ids=("driver-3",),
+                                       out_dir=tmp_path / "c", **common))
+    rolled = {e["subject"]: e["metrics"] for e in fresh.evaluations}["before"]
+    assert "reused" not in rolled and rolled["episode_returns"] == pytest.approx(after["episode_returns"], rel=1e-5)
+    # another episode count or seed is another computation: not reused (decided before any rollout)
+    dataset = TrajectoryDataset.load(data_dir)
+    assert _reusable(after, dataset, 2, 100)
+    for stale in ({**after, "episodes": 3}, {**after, "seed": 7}, {k: v for k, v in after.items() if k != "seed"},
+                  {**after, "episode_returns": []}, None):
+        assert not _reusable(stale, dataset, 2, 100)

@@ -4,6 +4,11 @@ The job row is the system of record (never Celery's result backend). A pending j
 change is one conditional ``UPDATE … WHERE status = 'pending'``, so it cannot race a worker that is claiming
 the job at the same moment (the worker's claim is conditional the same way; exactly one wins). A job that is
 already running or finished answers 409.
+
+Kinds: ``train``, ``unlearn`` (a deletion request's job) and ``references`` — the follow-up an unlearning job
+enqueues when its result commits, which builds the new model version's membership-audit reference set
+(``base_version_id`` is that version; see ``worker.references``). Cancelling a pending ``references`` job (operator
+scope) makes the next request on the version build the set itself.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ __all__ = ["router"]
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 StatusFilter = Literal["pending", "running", "succeeded", "failed", "cancelled"]
-KindFilter = Literal["unlearn", "train"]
+KindFilter = Literal["unlearn", "train", "references"]
 _POLL_AFTER_S = "5"
 
 
@@ -72,8 +77,9 @@ def list_jobs(
                responses=problems(401, 403, 404, 409))
 def cancel_job(job_id: str, principal: RequesterOrOperator, session: SessionDep) -> JobOut:
     job = get_owned(session, Job, job_id, principal.tenant_id, "job")
-    if job.kind == "train" and not principal.has("operator"):
-        raise ProblemError(403, "forbidden", "Cancelling a training job needs the 'operator' scope (or 'admin').",
+    if job.kind in ("train", "references") and not principal.has("operator"):
+        what = "a training job" if job.kind == "train" else "a reference-set job"
+        raise ProblemError(403, "forbidden", f"Cancelling {what} needs the 'operator' scope (or 'admin').",
                            required_scopes=["admin", "operator"])
     now = utcnow()
     changed = session.execute(update(Job).where(Job.id == job.id, Job.tenant_id == principal.tenant_id,
