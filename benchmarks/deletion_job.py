@@ -17,7 +17,8 @@ default audit and evaluation settings, then only HTTP, as a user would:
 Goals (the speed issue): first request ≤ 60 s, later request ≤ 20 s on 2 cores; ETA within 30 %. Prints the phase
 table, writes ``benchmarks/results/deletion_job.json``.
 
-    python benchmarks/deletion_job.py [--train-steps 2000] [--forget 2] [--eval-episodes N]
+    python benchmarks/deletion_job.py [--train-steps 2000] [--forget 2] [--eval-episodes N] [--reference-count K]
+        [--reference-steps S] [--threads T]
 """
 
 from __future__ import annotations
@@ -120,6 +121,12 @@ def main() -> int:
     parser.add_argument("--train-steps", type=int, default=2000)
     parser.add_argument("--forget", type=int, default=2, help="trajectories named by each deletion request")
     parser.add_argument("--eval-episodes", type=int, default=None, help="RFF_EVAL_EPISODES (default: the setting's)")
+    parser.add_argument("--reference-count", type=int, default=None,
+                        help="RFF_AUDIT_REFERENCE_COUNT (default: the setting's, 8)")
+    parser.add_argument("--reference-steps", type=int, default=None,
+                        help="RFF_AUDIT_REFERENCE_STEPS (default: the setting's, 1000)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="RFF_WORKER_THREADS (default: the setting's, torch's own choice)")
     parser.add_argument("--timeout", type=float, default=1800)
     args = parser.parse_args()
 
@@ -127,8 +134,10 @@ def main() -> int:
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("RFF_")}
     env.update({"RFF_DATA_DIR": str(work / "svc"), "RFF_ENV": "development", "RFF_DEVICE": "cpu"})
-    if args.eval_episodes is not None:
-        env["RFF_EVAL_EPISODES"] = str(args.eval_episodes)
+    for name, value in (("RFF_EVAL_EPISODES", args.eval_episodes), ("RFF_AUDIT_REFERENCE_COUNT", args.reference_count),
+                        ("RFF_AUDIT_REFERENCE_STEPS", args.reference_steps), ("RFF_WORKER_THREADS", args.threads)):
+        if value is not None:
+            env[name] = str(value)
     proc = subprocess.Popen([sys.executable, "-m", "service.serve", "serve", "--port", str(port)], cwd=ROOT,
                             env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rows, runs = [], {}

@@ -398,7 +398,9 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
     finally:
         engine.dispose()
     referenced = _bundle_digests(storage["db"])
-    assert all(j.status == "succeeded" for j in jobs), [(j.kind, j.status, j.error) for j in jobs]
+    # every job succeeded; a reference-set follow-up may instead have been superseded by the next request
+    assert all(j.status == "succeeded" or (j.kind == "references" and j.phase == "superseded") for j in jobs), [
+        (j.kind, j.status, j.error) for j in jobs]
     host_of = {j.id: (j.lease_owner or "").split(":")[0] for j in jobs}
     by_kind: dict[str, dict[str, int]] = {}
     for j in jobs:

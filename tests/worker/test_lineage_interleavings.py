@@ -157,17 +157,25 @@ class World:
         return self.client.post("/v1/deletion-requests", json=body, headers=self.headers)
 
     def run_pending(self) -> None:
-        """Run every pending job to the end, oldest first, as the worker would; none may fail."""
+        """Run every pending job to the end, oldest first, as the worker would; none may fail. A job that defers
+        (it waits for its base version's reference-set follow-up) is retried after the others ran."""
+        deferred: set[str] = set()
         while True:
             with session_scope(self.settings) as s:
                 job = s.execute(select(Job).where(Job.tenant_id == self.tenant_id, Job.status == JobStatus.PENDING,
-                                                  Job.merged_into_job_id.is_(None))
+                                                  Job.merged_into_job_id.is_(None),
+                                                  Job.id.not_in(list(deferred) or [""]))
                                 .order_by(Job.created_at, Job.id).limit(1)).scalar_one_or_none()
                 job_id = None if job is None else job.id
             if job_id is None:
+                assert not deferred, f"jobs still waiting with nothing left to run: {deferred}"
                 break
             outcome = run_job(self.settings, job_id)
+            if outcome.action == "defer":
+                deferred.add(job_id)
+                continue
             assert outcome.action in ("succeeded", "completed"), outcome
+            deferred.clear()
         with session_scope(self.settings) as s:
             failed = s.execute(select(Job.id, Job.error).where(Job.tenant_id == self.tenant_id,
                                                                Job.status == JobStatus.FAILED)).all()

@@ -128,6 +128,10 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
         assert {"loading", "unlearning", "auditing", "writing"} <= set(phases)
         assert job.progress == 1.0 and job.phase == "completed" and job.attempts == 1
         assert job.base_version_id == v1.id and job.dataset_version_id == seeded.dataset_version_id
+        # the result enqueued the new version's reference-set follow-up, which the worker runs next
+        follow_up = wait_finished(settings, job.result["reference_job_id"], worker, timeout=120)
+        assert follow_up.kind == "references" and follow_up.status == "succeeded", (follow_up.error,
+                                                                                    worker.log_tail())
 
         store = ArtifactStore(settings.resolved_artifact_root)
         forget_keys = sorted(trajectory_key(settings.secret_key, seeded.dataset_id, i) for i in FORGET)
@@ -154,7 +158,7 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             dv1 = s.get(DatasetVersion, seeded.dataset_version_id)
             assert dv1.bundle is None and dv1.purged_at is not None
             assert s.get(ModelVersion, v1.id).bundle == {}
-            live_blobs = set(dv2.bundle.values()) | set(v2.bundle.values())
+            live_blobs = set(dv2.bundle.values()) | set(v2.bundle.values()) | set(v2.reference_bundle.values())
             purged_blobs = (old_dataset_blobs | old_model_blobs) - live_blobs
             # deleted right after the commit, by the same delivery (which may still be at it)
             assert purged_blobs and wait_for(lambda: not purged_blobs & store_blobs(settings), timeout=30,
@@ -176,7 +180,9 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert verdict["membership"]["verdict"] in {"forgotten", "over_forgotten", "not_forgotten",
                                                         "inconclusive"}
             assert verdict["membership"]["power"]["passed"] or verdict["membership"]["verdict"] == "inconclusive"
-            assert s.get(ModelVersion, v1.id).reference_bundle is None and v2.reference_bundle is None
+            # version 2's own set is the follow-up's, on the data without the forgotten trajectories
+            assert s.get(ModelVersion, v1.id).reference_bundle is None
+            assert v2.reference_bundle and follow_up.output_version_id == v2.id
             assert {r.model_version_id for r in reports if r.subject == "before"} == {v1.id}
             assert "traj-01" not in json.dumps([r.report for r in reports])  # reports carry keyed hashes only
             evaluations = s.execute(select(Evaluation).where(Evaluation.job_id == job_id)).scalars().all()

@@ -25,12 +25,13 @@ from worker_harness import (
     tiny_dataset,
     unlearn_config,
     wait_finished,
+    wait_for,
     worker_settings,
 )
 
 from service.api.common import job_out
 from service.db import session_scope
-from service.lineage import materialize_dataset_version, materialize_model_version
+from service.lineage import materialize_dataset_version, materialize_model_version, referenced_blobs
 from service.models import AuditEvent, DatasetVersion, Evaluation, Job, JobStatus, ModelVersion, utcnow
 from service.queue import enqueue_job
 from service.storage import ArtifactStore
@@ -127,9 +128,13 @@ def test_the_follow_up_builds_the_new_versions_set_and_the_next_request_only_sco
         cert_evaluations = {e["subject"]: e for e in _certificate(settings, second_id)}  # the certificate says so
         assert cert_evaluations["before"]["reused"] is True and cert_evaluations["before"]["episodes"] == 1
         # the purge took version 2's set with its weights (its agents trained on traj-02); version 3 gets its own
-        assert _version(settings, v2).reference_bundle is None and not set(stored.values()) & store_blobs(settings)
         [third] = _follow_ups(settings, second.output_version_id)
         assert wait_finished(settings, third.id, worker, timeout=120).status == "succeeded"
+        assert _version(settings, v2).reference_bundle is None
+        with session_scope(settings) as s:
+            gone = set(stored.values()) - referenced_blobs(s)  # (a file of equal content may live on in v3's set)
+        assert gone and wait_for(lambda: not gone & store_blobs(settings), timeout=30,
+                                 what="version 2's reference set to leave the store", on_timeout=worker.log_tail)
     finally:
         worker.stop()
 
