@@ -31,7 +31,8 @@ CERTIFICATE_FORMAT = "rff-deletion-certificate/2"
 """/2: the body is hashed as RFC 8785 JSON and the audit event commits to that hash (/1: Python's sorted JSON,
 and the body named the event)."""
 
-_EVAL_KEYS = ("suite", "episodes", "mean_return", "std_return", "mean_normalized")
+_EVAL_KEYS = ("suite", "episodes", "mean_return", "std_return", "mean_normalized", "ci95_mean_return",
+              "ci95_mean_normalized", "reused", "evaluated_by_job_id")
 
 
 def normalise(value: Any) -> Any:

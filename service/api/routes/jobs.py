@@ -10,6 +10,11 @@ gate held (:mod:`service.attention`): ``{"action": "accept"}`` or ``{"action": "
 "method_config": {...}}``; 202 with ``Location`` of the job that carries on (the accepted run's primary job, or the
 first new job of a retry); 409 when the job waits for no decision or the decision can no longer be applied; 422 on
 a body that does not fit the action. Each decision is an audit event (``job.decision``) naming the key.
+
+Kinds: ``train``, ``unlearn`` (a deletion request's job) and ``references`` — the follow-up an unlearning job
+enqueues when its result commits, which builds the new model version's membership-audit reference set
+(``base_version_id`` is that version; see ``worker.references``). Cancelling a pending ``references`` job (operator
+scope) makes the next request on the version build the set itself.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ log = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 StatusFilter = Literal["pending", "running", "succeeded", "failed", "cancelled", "needs_attention", "retried"]
-KindFilter = Literal["unlearn", "train"]
+KindFilter = Literal["unlearn", "train", "purge", "references"]
 
 
 def _has_certificate(session: Session, job: Job) -> bool:
@@ -84,8 +89,9 @@ def list_jobs(
                responses=problems(401, 403, 404, 409))
 def cancel_job(job_id: str, principal: RequesterOrOperator, session: SessionDep) -> JobOut:
     job = get_owned(session, Job, job_id, principal.tenant_id, "job")
-    if job.kind == "train" and not principal.has("operator"):
-        raise ProblemError(403, "forbidden", "Cancelling a training job needs the 'operator' scope (or 'admin').",
+    if job.kind in ("train", "references") and not principal.has("operator"):
+        what = "a training job" if job.kind == "train" else "a reference-set job"
+        raise ProblemError(403, "forbidden", f"Cancelling {what} needs the 'operator' scope (or 'admin').",
                            required_scopes=["admin", "operator"])
     now = utcnow()
     # An accepted held run (phase "accepted") is pending only until the worker applies the decision: cancelling it
