@@ -254,6 +254,7 @@ def test_a_utility_loss_is_held_and_an_accept_makes_it_live(settings: Settings, 
 
     # The waiting request runs now, from the accepted version. It is gated too: its return is fine against its
     # base, but against the original's recorded evaluation (the first run's "before") it is a loss: held again.
+    _run_followups(settings)
     outcome = run_job(settings, waiting)
     assert outcome.action == "succeeded"
     later = job_row(settings, waiting)
@@ -314,6 +315,16 @@ def test_retry_discards_the_held_version_and_runs_another_config(settings: Setti
     assert certificate.job_id == new["id"] and "acceptance" not in certificate.body
 
 
+def _run_followups(settings: Settings) -> None:
+    """Build the reference sets the versions made live so far wait for (worker.references): a later request on a
+    version waits for its set, as in production, so the test runs the follow-ups first."""
+    with session_scope(settings) as s:
+        pending = list(s.execute(select(Job.id).where(Job.kind == "references", Job.status == "pending")
+                                 .order_by(Job.created_at)).scalars())
+    for job_id in pending:
+        assert run_job(settings, job_id).action in ("succeeded", "completed", "skip"), job_id
+
+
 def _record_original_evaluation(settings: Settings, seeded: Seeded, returns_: list[float]) -> None:
     """What a train job with eval_episodes records for the version it trains."""
     with session_scope(settings) as s:
@@ -340,6 +351,7 @@ def test_the_cumulative_gate_trips_when_each_step_passes(settings: Settings, ret
 
     returns.push([7.9, 8.0, 7.8], [7.7, 7.8, 7.6])  # 7.9 → 7.7: fine against the base, 7.7 < 0.9 × 10
     _, second = add_unlearn_job(settings, seeded, ["traj-04"])
+    _run_followups(settings)
     run_job(settings, second)
     held = job_row(settings, second)
     assert held.status == "needs_attention"
