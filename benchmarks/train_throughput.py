@@ -6,14 +6,23 @@ Measured in one process, on random data with HalfCheetah's dimensions (|S| = 17,
   description (anchors §1): separate ``nn.Sequential`` Q heads, ``nn.Mish``, the concatenated denoiser
   input, the time MLP run per sample, a backward pass that also computes the critic's weight gradients
   during the actor step, default (per-parameter) Adam and gradient clipping.
-* ``rff`` — :class:`rff_core.agents.DiffusionQL`, the same mathematics (tested for equality of function
-  in ``tests/core``) with batched twin heads, fused Mish, split first layers and fused Adam.
+* ``plain`` — :class:`rff_core.agents.DiffusionQL` with ``fused_update=False``: the same mathematics (tested
+  for equality of function in ``tests/core``) through autograd, with batched twin heads, fused Mish, split
+  first layers and fused Adam (what the ``rff`` row was before the fused step).
+* ``rff`` — :class:`rff_core.agents.DiffusionQL` as it trains (``fused_update=True``): the step's gradients
+  by the hand-written backward pass of :mod:`rff_core.agents.fused_step` over preallocated buffers, equal to
+  ``plain`` to float rounding (``tests/core/test_fused_step.py``).
 * ``matmul`` — plain ``torch.mm`` on the step's own GEMM shapes and counts (what a perfect implementation
   would spend), and ``mm256`` — one square 256³ ``torch.mm``, the best case at these widths.
 
 The step's FLOPs are counted analytically from the GEMMs (forward = 2·m·n·k, backward = 2 × forward for
 layers needing input and weight gradients), so "fraction of matmul rate" = (step FLOPs / step time) /
 (matmul FLOP/s). Output: a table on stdout and ``benchmarks/results/train_throughput.json``.
+
+Every implementation is timed in the same process, interleaved round by round, by wall clock and by this
+process's CPU time (``cpu ms/step``, ``cpu speedup``). On a machine shared with other work the CPU clock is
+the steadier of the two at one thread (time slices lost to other processes are not counted; at two threads it
+also counts OpenMP's spin-waiting). Compare only ratios within one run.
 
     python benchmarks/train_throughput.py [--steps 20] [--rounds 7] [--warmup 10] [--threads 1 2]
 """
@@ -25,6 +34,7 @@ import math
 import platform
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -151,18 +161,19 @@ def step_flops() -> float:
     return sum(2.0 * m * k * n * mult for m, k, n, mult in _gemms())
 
 
-def square_matmul_rate(size: int = HIDDEN, repeats: int = 200) -> float:
+def square_matmul_rate(size: int = HIDDEN, repeats: int = 200, clock: Callable[[], float] = time.perf_counter
+                       ) -> float:
     """FLOP/s of one square ``size``³ ``torch.mm``, the best case for this CPU at these widths."""
     a, b = torch.randn(size, size), torch.randn(size, size)
     for _ in range(10):
         torch.mm(a, b)
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(repeats):
         torch.mm(a, b)
-    return 2.0 * size**3 * repeats / (time.perf_counter() - t0)
+    return 2.0 * size**3 * repeats / (clock() - t0)
 
 
-def matmul_rate(repeats: int = 20) -> float:
+def matmul_rate(repeats: int = 20, clock: Callable[[], float] = time.perf_counter) -> float:
     """FLOP/s of plain ``torch.mm`` running exactly the step's GEMMs (shapes and multiplicities)."""
     gemms = _gemms()
     mats = [(torch.randn(m, k), torch.randn(k, n), max(1, round(mult))) for m, k, n, mult in gemms]
@@ -171,11 +182,11 @@ def matmul_rate(repeats: int = 20) -> float:
         torch.mm(a, b)
     best = math.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         for a, b, count in mats:
             for _ in range(count):
                 torch.mm(a, b)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return flops / best
 
 
@@ -190,8 +201,9 @@ def _batch(gen: torch.Generator) -> TransitionBatch:
     )
 
 
-def time_rounds(updates: dict[str, object], steps: int, warmup: int, rounds: int) -> dict[str, float]:
-    """Median seconds per step of each implementation over ``rounds`` interleaved rounds.
+def time_rounds(updates: dict[str, object], steps: int, warmup: int, rounds: int
+                ) -> tuple[dict[str, float], dict[str, float]]:
+    """Median wall-clock and CPU seconds per step of each implementation over ``rounds`` interleaved rounds.
 
     Interleaving (A, B, A, B, …) and taking medians keeps a burst of load from another process on this
     shared machine from landing on one implementation only.
@@ -201,14 +213,17 @@ def time_rounds(updates: dict[str, object], steps: int, warmup: int, rounds: int
     for update in updates.values():
         for i in range(warmup):
             update(batches[i % 8])  # type: ignore[operator]
-    samples: dict[str, list[float]] = {name: [] for name in updates}
+    wall: dict[str, list[float]] = {name: [] for name in updates}
+    cpu: dict[str, list[float]] = {name: [] for name in updates}
     for _ in range(rounds):
         for name, update in updates.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for i in range(steps):
                 update(batches[i % 8])  # type: ignore[operator]
-            samples[name].append((time.perf_counter() - t0) / steps)
-    return {name: statistics.median(values) for name, values in samples.items()}
+            wall[name].append((time.perf_counter() - t0) / steps)
+            cpu[name].append((time.process_time() - c0) / steps)
+    return ({name: statistics.median(v) for name, v in wall.items()},
+            {name: statistics.median(v) for name, v in cpu.items()})
 
 
 def main() -> None:
@@ -226,20 +241,23 @@ def main() -> None:
         torch.set_num_threads(threads)
         rate = matmul_rate()
         square = square_matmul_rate()
-        reference = ReferenceStep()
-        agent = DiffusionQL(
-            DiffusionQLConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, normalize_observations=False),
-            device="cpu",
-        )
-        medians = time_rounds({"reference": reference.update, "rff": agent.update}, args.steps, args.warmup,
-                              args.rounds)
-        ref_s, ours_s = medians["reference"], medians["rff"]
-        for name, sec in (("reference", ref_s), ("rff", ours_s)):
+        cpu_rate = matmul_rate(clock=time.process_time)
+        config = DiffusionQLConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, normalize_observations=False)
+        updates = {
+            "reference": ReferenceStep().update,
+            "plain": DiffusionQL(config, device="cpu", fused_update=False).update,
+            "rff": DiffusionQL(config, device="cpu").update,
+        }
+        wall, cpu = time_rounds(updates, args.steps, args.warmup, args.rounds)
+        for name in updates:
+            sec, cpu_sec = wall[name], cpu[name]
             rows.append({
                 "impl": name, "threads": threads, "ms/step": sec * 1e3, "steps/s": 1.0 / sec,
                 "GFLOP/s": flops / sec / 1e9, "matmul GFLOP/s": rate / 1e9, "mm256 GFLOP/s": square / 1e9,
                 "frac of matmul": flops / sec / rate, "frac of mm256": flops / sec / square,
-                "speedup vs reference": ref_s / sec,
+                "speedup vs reference": wall["reference"] / sec,
+                "cpu ms/step": cpu_sec * 1e3, "cpu frac of matmul": flops / cpu_sec / cpu_rate,
+                "cpu speedup": cpu["reference"] / cpu_sec,
             })
     print(format_table(rows, title=f"Diffusion-QL step, batch {BATCH}, |S|={STATE_DIM}, |A|={ACTION_DIM}, "
                                    f"{flops / 1e9:.2f} GFLOP/step"))

@@ -41,6 +41,10 @@ Departures from / gap-fills of the reference, all deliberate:
    steps only every 50 epochs and so barely decays; off by default there and here).
 6. Critic weight gradients are not computed during the actor step (``backward(inputs=actor params)``):
    the reference computes and then discards them.
+7. :meth:`DiffusionQL.update` computes the step's gradients with a hand-written backward pass over
+   preallocated buffers (:mod:`rff_core.agents.fused_step`; the plain autograd formulation of
+   :meth:`critic_loss` / :meth:`actor_loss` remains, ``fused_update=False``). Same mathematics and the same
+   random draws in the same order; the two differ by float32 rounding only (tested).
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from rff_core.agents.fused_step import FusedStep
 from rff_core.critic import TwinQ, polyak_update
 from rff_core.data.normalizer import ObservationNormalizer
 from rff_core.data.sampler import TransitionBatch
@@ -172,8 +177,12 @@ class DiffusionQL:
         seed: int = 0,
         device: str | torch.device | None = "auto",
         normalizer: ObservationNormalizer | None = None,
+        fused_update: bool = True,
     ) -> None:
         self.config = config
+        self.fused_update = fused_update
+        """:meth:`update` through :class:`FusedStep` (default) or through autograd on the plain losses."""
+        self._fused: FusedStep | None = None
         self.device = resolve_device(device)
         self.seed = seed
         self.normalizer = normalizer
@@ -213,26 +222,27 @@ class DiffusionQL:
     # ------------------------------------------------------------------ training
     def critic_loss(self, batch: TransitionBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(L_Q, Q(s, a) as ``[2, B, 1]``, TD target ``[B, 1]``) on an already-normalised batch."""
-        cfg = self.config
         q = self.critic(batch.observations, batch.actions)
-        with torch.no_grad():
-            next_obs = batch.next_observations
-            if cfg.max_q_backup:
-                repeats = cfg.max_q_backup_samples
-                next_rep = next_obs.repeat_interleave(repeats, dim=0)
-                next_act = sample_no_grad(
-                    self.ema_actor, self.schedule, next_rep, cfg.max_action, self.train_generator
-                )
-                target_q = self.critic_target(next_rep, next_act).view(2, -1, repeats).max(dim=2).values
-                target_q = target_q.min(dim=0).values.unsqueeze(-1)
-            else:
-                next_act = sample_no_grad(
-                    self.ema_actor, self.schedule, next_obs, cfg.max_action, self.train_generator
-                )
-                target_q = self.critic_target(next_obs, next_act).min(dim=0).values
-            target = batch.rewards + batch.not_dones * cfg.gamma * target_q
+        target = self.td_target(batch)
         loss = (q - target.unsqueeze(0)).pow(2).mean(dim=(1, 2)).sum()
         return loss, q, target
+
+    @torch.no_grad()
+    def td_target(self, batch: TransitionBatch) -> torch.Tensor:
+        """y = r + (1 − d)·γ·min_k Q̂_k(s′, a′) with a′ from the EMA actor (its noise drawn from the training
+        generator): ``[B, 1]``."""
+        cfg = self.config
+        next_obs = batch.next_observations
+        if cfg.max_q_backup:
+            repeats = cfg.max_q_backup_samples
+            next_rep = next_obs.repeat_interleave(repeats, dim=0)
+            next_act = sample_no_grad(self.ema_actor, self.schedule, next_rep, cfg.max_action, self.train_generator)
+            target_q = self.critic_target(next_rep, next_act).view(2, -1, repeats).max(dim=2).values
+            target_q = target_q.min(dim=0).values.unsqueeze(-1)
+        else:
+            next_act = sample_no_grad(self.ema_actor, self.schedule, next_obs, cfg.max_action, self.train_generator)
+            target_q = self.critic_target(next_obs, next_act).min(dim=0).values
+        return batch.rewards + batch.not_dones * cfg.gamma * target_q
 
     def actor_loss(self, batch: TransitionBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(L_π, L_bc, L_q) with the random head choice drawn from the training generator."""
@@ -249,6 +259,12 @@ class DiffusionQL:
     def _clip(self, params: list[torch.nn.Parameter]) -> float:
         limit = self.config.grad_norm if self.config.grad_norm > 0 else math.inf
         return float(torch.nn.utils.clip_grad_norm_(params, limit, foreach=True))
+
+    def _clip_and_step(self, optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter]) -> float:
+        """Clip the gradients already in ``params``' ``.grad`` and take the optimiser's step; the pre-clip norm."""
+        norm = self._clip(params)
+        optimizer.step()
+        return norm
 
     def optimize_critic(self, loss: torch.Tensor) -> float:
         """Backpropagate ``loss`` into the critic, clip to ``grad_norm``, take an Adam step; the pre-clip norm."""
@@ -289,10 +305,20 @@ class DiffusionQL:
     def update(self, batch: TransitionBatch) -> UpdateMetrics:
         """One critic step, one actor step, EMA and target updates — in the reference's order."""
         batch = self._normalized(batch)
-        critic_loss, q, target = self.critic_loss(batch)
-        critic_norm = self.optimize_critic(critic_loss)
-        actor_loss, bc, q_loss = self.actor_loss(batch)
-        actor_norm = self.optimize_actor(actor_loss)
+        if self.fused_update:
+            if self._fused is None or self._fused.agent is not self:  # a shallow copy brought another's
+                self._fused = FusedStep(self)
+            with torch.no_grad():
+                critic_loss, q, target = self._fused.critic_part(batch)
+            critic_norm = self._clip_and_step(self.critic_optimizer, list(self.critic.parameters()))
+            with torch.no_grad():
+                actor_loss, bc, q_loss = self._fused.actor_part(batch)
+            actor_norm = self._clip_and_step(self.actor_optimizer, list(self.actor.parameters()))
+        else:
+            critic_loss, q, target = self.critic_loss(batch)
+            critic_norm = self.optimize_critic(critic_loss)
+            actor_loss, bc, q_loss = self.actor_loss(batch)
+            actor_norm = self.optimize_actor(actor_loss)
         step = self.step
         self.advance_targets()
 

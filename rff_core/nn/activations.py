@@ -64,13 +64,41 @@ def mish(x: torch.Tensor) -> torch.Tensor:
 
     Inside ``torch.func`` transforms (vmap / grad, e.g. the per-sample gradients of :mod:`rff_core.fisher`)
     the fused kernel cannot run — it reads raw data pointers and its autograd.Function has no functorch
-    rules — so wrapped tensors take ``F.mish`` (the same function to float32 rounding).
+    rules — so wrapped tensors take ``F.mish`` (the same function to float32 rounding); so does code being
+    traced by ``torch.compile``.
     """
-    if torch._C._functorch.is_functorch_wrapped_tensor(x):
-        return F.mish(x)
+    if torch._C._functorch.is_functorch_wrapped_tensor(x) or torch.compiler.is_compiling():
+        return F.mish(x)  # (under torch.compile: traceable, and inductor fuses it itself)
     if torch.is_grad_enabled() and x.requires_grad:
         return _FusedMish.apply(x)
     return _mish_value(x)
+
+
+def mish_into(x: torch.Tensor, out: torch.Tensor, derivative: torch.Tensor | None = None) -> None:
+    """Write mish(x) into ``out`` and, if given, mish'(x) into ``derivative`` (no autograd; for hand-written
+    backward passes over preallocated buffers, :mod:`rff_core.agents.fused_step`). The buffers must not overlap
+    ``x``. Same formulas as :class:`_FusedMish` on either path."""
+    if derivative is None:
+        if not native.mish_forward_into(x, out):
+            out.copy_(_mish_value(x))
+        return
+    if native.mish_forward_derivative_into(x, out, derivative):
+        return
+    with torch.no_grad():
+        e = torch.clamp(x, max=_EXP_CLAMP).exp_()
+        sigmoid = e / (e + 1.0)
+        tsp = e.mul_(e + 2.0)
+        tsp.div_(tsp + 2.0)
+        torch.mul(x, tsp, out=out)
+        derivative.copy_((1.0 - tsp * tsp).mul_(sigmoid).mul_(x).add_(tsp))
+
+
+def mish_bias_into(x: torch.Tensor, bias: torch.Tensor, out: torch.Tensor,
+                   derivative: torch.Tensor | None = None) -> None:
+    """:func:`mish_into` of ``x + bias`` in one pass (``bias`` ``[C]`` or ``[G, 1, C]``, broadcast over rows): the
+    activation of a layer whose GEMM ran without its bias."""
+    if not native.mish_bias_into(x, bias, out, derivative):
+        mish_into(x + bias, out, derivative)
 
 
 class Mish(nn.Module):

@@ -24,7 +24,14 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["mish_forward", "mish_forward_derivative", "native_kernels_available"]
+__all__ = [
+    "mish_bias_into",
+    "mish_forward",
+    "mish_forward_derivative",
+    "mish_forward_derivative_into",
+    "mish_forward_into",
+    "native_kernels_available",
+]
 
 _LOG = logging.getLogger(__name__)
 _SOURCE = Path(__file__).with_name("kernels") / "mish.c"
@@ -76,6 +83,8 @@ def _library() -> ctypes.CDLL | None:
     ptr, size, threads = ctypes.c_void_p, ctypes.c_ssize_t, ctypes.c_int
     lib.rff_mish_forward.argtypes = [ptr, ptr, size, threads]
     lib.rff_mish_forward_derivative.argtypes = [ptr, ptr, ptr, size, threads]
+    lib.rff_mish_bias_forward.argtypes = [ptr, ptr, ptr, size, size, size, threads]
+    lib.rff_mish_bias_forward_derivative.argtypes = [ptr, ptr, ptr, ptr, size, size, size, threads]
     return lib
 
 
@@ -105,3 +114,44 @@ def mish_forward_derivative(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     y, d = torch.empty_like(x), torch.empty_like(x)
     lib.rff_mish_forward_derivative(x.data_ptr(), y.data_ptr(), d.data_ptr(), x.numel(), torch.get_num_threads())
     return y, d
+
+
+def mish_forward_into(x: torch.Tensor, y: torch.Tensor) -> bool:
+    """Write mish(x) into the preallocated ``y`` (same shape, not overlapping ``x``); ``False`` if not applicable."""
+    lib = _library()
+    if lib is None or not (_eligible(x) and _eligible(y)) or y.shape != x.shape:
+        return False
+    lib.rff_mish_forward(x.data_ptr(), y.data_ptr(), x.numel(), torch.get_num_threads())
+    return True
+
+
+def mish_forward_derivative_into(x: torch.Tensor, y: torch.Tensor, d: torch.Tensor) -> bool:
+    """Write mish(x) into ``y`` and mish'(x) into ``d`` (preallocated, not overlapping ``x``); ``False`` if not
+    applicable."""
+    lib = _library()
+    if lib is None or not (_eligible(x) and _eligible(y) and _eligible(d)) or not x.shape == y.shape == d.shape:
+        return False
+    lib.rff_mish_forward_derivative(x.data_ptr(), y.data_ptr(), d.data_ptr(), x.numel(), torch.get_num_threads())
+    return True
+
+
+def mish_bias_into(x: torch.Tensor, bias: torch.Tensor, y: torch.Tensor, d: torch.Tensor | None = None) -> bool:
+    """Write mish(x + bias) into ``y`` (and mish′ into ``d``); ``x`` is ``[..., C]`` and ``bias`` holds one row of
+    C per leading group (``[C]``, or ``[G, 1, C]`` for ``x`` of shape ``[G, R, C]``). ``False`` if not applicable."""
+    lib = _library()
+    buffers = (x, bias, y) if d is None else (x, bias, y, d)
+    if lib is None or not all(_eligible(t) for t in buffers) or y.shape != x.shape or (d is not None
+                                                                                        and d.shape != x.shape):
+        return False
+    cols = x.shape[-1]
+    groups = bias.numel() // cols
+    if bias.shape[-1] != cols or x.numel() % (groups * cols) != 0 or (groups > 1 and x.shape[0] != groups):
+        return False
+    rows = x.numel() // (groups * cols)
+    n_threads = torch.get_num_threads()
+    if d is None:
+        lib.rff_mish_bias_forward(x.data_ptr(), bias.data_ptr(), y.data_ptr(), groups, rows, cols, n_threads)
+    else:
+        lib.rff_mish_bias_forward_derivative(x.data_ptr(), bias.data_ptr(), y.data_ptr(), d.data_ptr(), groups,
+                                             rows, cols, n_threads)
+    return True

@@ -94,6 +94,8 @@ class _Recorder:
 def test_custom_step_with_the_standard_losses_is_diffusion_ql_update(agent, dataset) -> None:
     batch = TransitionSampler(dataset, 16, torch.Generator().manual_seed(0)).sample()
     a, b = clone_agent(agent, seed=5), clone_agent(agent, seed=5)
+    # bit-equal to the plain (autograd) update; the fused update equals it to rounding (test_fused_step.py)
+    a.fused_update = False
     for _ in range(2):
         a.update(batch)
         custom_step(b, batch, critic_loss=lambda x: (b.critic_loss(x)[0], {}),

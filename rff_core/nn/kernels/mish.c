@@ -49,3 +49,54 @@ void rff_mish_forward_derivative(const float *restrict x, float *restrict y, flo
         for (ptrdiff_t i = 0; i < n; ++i) d[i] = mish_derivative(x[i], &y[i]);
     }
 }
+
+/* The same with a bias added first: y = mish(x + b), x viewed as [groups, rows, cols] (C order) and b as
+ * [groups, cols], so that a GEMM without its bias (beta = 0: no broadcast copy of the bias into the output
+ * first) and this one pass replace a GEMM with bias followed by a separate activation pass. `groups` > 1 is a
+ * stack of independent layers (the twin Q heads), each with its own bias row. */
+void rff_mish_bias_forward(const float *restrict x, const float *restrict b, float *restrict y, ptrdiff_t groups,
+                           ptrdiff_t rows, ptrdiff_t cols, int threads) {
+    const ptrdiff_t total_rows = groups * rows;
+    if (threads > 1 && total_rows * cols >= RFF_PARALLEL_MIN) {
+#pragma omp parallel for schedule(static) num_threads(threads)
+        for (ptrdiff_t r = 0; r < total_rows; ++r) {
+            const float *restrict br = b + (r / rows) * cols;
+            const float *restrict xr = x + r * cols;
+            float *restrict yr = y + r * cols;
+#pragma omp simd
+            for (ptrdiff_t j = 0; j < cols; ++j) yr[j] = mish_value(xr[j] + br[j]);
+        }
+    } else {
+        for (ptrdiff_t r = 0; r < total_rows; ++r) {
+            const float *restrict br = b + (r / rows) * cols;
+            const float *restrict xr = x + r * cols;
+            float *restrict yr = y + r * cols;
+            for (ptrdiff_t j = 0; j < cols; ++j) yr[j] = mish_value(xr[j] + br[j]);
+        }
+    }
+}
+
+void rff_mish_bias_forward_derivative(const float *restrict x, const float *restrict b, float *restrict y,
+                                      float *restrict d, ptrdiff_t groups, ptrdiff_t rows, ptrdiff_t cols,
+                                      int threads) {
+    const ptrdiff_t total_rows = groups * rows;
+    if (threads > 1 && total_rows * cols >= RFF_PARALLEL_MIN) {
+#pragma omp parallel for schedule(static) num_threads(threads)
+        for (ptrdiff_t r = 0; r < total_rows; ++r) {
+            const float *restrict br = b + (r / rows) * cols;
+            const float *restrict xr = x + r * cols;
+            float *restrict yr = y + r * cols;
+            float *restrict dr = d + r * cols;
+#pragma omp simd
+            for (ptrdiff_t j = 0; j < cols; ++j) dr[j] = mish_derivative(xr[j] + br[j], &yr[j]);
+        }
+    } else {
+        for (ptrdiff_t r = 0; r < total_rows; ++r) {
+            const float *restrict br = b + (r / rows) * cols;
+            const float *restrict xr = x + r * cols;
+            float *restrict yr = y + r * cols;
+            float *restrict dr = d + r * cols;
+            for (ptrdiff_t j = 0; j < cols; ++j) dr[j] = mish_derivative(xr[j] + br[j], &yr[j]);
+        }
+    }
+}
