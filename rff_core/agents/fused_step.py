@@ -110,6 +110,28 @@ class _Buffers:
         self.q_new_t = empty(heads, 1, batch)
         self.q_g = empty(batch, hidden)
         self.q_gh = empty(batch, hidden)
+        self._views: dict[tuple[str, int, int], torch.Tensor] = {}
+
+    def rows(self, lo: int, hi: int, *names: str) -> list[torch.Tensor]:
+        """Rows ``lo:hi`` of the named row-stacked buffers (the scratch buffers ``pre`` and ``g_h``: their first
+        ``hi − lo`` rows); views made once and reused, the step takes hundreds of them."""
+        return [self._view(name, lo, hi, by_columns=False) for name in names]
+
+    def cols(self, lo: int, hi: int, name: str) -> torch.Tensor:
+        """Columns ``lo:hi`` of a ``[|A|, rows]`` buffer."""
+        return self._view(name, lo, hi, by_columns=True)
+
+    def _view(self, name: str, lo: int, hi: int, *, by_columns: bool) -> torch.Tensor:
+        key = (name, lo, hi)
+        view = self._views.get(key)
+        if view is None:
+            full = getattr(self, name)
+            if by_columns:
+                view = full[:, lo:hi]
+            else:
+                view = full[: hi - lo] if name in ("pre", "g_h") else full[lo:hi]
+            self._views[key] = view
+        return view
 
 
 class FusedStep:
@@ -357,27 +379,27 @@ class FusedStep:
     def _trunk(self, buf: _Buffers, lo: int, hi: int, first_bias: torch.Tensor | None) -> None:
         """Layer 1 (its pre-activation in ``buf.pre``, less ``first_bias`` if given) to the output, rows ``lo:hi``."""
         actor = self.agent.actor
-        pre = buf.pre[: hi - lo]
+        pre, h1, d1, h2, d2, h3, d3 = buf.rows(lo, hi, "pre", "h1", "d1", "h2", "d2", "h3", "d3")
         if first_bias is None:
-            mish_into(pre, buf.h1[lo:hi], buf.d1[lo:hi])
+            mish_into(pre, h1, d1)
         else:
-            mish_bias_into(pre, first_bias, buf.h1[lo:hi], buf.d1[lo:hi])
-        torch.mm(buf.h1[lo:hi], actor.layer2.weight.t(), out=pre)
-        mish_bias_into(pre, actor.layer2.bias, buf.h2[lo:hi], buf.d2[lo:hi])
-        torch.mm(buf.h2[lo:hi], actor.layer3.weight.t(), out=pre)
-        mish_bias_into(pre, actor.layer3.bias, buf.h3[lo:hi], buf.d3[lo:hi])
-        torch.addmm(actor.final.bias[:, None], actor.final.weight, buf.h3[lo:hi].t(), out=buf.eps_t[:, lo:hi])
+            mish_bias_into(pre, first_bias, h1, d1)
+        torch.mm(h1, actor.layer2.weight.t(), out=pre)
+        mish_bias_into(pre, actor.layer2.bias, h2, d2)
+        torch.mm(h2, actor.layer3.weight.t(), out=pre)
+        mish_bias_into(pre, actor.layer3.bias, h3, d3)
+        torch.addmm(actor.final.bias[:, None], actor.final.weight, h3.t(), out=buf.cols(lo, hi, "eps_t"))
 
     def _trunk_backward(self, buf: _Buffers, lo: int, hi: int) -> None:
-        """From ∂L/∂ε̂ (``buf.g_eps``) to ∂L/∂pre of every layer (``g3``, ``g2``, ``g1``) for rows ``lo:hi``."""
+        """From ∂L/∂ε̂ (``buf.g_eps_t``) to ∂L/∂pre of every layer (``g3``, ``g2``, ``g1``) for rows ``lo:hi``."""
         actor = self.agent.actor
-        g_h = buf.g_h[: hi - lo]
-        torch.mm(buf.g_eps_t[:, lo:hi].t(), actor.final.weight, out=g_h)
-        torch.mul(g_h, buf.d3[lo:hi], out=buf.g3[lo:hi])
-        torch.mm(buf.g3[lo:hi], actor.layer3.weight, out=g_h)
-        torch.mul(g_h, buf.d2[lo:hi], out=buf.g2[lo:hi])
-        torch.mm(buf.g2[lo:hi], actor.layer2.weight, out=g_h)
-        torch.mul(g_h, buf.d1[lo:hi], out=buf.g1[lo:hi])
+        g_h, d1, d2, d3, g1, g2, g3 = buf.rows(lo, hi, "g_h", "d1", "d2", "d3", "g1", "g2", "g3")
+        torch.mm(buf.cols(lo, hi, "g_eps_t").t(), actor.final.weight, out=g_h)
+        torch.mul(g_h, d3, out=g3)
+        torch.mm(g3, actor.layer3.weight, out=g_h)
+        torch.mul(g_h, d2, out=g2)
+        torch.mm(g2, actor.layer2.weight, out=g_h)
+        torch.mul(g_h, d1, out=g1)
 
 
 def _randn(rows: int, cols: int, like: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
