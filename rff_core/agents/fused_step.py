@@ -128,8 +128,10 @@ class _Buffers:
             full = getattr(self, name)
             if by_columns:
                 view = full[:, lo:hi]
+            elif name in ("pre", "g_h"):
+                view = full[: hi - lo]
             else:
-                view = full[: hi - lo] if name in ("pre", "g_h") else full[lo:hi]
+                view = full[lo:hi]
             self._views[key] = view
         return view
 
