@@ -6,7 +6,7 @@ backward (the *plain formulation*, kept as ``DiffusionQL(fused_update=False)`` a
 (s, a, r, s′, d) of size B, with ε_θ = Linear_f ∘ (Mish ∘ Linear)×3 and the first layer in blocks
 W·[x, e, s] + b = W_a·x + W_e·e_t + (W_s·s + b):
 
-    critic   forward Q_k(s, a) for both heads k (one ``baddbmm`` per layer), y from the EMA chain (no grad),
+    critic   forward Q_k(s, a) for both heads k (one ``bmm`` per layer), y from the EMA chain (no grad),
              L_Q = Σ_k mean_b (Q_k − y)²,  ∂L_Q/∂Q_k = 2(Q_k − y)/B, then layer by layer
              ∂W = hᵀ·g (``bmm``),  ∂h = g·Wᵀ,  g ← ∂h ⊙ mish′(pre)
     actor    blocks j = 0..N of B rows each: block 0 is the BC term (aᵗ = √ᾱ_t a + √(1−ᾱ_t) ε at random t),
@@ -22,13 +22,18 @@ W·[x, e, s] + b = W_a·x + W_e·e_t + (W_s·s + b):
 Symbols ↔ code:
 
     ==================================  =====================================================
-    B, N, |A|, |S|, H                   ``batch``, ``n``, ``action_dim``, ``state_dim``, ``hidden``
-    block j rows of a stacked buffer    ``buf.h1[j * B:(j + 1) * B]`` (``_block``)
+    B, N, |A|, |S|, H                   ``b``, ``n``, ``action_dim``, ``state_dim``, ``hidden``
+    block j of a row-stacked buffer     ``buf.h1[j * b:(j + 1) * b]`` (``block``, ``buf.rows``)
     pre-activations, mish(pre), mish′   ``pre``, ``h1``/``h2``/``h3``, ``d1``/``d2``/``d3``
-    ε̂ (network output), layer-1 input   ``eps``, ``x``
-    clamp masks of x̂⁰ / final action    ``mask0[j]``, ``mask_final``
-    G_l = ∂L/∂pre_l                     ``g1``, ``g2``, ``g3``; ``g_eps`` = ∂L/∂ε̂
+    ε̂ (network output), layer-1 input   ``eps_t``, ``x_t``: stored transposed, [|A|, (N + 1)·B]
+    clamp masks of x̂⁰ / final action    ``mask0[j − 1]``, ``mask_final``
+    G_l = ∂L/∂pre_l                     ``g1``, ``g2``, ``g3``; ``g_eps_t`` = (∂L/∂ε̂)ᵀ
     ==================================  =====================================================
+
+Shapes and kernels: products whose output (or reduction) is |A| = 6 or 1 wide are computed in their transposed
+form (Wᵀ·hᵀ rather than h·W), several times faster with MKL; the hidden layers' GEMMs run without their bias and
+the bias is added inside the Mish pass (:func:`rff_core.nn.mish_bias_into`, a C kernel that also writes mish′),
+which saves the bias broadcast copy an ``addmm`` makes and one pass over the activations.
 
 The random draws are taken in the plain formulation's order (EMA chain x^N, z_{N−1}..z₁; BC t, ε; actor
 chain x^N, z_{N−1}..z₁; head choice), from the agent's training generator, so both paths see the same noise and
@@ -39,7 +44,6 @@ no-grad path (same draws).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
@@ -50,19 +54,7 @@ from rff_core.nn import mish_bias_into, mish_into
 if TYPE_CHECKING:
     from rff_core.agents.diffusion_ql import DiffusionQL
 
-__all__ = ["FusedStep", "StepLosses"]
-
-
-@dataclass(frozen=True)
-class StepLosses:
-    """The step's losses and statistics as 0-dim tensors (converted to floats by the caller)."""
-
-    critic_loss: torch.Tensor
-    actor_loss: torch.Tensor
-    bc_loss: torch.Tensor
-    q_loss: torch.Tensor
-    q_mean: torch.Tensor
-    target_q_mean: torch.Tensor
+__all__ = ["FusedStep"]
 
 
 class _Buffers:

@@ -67,7 +67,7 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     rules — so wrapped tensors take ``F.mish`` (the same function to float32 rounding); so does code being
     traced by ``torch.compile``.
     """
-    if torch._C._functorch.is_functorch_wrapped_tensor(x) or torch.compiler.is_compiling():
+    if torch.compiler.is_compiling() or torch._C._functorch.is_functorch_wrapped_tensor(x):
         return F.mish(x)  # (under torch.compile: traceable, and inductor fuses it itself)
     if torch.is_grad_enabled() and x.requires_grad:
         return _FusedMish.apply(x)
