@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import statistics
 import time
@@ -259,16 +260,17 @@ def main() -> None:
                 "cpu ms/step": cpu_sec * 1e3, "cpu frac of matmul": flops / cpu_sec / cpu_rate,
                 "cpu speedup": cpu["reference"] / cpu_sec,
             })
-    print(format_table(rows, title=f"Diffusion-QL step, batch {BATCH}, |S|={STATE_DIM}, |A|={ACTION_DIM}, "
-                                   f"{flops / 1e9:.2f} GFLOP/step"))
-    payload = {
-        "benchmark": "train_throughput",
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "torch": torch.__version__, "cpu_count": torch.get_num_threads()},
-        "step_gflop": flops / 1e9, "steps_per_round": args.steps, "rounds": args.rounds, "warmup": args.warmup,
-        "native_kernels": native_kernels_available(), "rows": rows,
-    }
-    print(f"written {write_json(args.out, payload)}")
+        # table and JSON after every thread count, so a run cut short on a loaded machine keeps what it measured
+        print(format_table(rows, title=f"Diffusion-QL step, batch {BATCH}, |S|={STATE_DIM}, |A|={ACTION_DIM}, "
+                                       f"{flops / 1e9:.2f} GFLOP/step"), flush=True)
+        payload = {
+            "benchmark": "train_throughput",
+            "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                        "torch": torch.__version__, "cpu_count": os.cpu_count()},
+            "step_gflop": flops / 1e9, "steps_per_round": args.steps, "rounds": args.rounds, "warmup": args.warmup,
+            "native_kernels": native_kernels_available(), "rows": rows,
+        }
+        print(f"written {write_json(args.out, payload)}", flush=True)
 
 
 if __name__ == "__main__":
