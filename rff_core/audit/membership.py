@@ -24,6 +24,11 @@ model and every reference — one pairing for every group: each model's own acto
     critic   x_val(θ, τ)  = mean of the windowed discounted sums (``value_features``) of
                             v_i = ½(Q₁ + Q₂)_θ(s_i, â_i),  â_i ~ π_θ(·|s_i) from a stream seeded by (seed, τ's ID)
 
+**Standardisation** (``MembershipAuditConfig.standardize``, default on): over the held-out set H (fixed per model
+version, so a trajectory's score does not depend on which other sets an audit scores), each model's scores are
+put on one footing — the audited model's z(τ) = (x(τ) − mean_H x) / sd_H x and each reference's
+z_k(τ) = (x_k(τ) − mean_H x_k) / sd_H x_k — and the fits and Λ below use z and z_k in place of x and x_k.
+
 **Likelihood ratio** of the audited model's score x on τ, per score kind c ∈ {act, val}, from the K reference
 scores x_k(τ) split by IN_k(τ):
 
@@ -48,6 +53,7 @@ Literature symbol ↔ code name:
     φ(f(x)) confidence / loss      ``raw_scores`` (``actor``, ``critic``)
     μ_in, μ_out, σ_in, σ_out       ``ReferenceSet.gaussians``
     "global variance" variant      ``ReferenceConfig.variance_min_count`` (fallback), ``global_sd``
+    per-model standardisation      ``MembershipAuditConfig.standardize``, ``Standardizer``, ``actor_std``
     Λ (likelihood ratio test)      ``TrajectoryScore.lira`` (``lira_actor``, ``lira_critic``)
     TPR @ low FPR                  ``SetMetrics.tpr`` / ``tpr_ci``
     =============================  =======================================================
@@ -74,6 +80,13 @@ Departures and gap fills (numbered):
 7. A :class:`ReferenceSet` refuses to score a trajectory it does not hold, or one whose content hash differs.
    It is a copy of the data's influence: when any of its trajectories is erased it must be purged with the
    model versions trained on it and rebuilt (``covers`` and ``population_ids`` tell which).
+8. Standardisation per model (not in LiRA, whose shadows train as long as the target): a reference trained
+   ``steps`` updates scores every trajectory worse than the audited model (HalfCheetah ``small``: x_act ≈ −0.41
+   for the audited model against −0.45…−0.48 for every reference), so x lies outside every fit and Λ reduces to
+   the per-trajectory constant (μ_out² − μ_in²)/2σ², the same ranking for every audited model (all seven models
+   of the first ``small`` re-run got the same AUC). Dividing each model's own location and scale out keeps what
+   is per trajectory and removes what is per model. It is one affine map per model, applied to D_f and H alike,
+   so it cannot make never-seen D_f look different from H (the verdict's false-"forgotten" rate is unchanged).
 
 Limitation (what the design can and cannot see): the IN/OUT split is per trajectory, so Λ measures what a model
 learns from one trajectory beyond what the rest of the data teaches. When D_f is a coherent group (a whole task
@@ -89,7 +102,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -121,6 +134,7 @@ __all__ = [
     "ReferenceSet",
     "ScoreConfig",
     "SetMetrics",
+    "Standardizer",
     "TrajectoryScore",
     "raw_scores",
     "reference_config",
@@ -250,6 +264,14 @@ class _Gaussians:
     sd_in: float
     mu_out: float
     sd_out: float
+
+
+@dataclass(frozen=True)
+class Standardizer:
+    """Per score kind (row 0 actor, row 1 critic) and model, the location and scale an audit divides out."""
+
+    loc: np.ndarray
+    scale: np.ndarray
 
 
 def _log_normal(x: float, mu: float, sd: float) -> float:
@@ -385,33 +407,51 @@ class ReferenceSet:
             raise ReferenceMismatchError("reference set mismatch: " + "; ".join(problems))
 
     # ------------------------------------------------------------------ fits
-    def global_sd(self) -> tuple[float, float]:
-        """Pooled within-trajectory SD over the population and both sides, for (x_act, x_val)."""
+    def standardizers(self, ids: Sequence[str]) -> Standardizer:
+        """Per score kind and reference, the mean and SD of the reference's stored scores over ``ids`` (an audit's
+        held-out set): the affine map that puts every reference on the audited model's footing."""
+        loc = np.zeros((2, self.config.count))
+        scale = np.ones((2, self.config.count))
+        for kind in (0, 1):
+            table = np.array([self.scores[i][kind] for i in ids], dtype=np.float64)  # (|ids|, K)
+            loc[kind] = table.mean(axis=0)
+            scale[kind] = np.maximum(table.std(axis=0), 1e-12)
+        return Standardizer(loc=loc, scale=scale)
+
+    def _values(self, trajectory_id: str, kind: int, transform: Standardizer | None) -> np.ndarray:
+        values = np.asarray(self.scores[trajectory_id][kind], dtype=np.float64)
+        return values if transform is None else (values - transform.loc[kind]) / transform.scale[kind]
+
+    def global_sd(self, transform: Standardizer | None = None) -> tuple[float, float]:
+        """Pooled within-trajectory SD over the population and both sides, for (x_act, x_val) (of the
+        standardised scores when ``transform`` is given)."""
         out = []
         for kind in (0, 1):
             squares = 0.0
             dof = 0
             for i, flags in self.membership.items():
-                values = np.asarray(self.scores[i][kind], dtype=np.float64)
+                values = self._values(i, kind, transform)
                 mask = np.asarray(flags, dtype=bool)
                 for side in (values[mask], values[~mask]):
                     if side.size >= 2:
                         squares += float(((side - side.mean()) ** 2).sum())
                         dof += side.size - 1
             sd = math.sqrt(squares / dof) if dof > 0 else 0.0
-            scale = float(np.abs(np.concatenate([np.asarray(s[kind]) for s in self.scores.values()])).mean())
+            scale = float(np.abs(np.concatenate([self._values(i, kind, transform) for i in self.scores])).mean())
             out.append(max(sd, 1e-9 * max(scale, 1.0), 1e-12))
         return out[0], out[1]
 
-    def gaussians(self, trajectory_id: str, global_sd: tuple[float, float] | None = None) -> tuple[_Gaussians, ...]:
-        """The IN / OUT Gaussian fits of (x_act, x_val) for one trajectory of the population."""
+    def gaussians(self, trajectory_id: str, global_sd: tuple[float, float] | None = None,
+                  transform: Standardizer | None = None) -> tuple[_Gaussians, ...]:
+        """The IN / OUT Gaussian fits of (x_act, x_val) for one trajectory of the population (of the
+        standardised scores when ``transform`` is given; ``global_sd`` must then be the transformed one)."""
         if trajectory_id not in self.membership:
             raise ReferenceMismatchError(f"trajectory {trajectory_id!r} is not in the reference set's population")
-        global_sd = global_sd or self.global_sd()
+        global_sd = global_sd or self.global_sd(transform)
         mask = np.asarray(self.membership[trajectory_id], dtype=bool)
         fits = []
         for kind in (0, 1):
-            values = np.asarray(self.scores[trajectory_id][kind], dtype=np.float64)
+            values = self._values(trajectory_id, kind, transform)
             sides = []
             for side in (values[mask], values[~mask]):
                 sd = float(side.std(ddof=1)) if side.size >= self.config.variance_min_count else global_sd[kind]
@@ -476,6 +516,10 @@ class MembershipAuditConfig:
     """Seed of the bootstrap draws."""
     level: float = 0.95
     """Level of the bootstrap intervals."""
+    standardize: bool = True
+    """Standardise every model's raw scores (the audited model's and each reference's) over the held-out set
+    before the likelihood ratio (departure 8): the audited model trains longer than the references,
+    so its raw scores lie outside theirs and Λ would rank trajectories by the references' constants alone."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.member_sample_fraction <= 1.0:
@@ -503,6 +547,9 @@ class TrajectoryScore:
     """x_act: −(low-noise denoising error)."""
     critic: float
     """x_val: mean windowed discounted value under the model's own policy and critic."""
+    actor_std: float
+    """x_act standardised over the audit's trajectories (``MembershipAuditConfig.standardize``; else x_act)."""
+    critic_std: float
     lira_actor: float
     lira_critic: float
     lira: float
@@ -563,20 +610,39 @@ class MembershipAuditor:
         self.config = config or MembershipAuditConfig()
         self._global_sd = references.global_sd()
 
-    def score(self, agent: DiffusionQL, dataset: TrajectoryDataset, group: str) -> tuple[TrajectoryScore, ...]:
-        """Raw scores and Λ of ``agent`` on every trajectory of ``dataset`` (which the set must cover)."""
-        self.references.require(dataset)
-        if agent.config.to_dict() != self.references.agent_config:
-            raise ReferenceMismatchError("the audited model's config differs from the references' config")
+    def score(self, agent: DiffusionQL, datasets: Mapping[str, TrajectoryDataset],
+              anchor: str = "holdout") -> tuple[TrajectoryScore, ...]:
+        """Raw scores and Λ of ``agent`` on every trajectory of every set (group name → trajectories; the
+        reference set must cover them), standardised over the ``anchor`` set when the config says so."""
+        raw: list[tuple[str, str, float, float]] = []
+        for group, dataset in datasets.items():
+            self.references.require(dataset)
+            if agent.config.to_dict() != self.references.agent_config:
+                raise ReferenceMismatchError("the audited model's config differs from the references' config")
+            raw.extend((tid, group, x_act, x_val) for tid, (x_act, x_val) in
+                       raw_scores(agent, dataset, self.references.config.score).items())
+        audited = np.array([[r[2] for r in raw], [r[3] for r in raw]], dtype=np.float64)  # (2, n)
+        if self.config.standardize:
+            on_anchor = np.array([r[1] == anchor for r in raw])
+            if on_anchor.sum() < 2:
+                raise ValueError(f"standardising needs at least 2 trajectories in the {anchor!r} set")
+            transform = self.references.standardizers([r[0] for r in raw if r[1] == anchor])
+            global_sd = self.references.global_sd(transform)
+            loc = audited[:, on_anchor].mean(axis=1, keepdims=True)
+            audited = (audited - loc) / np.maximum(audited[:, on_anchor].std(axis=1, keepdims=True), 1e-12)
+        else:
+            transform, global_sd = None, self._global_sd
         rows = []
-        for trajectory_id, (x_act, x_val) in raw_scores(agent, dataset, self.references.config.score).items():
-            fit_act, fit_val = self.references.gaussians(trajectory_id, self._global_sd)
-            lira_act = _log_normal(x_act, fit_act.mu_in, fit_act.sd_in) - _log_normal(x_act, fit_act.mu_out,
+        for j, (trajectory_id, group, x_act, x_val) in enumerate(raw):
+            z_act, z_val = float(audited[0, j]), float(audited[1, j])
+            fit_act, fit_val = self.references.gaussians(trajectory_id, global_sd, transform)
+            lira_act = _log_normal(z_act, fit_act.mu_in, fit_act.sd_in) - _log_normal(z_act, fit_act.mu_out,
                                                                                       fit_act.sd_out)
-            lira_val = _log_normal(x_val, fit_val.mu_in, fit_val.sd_in) - _log_normal(x_val, fit_val.mu_out,
+            lira_val = _log_normal(z_val, fit_val.mu_in, fit_val.sd_in) - _log_normal(z_val, fit_val.mu_out,
                                                                                       fit_val.sd_out)
             rows.append(TrajectoryScore(trajectory_id=trajectory_id, group=group, actor=x_act, critic=x_val,
-                                        lira_actor=lira_act, lira_critic=lira_val, lira=lira_act + lira_val))
+                                        actor_std=z_act, critic_std=z_val, lira_actor=lira_act,
+                                        lira_critic=lira_val, lira=lira_act + lira_val))
         return tuple(rows)
 
     def set_metrics(self, positives: np.ndarray, negatives: np.ndarray, kind: str, salt: int) -> SetMetrics:
@@ -607,9 +673,7 @@ class MembershipAuditor:
                 raise ValueError(f"set {name!r} shares {len(shared)} trajectories with the held-out set, "
                                  f"e.g. {shared[:5]}")
         start = time.perf_counter()
-        rows = list(self.score(agent, holdout, "holdout"))
-        for name, data in sets.items():
-            rows.extend(self.score(agent, data, name))
+        rows = list(self.score(agent, {"holdout": holdout, **sets}))
         scoring = time.perf_counter() - start
         by_group: dict[str, list[TrajectoryScore]] = {}
         for row in rows:

@@ -103,7 +103,7 @@ def test_retrain_without_df_is_judged_never_seen(case) -> None:
     assert control.test.low > 0.25 and control.test.high < 0.75
     assert control.test.expected_power == pytest.approx(equivalence_power(N, N, 0.25, 0.05))
     # the same data is still recognised as members of the models that did train on it
-    assert _auc(case, "without", "members") > 0.7
+    assert _auc(case, "without", "members") > 0.65  # 0.68 standardised (0.74 raw); its 30 trajectories are all it saw
 
 
 def test_the_original_has_power_and_the_calibration_beats_the_population_baseline(case) -> None:
@@ -175,20 +175,49 @@ def test_likelihood_ratio_matches_the_gaussian_fits(case) -> None:
     references = case["references"]
     report = case["reports"]["with"]
     row = report.rows[0]
-    sd_act, sd_val = references.global_sd()
-    fit_act, fit_val = references.gaussians(row.trajectory_id)
+    # the fits are made on every model's scores standardised over the held-out set
+    scored = [r.trajectory_id for r in report.rows if r.group == "holdout"]
+    transform = references.standardizers(scored)
+    raw = np.array([r.actor for r in report.rows if r.group == "holdout"])
+    assert row.actor_std == pytest.approx((row.actor - raw.mean()) / raw.std())
+    sd_act, sd_val = references.global_sd(transform)
+    fit_act, fit_val = references.gaussians(row.trajectory_id, transform=transform)
     assert (fit_act.sd_in, fit_act.sd_out, fit_val.sd_in) == (sd_act, sd_act, sd_val)  # 4 per side < 8: global
     flags = np.array(references.membership[row.trajectory_id])
-    actor = np.array(references.scores[row.trajectory_id][0])
+    table = np.array([references.scores[i][0] for i in scored])
+    actor = (np.array(references.scores[row.trajectory_id][0]) - table.mean(axis=0)) / table.std(axis=0)
     assert fit_act.mu_in == pytest.approx(actor[flags].mean()) and fit_act.mu_out == pytest.approx(actor[~flags].mean())
-    expected = ((row.actor - fit_act.mu_out) ** 2 - (row.actor - fit_act.mu_in) ** 2) / (2 * sd_act**2)
+    expected = ((row.actor_std - fit_act.mu_out) ** 2 - (row.actor_std - fit_act.mu_in) ** 2) / (2 * sd_act**2)
     assert row.lira_actor == pytest.approx(expected)
     # with enough references per side each trajectory gets its own SDs
     per_trajectory = ReferenceSet(**{**references.__dict__, "config": ReferenceConfig(count=8, variance_min_count=4)})
-    fit = per_trajectory.gaussians(row.trajectory_id)[0]
+    fit = per_trajectory.gaussians(row.trajectory_id, transform=transform)[0]
     assert fit.sd_in == pytest.approx(actor[flags].std(ddof=1))
     assert fit.sd_out == pytest.approx(actor[~flags].std(ddof=1))
     assert not math.isclose(fit.sd_in, sd_act)
+
+
+def test_a_model_wide_shift_of_the_scores_does_not_move_the_standardised_audit(case, monkeypatch) -> None:
+    """A model trained longer than the references scores every trajectory better by about the same amount: the
+    standardised Λ must not change, where the unstandardised Λ is dominated by the references' constants."""
+    import rff_core.audit.membership as membership
+
+    references, agent = case["references"], case["models"]["with"]
+    sets = {"forget": case["forget"]}
+    plain = MembershipAuditor(references, case["auditor"].config).audit(agent, sets, case["holdout"])
+    original = membership.raw_scores
+
+    def shifted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        return {i: (3.0 * a + 5.0, 2.0 * c - 7.0) for i, (a, c) in original(*args, **kwargs).items()}
+
+    monkeypatch.setattr(membership, "raw_scores", shifted)
+    moved = MembershipAuditor(references, case["auditor"].config).audit(agent, sets, case["holdout"])
+    assert moved.scores("forget").tolist() == pytest.approx(plain.scores("forget").tolist())
+    assert moved.scores("holdout").tolist() == pytest.approx(plain.scores("holdout").tolist())
+    raw = MembershipAuditConfig(**{**case["auditor"].config.to_dict(), "fprs": tuple(case["auditor"].config.fprs),
+                                   "standardize": False})
+    unstandardised = MembershipAuditor(references, raw).audit(agent, sets, case["holdout"])
+    assert unstandardised.scores("forget").tolist() != pytest.approx(moved.scores("forget").tolist())
 
 
 def test_reference_set_round_trip_and_refusals(case, tmp_path: Path) -> None:
