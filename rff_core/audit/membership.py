@@ -519,7 +519,8 @@ class MembershipAuditConfig:
     standardize: bool = True
     """Standardise every model's raw scores (the audited model's and each reference's) over the held-out set
     before the likelihood ratio (departure 8): the audited model trains longer than the references,
-    so its raw scores lie outside theirs and Λ would rank trajectories by the references' constants alone."""
+    so its raw scores lie outside theirs and Λ would rank trajectories by the references' constants alone. With
+    fewer than 2 held-out trajectories there is no scale to divide out and the raw scores are used."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.member_sample_fraction <= 1.0:
@@ -622,10 +623,8 @@ class MembershipAuditor:
             raw.extend((tid, group, x_act, x_val) for tid, (x_act, x_val) in
                        raw_scores(agent, dataset, self.references.config.score).items())
         audited = np.array([[r[2] for r in raw], [r[3] for r in raw]], dtype=np.float64)  # (2, n)
-        if self.config.standardize:
-            on_anchor = np.array([r[1] == anchor for r in raw])
-            if on_anchor.sum() < 2:
-                raise ValueError(f"standardising needs at least 2 trajectories in the {anchor!r} set")
+        on_anchor = np.array([r[1] == anchor for r in raw])
+        if self.config.standardize and on_anchor.sum() >= 2:  # a scale needs two trajectories; else raw scores
             transform = self.references.standardizers([r[0] for r in raw if r[1] == anchor])
             global_sd = self.references.global_sd(transform)
             loc = audited[:, on_anchor].mean(axis=1, keepdims=True)
