@@ -203,7 +203,9 @@ def verify(doc: dict, key: tuple[str, bytes, bytes], earlier: str | None = None,
     payload = entry["payload"]
     out.append(("entry_binding", payload.get("certificate_sha256") == doc["certificate_sha256"]
                 and payload.get("certificate_id") == body.get("certificate_id")
-                and entry["event_type"] == "unlearning.completed" and entry["tenant_id"] == body.get("tenant_id"),
+                and entry["event_type"] == ("purge.completed" if body.get("kind") == "purge"
+                                            else "unlearning.completed")
+                and entry["tenant_id"] == body.get("tenant_id"),
                 "the entry records the certificate's hash"))
     try:
         origin, size, root = open_checkpoint(doc["checkpoint"], key)

@@ -330,7 +330,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit``,
-    ``verify-audit``, ``verify-certificate``, ``generate-log-key``, ``repair-lineage`` and ``service-demo``."""
+    ``verify-audit``, ``verify-certificate``, ``generate-log-key``, ``repair-lineage``, ``service-demo`` and
+    ``remote`` (the API's client, :mod:`service.remote`)."""
+    from service.remote import add_remote_command
+
+    add_remote_command(sub)
     p = sub.add_parser("serve", help="run the API and a worker on this machine (embedded default: SQLite, no broker "
                                      "server)")
     p.add_argument("--host", default="127.0.0.1")

@@ -21,7 +21,8 @@ What :func:`verify_document` checks, each check named in its report (the parts a
     certificate_hash       SHA-256(JCS(certificate)) = certificate_sha256
     audit_entry            the entry's chain hash recomputes (service.audit_log.event_hash) and
                            leaf_index = seq − 1
-    entry_binding          the entry is this certificate's unlearning.completed event: its payload's
+    entry_binding          the entry is this certificate's unlearning.completed event (purge.completed for a
+                           purge certificate, kind "purge"): its payload's
                            certificate_sha256 and certificate_id, its tenant and job are the certificate's
     checkpoint_signature   the checkpoint is signed by the trusted key (and, if asked, of the expected origin)
     inclusion_proof        tree_size is the checkpoint's, and the proof leads from
@@ -51,8 +52,8 @@ from service.ledger.signed_note import NoteError, Signer, Verifier
 from service.ledger.tree import ENTRY_FIELDS, SqlNodes, audit_entry, entry_leaf, tree_size
 from service.models import AuditEvent, Certificate
 
-__all__ = ["DOCUMENT_FORMAT", "PARTS", "CertificateReport", "Check", "certificate_document", "consistency_document",
-           "signed_checkpoint", "verify_document"]
+__all__ = ["DOCUMENT_FORMAT", "PARTS", "CertificateReport", "Check", "certificate_document", "completion_event",
+           "consistency_document", "signed_checkpoint", "verify_document"]
 
 DOCUMENT_FORMAT = "rff-verifiable-certificate/1"
 PARTS = ("document", "certificate_hash", "audit_entry", "entry_binding", "checkpoint_signature", "inclusion_proof",
@@ -178,6 +179,14 @@ def _check_entry(report: CertificateReport, doc: Mapping[str, Any]) -> None:
         report.add("audit_entry", True, f"event {entry['seq']} ({entry['event_type']}) matches its chain hash")
 
 
+def completion_event(body: Mapping[str, Any]) -> str:
+    """The audit event that commits to a certificate body: ``purge.completed`` for a purge certificate (raw data
+    erased with no model behind it, ``kind`` = ``purge``), else ``unlearning.completed``. Both the body's kind
+    (under ``certificate_sha256``) and the entry's type (under its chain hash) are covered, so neither can be
+    swapped alone."""
+    return "purge.completed" if body.get("kind") == "purge" else "unlearning.completed"
+
+
 def _check_binding(report: CertificateReport, doc: Mapping[str, Any]) -> None:
     body, entry = doc["certificate"], doc["audit_entry"]
     payload = entry.get("payload") if isinstance(entry.get("payload"), Mapping) else {}
@@ -188,7 +197,7 @@ def _check_binding(report: CertificateReport, doc: Mapping[str, Any]) -> None:
     wrong = [name for name, ok in (
         ("payload.certificate_sha256", payload.get("certificate_sha256") == doc["certificate_sha256"]),
         ("payload.certificate_id", payload.get("certificate_id") == body.get("certificate_id")),
-        ("event_type", entry.get("event_type") == "unlearning.completed"),
+        ("event_type", entry.get("event_type") == completion_event(body)),
         ("tenant_id", entry.get("tenant_id") == body.get("tenant_id")),
         ("job_id", entry.get("job_id") == (body.get("job") or {}).get("id"))) if not ok]
     if wrong:

@@ -34,14 +34,14 @@ def _entry(seq: int, prev: str, **fields: Any) -> dict[str, Any]:
     return entry
 
 
-def document() -> dict[str, Any]:
-    """A five-event log whose fourth event certifies a body."""
+def document(kind: str | None = None, event_type: str = "unlearning.completed") -> dict[str, Any]:
+    """A five-event log whose fourth event (``event_type``) certifies a body (of ``kind``, when given)."""
     body = {"format": "rff-deletion-certificate/2", "certificate_id": "c1", "tenant_id": "t1", "job": {"id": "j1"},
-            "auditors": [{"auc": 1.0, "positive_rate": 0.25}], "tiny": 1e-9}
+            "auditors": [{"auc": 1.0, "positive_rate": 0.25}], "tiny": 1e-9, **({"kind": kind} if kind else {})}
     digest = hashlib.sha256(rfc8785.dumps(body)).hexdigest()
     entries, prev = [], GENESIS
     for seq in range(1, 6):
-        extra = {"event_type": "unlearning.completed", "job_id": "j1",
+        extra = {"event_type": event_type, "job_id": "j1",
                  "payload": {"certificate_id": "c1", "certificate_sha256": digest}} if seq == 4 else {}
         entries.append(_entry(seq, prev, **extra))
         prev = entries[-1]["hash"]
@@ -90,6 +90,16 @@ def test_malformed_and_hostile_documents_name_the_part(doc: Any, failed: list[st
     assert report.failed == failed, report.lines()
     if says is not None:
         assert any(says in c.detail for c in report.checks if not c.ok), report.lines()
+
+
+@pytest.mark.parametrize("kind, event_type, ok", [
+    ("purge", "purge.completed", True),  # raw data purged with no model behind it (worker.purge)
+    ("purge", "unlearning.completed", False),
+    (None, "purge.completed", False),
+])
+def test_the_entry_must_be_the_event_of_the_certificates_kind(kind: str | None, event_type: str, ok: bool) -> None:
+    report = verify_document(document(kind, event_type), SIGNER.verifier)
+    assert report.failed == ([] if ok else ["entry_binding"]), report.lines()
 
 
 def test_consistency_needs_the_proof_for_the_two_sizes() -> None:
