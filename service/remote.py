@@ -67,9 +67,9 @@ def describe_problem(response: httpx.Response) -> RemoteError:
     lines = [f"{title}: {detail}" if detail else str(title),
              f"  [type {body.get('type', 'about:blank')}, HTTP {body.get('status', response.status_code)}]"]
     for err in body.get("errors") or []:
-        if isinstance(err, dict):
-            where = ".".join(str(p) for p in err.get("loc", [])) or err.get("pointer", "")
-            lines.append(f"  - {where}: {err.get('msg') or err.get('detail') or err}")
+        if isinstance(err, dict):  # service.problems: field, location, message (FastAPI's own: loc, msg)
+            where = err.get("field") or ".".join(str(p) for p in err.get("location") or err.get("loc") or [])
+            lines.append(f"  - {where or err.get('pointer', '')}: {err.get('message') or err.get('msg') or err}")
     return RemoteError("\n".join(lines), status=response.status_code, problem=body)
 
 

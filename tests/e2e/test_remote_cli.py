@@ -88,6 +88,11 @@ def test_readme_commands_run_verbatim(service: dict, tmp_path: Path) -> None:
     where = json.loads(out[out.rindex("\n{"):])
     assert "operator-7/run-2" in json.dumps(where)
 
+    # the standard-library-and-cryptography verifier (docs/) agrees, isolated from this checkout
+    alone = subprocess.run([sys.executable, "-I", str(ROOT / "docs" / "verify_certificate_standalone.py"), "cert.json",
+                            "--public-key", "log.pub"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert alone.returncode == 0, alone.stdout + alone.stderr
+
     # a tampered copy of that certificate is refused by the same offline verifier, naming the broken part
     tampered = tmp_path / "tampered.json"
     text = (tmp_path / "cert.json").read_text()
@@ -130,6 +135,10 @@ def test_refused_call_prints_the_problem(service: dict, tmp_path: Path) -> None:
     assert re.fullmatch(r"rff remote: [^:]+: env_id 'marsrover' is not a known environment.*", first), run.stderr
     assert re.fullmatch(r"\s*\[type \S*unknown-environment, HTTP 422\]", second), run.stderr
     assert "Traceback" not in run.stderr
+
+    blank = _rff(service, "request", "op-9/run-1", "--reason", "  ", cwd=tmp_path)
+    assert blank.returncode == 1, blank.stderr
+    assert re.search(r"HTTP 422\]\n\s+- reason: .*reason must not be blank", blank.stderr), blank.stderr
 
     unknown = _rff(service, "status", "no-such-request", cwd=tmp_path)
     assert unknown.returncode == 1 and "HTTP 404" in unknown.stderr and "Traceback" not in unknown.stderr
