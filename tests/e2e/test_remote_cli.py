@@ -10,8 +10,10 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import httpx
 import pytest
 from service_support import cheetah_dataset, free_port
 
@@ -40,7 +42,8 @@ def service(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untype
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("RFF_")}
     env.update({"RFF_DATA_DIR": str(tmp / "svc"), "RFF_ENV": "development", "RFF_WORKER_THREADS": "1",
-                "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0"})
+                "RFF_DEVICE": "cpu", "RFF_EVAL_EPISODES": "0", "RFF_AUDIT_SHADOW_COUNT": "1",
+                "RFF_AUDIT_SHADOW_STEPS": "2", "RFF_AUDIT_REFERENCE_COUNT": "4", "RFF_AUDIT_REFERENCE_STEPS": "2"})
     proc = subprocess.Popen([sys.executable, "-m", "service.serve", "serve", "--port", str(port)], cwd=ROOT, env=env,
                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -145,6 +148,44 @@ def test_refused_call_prints_the_problem(service: dict, tmp_path: Path) -> None:
     no_key = subprocess.run(["rff", "remote", "datasets", "list", "--key", "rff_wrong"], cwd=tmp_path,
                             env=service["env"], capture_output=True, text=True, timeout=120)
     assert no_key.returncode == 1 and "HTTP 401" in no_key.stderr
+
+
+def test_unlearning_a_trained_model_watched_to_its_certificate(service: dict, tmp_path: Path) -> None:
+    """A tiny model trained on an uploaded dataset (through the API, as tests/e2e/test_e2e_embedded.py does), then
+    the client's request, status --watch, certificate and offline verification of an unlearning certificate."""
+    to_npz(cheetah_dataset("arm-3", 3, name="arm"), tmp_path / "arm.npz")
+    up = _rff(service, "datasets", "upload", "arm.npz", "--name", "arm", "--env-id", "halfcheetah", "--json",
+              cwd=tmp_path)
+    assert up.returncode == 0, up.stderr
+    version_id = json.loads(up.stdout)["latest_version"]["id"]
+    with httpx.Client(base_url=service["url"], headers={"Authorization": f"Bearer {service['key']}"},
+                      timeout=30) as client:
+        model = client.post("/v1/models", json={"name": "arm-policy"}).json()
+        r = client.post(f"/v1/models/{model['id']}/train", json={
+            "dataset_version_id": version_id, "steps": 6, "agent_overrides": {"hidden_dim": 16, "batch_size": 16}})
+        assert r.status_code == 202, r.text
+        deadline = time.monotonic() + 240
+        while (job := client.get(r.headers["location"]).json())["status"] not in ("succeeded", "failed"):
+            assert time.monotonic() < deadline, job
+            time.sleep(0.5)
+        assert job["status"] == "succeeded", job.get("error")
+    config = json.dumps({"steps": 4, "fisher_batches": 1, "fisher_batch_size": 16, "tau_batches": 1,
+                         "td_warmup_steps": 2})
+    req = _rff(service, "request", "arm-3/run-1", "--reason", "withdrawn", "--model", model["id"], "--config",
+               config, cwd=tmp_path)
+    assert req.returncode == 0, req.stderr
+    request_id = re.search(r"^request (\S+) accepted", req.stdout, flags=re.M).group(1)  # type: ignore[union-attr]
+    assert re.search(r"^job \S+ unlearn", req.stdout, flags=re.M), req.stdout
+    watched = _rff(service, "status", request_id, "--watch", "--timeout", "280", cwd=tmp_path)
+    assert watched.returncode == 0, watched.stdout + watched.stderr
+    assert re.search(rf"^request {request_id} succeeded$", watched.stdout, flags=re.M)
+    assert "[########################] 100.0%" in watched.stderr and "succeeded after" in watched.stderr
+    got = _rff(service, "certificate", request_id, "--out", "unlearn.json", cwd=tmp_path)
+    assert got.returncode == 0, got.stderr
+    assert json.loads((tmp_path / "unlearn.json").read_text())["audit_entry"]["event_type"] == "unlearning.completed"
+    assert _rff(service, "log-key", "--out", "log.pub", cwd=tmp_path).returncode == 0
+    checked = _rff(service, "verify-certificate", "unlearn.json", "--public-key", "log.pub", cwd=tmp_path)
+    assert checked.returncode == 0 and "certificate verified" in checked.stdout, checked.stdout + checked.stderr
 
 
 def test_conditional_gets_answer_304_when_unchanged(service: dict) -> None:
