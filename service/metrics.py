@@ -28,6 +28,9 @@
   bound). Jobs take seconds to hours, so their number grows slowly; if it ever makes scrapes slow, the cure is a
   duration column with an index, not a smaller window (a histogram's counts must never fall).
 
+* ``rff_deletion_requests_overdue``: deletion requests whose ``due_at`` has passed while they are still open
+  (OpenDSR pending or in_progress; service.erasure.status), from the database.
+
 * ``rff_webhook_deliveries{status}`` (status callbacks by state: pending, delivered, failed, abandoned),
   ``rff_webhook_attempts_total{outcome}`` (finished attempts: delivered, retry, failed, interrupted; attempt rows
   are never deleted, so the counts only grow) and ``rff_webhook_oldest_due_age_seconds`` (how late the most
@@ -59,8 +62,17 @@ from sqlalchemy.orm import Session
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.db import get_sessionmaker
+from service.erasure.status import open_request
 from service.job_phases import phase_durations
-from service.models import AuditOutbox, Job, JobStatus, WebhookAttempt, WebhookDelivery, utcnow
+from service.models import (
+    AuditOutbox,
+    DeletionRequest,
+    Job,
+    JobStatus,
+    WebhookAttempt,
+    WebhookDelivery,
+    utcnow,
+)
 from service.settings import Settings
 
 __all__ = ["JOB_DURATION_BUCKETS", "PHASE_BUCKETS", "UNMATCHED_ROUTE", "Metrics", "MetricsMiddleware"]
@@ -84,6 +96,8 @@ _FAMILIES = (
     (GaugeMetricFamily, "rff_audit_outbox_backlog", "Audit events committed but not yet chained.", []),
     (GaugeMetricFamily, "rff_audit_outbox_oldest_age_seconds",
      "Age of the oldest audit event waiting to be chained (0 when none waits).", []),
+    (GaugeMetricFamily, "rff_deletion_requests_overdue",
+     "Deletion requests past their due_at and not completed or cancelled (from the database).", []),
     (GaugeMetricFamily, "rff_webhook_deliveries", "Status callback deliveries by state.", ["status"]),
     (CounterMetricFamily, "rff_webhook_attempts", "Finished status callback attempts by outcome.", ["outcome"]),
     (GaugeMetricFamily, "rff_webhook_oldest_due_age_seconds",
@@ -204,6 +218,9 @@ class _JobsCollector(Collector):
         first = session.execute(select(AuditOutbox.created_at).order_by(AuditOutbox.position).limit(1)).scalar()
         made["rff_audit_outbox_backlog"].add_metric([], float(backlog))
         made["rff_audit_outbox_oldest_age_seconds"].add_metric([], _age_s(now, first))
+        overdue = session.execute(select(func.count()).select_from(DeletionRequest).where(
+            DeletionRequest.due_at.is_not(None), DeletionRequest.due_at < now, open_request())).scalar_one()
+        made["rff_deletion_requests_overdue"].add_metric([], float(overdue))
         self._webhooks(session, now, made)
         self._durations(session, made["rff_job_duration_seconds"])
         with self.phases.lock:

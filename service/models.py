@@ -309,6 +309,8 @@ class AliasMove(Base):
 
 class DeletionRequest(Base):
     __tablename__ = "deletion_requests"
+    __table_args__ = (Index("ix_deletion_requests_tenant_external", "tenant_id", "external_id"),
+                      Index("ix_deletion_requests_tenant_due", "tenant_id", "due_at"))
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
     tenant_id: Mapped[str] = mapped_column(ForeignKey("tenants.id"), index=True)
     api_key_id: Mapped[str] = mapped_column(ForeignKey("api_keys.id"))
@@ -323,6 +325,13 @@ class DeletionRequest(Base):
     status_callback_urls: Mapped[list[Any]] = mapped_column(default=list)
     """Where this request's status changes are POSTed, signed (OpenDSR's ``status_callback_urls``; checked by
     service.notify.destinations at intake and again at every send)."""
+    external_id: Mapped[str | None] = mapped_column(String(255), default=None)
+    """The controller's own ID for the request (OpenDSR's ``subject_request_id``; Fides' ``external_id``)."""
+    received_at: Mapped[datetime] = mapped_column(default=utcnow)
+    due_at: Mapped[datetime | None] = mapped_column(default=None)
+    """The deadline (service.erasure.deadlines): one calendar month after received_at unless extended."""
+    extension_reason: Mapped[str | None] = mapped_column(Text, default=None)
+    """Why due_at was extended (the extension's audit event holds it too); None while not extended."""
 
 
 class DeletionRequestTrajectory(Base):

@@ -119,6 +119,10 @@ class Settings(BaseSettings):
     max_trajectory_ids: int = Field(default=10_000, ge=1)
     """Most trajectory IDs one deletion request may name."""
 
+    request_window_days: int | None = Field(default=None, ge=1, le=366)
+    """A deletion request's deadline in days after receipt (``RFF_REQUEST_WINDOW_DAYS``); unset: one calendar
+    month, as GDPR Art. 12(3) (service.erasure.deadlines). An extension may add two further months."""
+
     page_size_default: int = Field(default=50, ge=1)
     page_size_max: int = Field(default=500, ge=1)
 

@@ -11,6 +11,7 @@ from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import (
+    AwareDatetime,
     BaseModel,
     ConfigDict,
     Field,
@@ -27,6 +28,7 @@ from pydantic_core import CoreSchema, core_schema
 from service.security import SCOPES, canonical_json
 
 __all__ = [
+    "MAX_EXTERNAL_ID_CHARS",
     "MAX_STATUS_CALLBACK_URLS",
     "STORABLE_PATTERN",
     "UNLEARNING_METHODS",
@@ -50,6 +52,7 @@ __all__ = [
     "DecisionOut",
     "DeletionRequestAccepted",
     "DeletionRequestCreate",
+    "DeletionRequestExtend",
     "DeletionRequestOut",
     "Health",
     "JobOut",
@@ -90,6 +93,7 @@ assert set(Scope.__args__) == set(SCOPES)  # type: ignore[attr-defined]
 MAX_CONFIG_BYTES = 16 * 1024
 MAX_CONFIG_DEPTH = 6
 MAX_REASON_CHARS = 2000
+MAX_EXTERNAL_ID_CHARS = 255  # the width of deletion_requests.external_id
 MAX_TRAJECTORY_ID_CHARS = 500  # the width of trajectories.external_id
 MAX_TASK_INDEX = 2**31 - 1  # trajectories.task is a 32-bit INTEGER
 
@@ -512,6 +516,10 @@ class DeletionRequestCreate(_Strict):
                                          description="Look the IDs up in this dataset only.")
     method: UnlearningMethod = "rff"
     method_config: dict[str, Any] | None = Field(default=None, description="Overrides of the method's config.")
+    external_id: StoredStr | None = Field(
+        default=None, min_length=1, max_length=MAX_EXTERNAL_ID_CHARS,
+        description="The controller's own ID for this request (OpenDSR's subject_request_id); find it again with "
+                    "GET /v1/deletion-requests?external_id=.")
     status_callback_urls: list[CallbackUrl] = Field(
         default_factory=list, max_length=MAX_STATUS_CALLBACK_URLS,
         description="Where each status change of the request is POSTed, signed with the Standard Webhooks scheme "
@@ -584,6 +592,40 @@ class DeletionRequestOut(BaseModel):
     links: dict[str, str]
     status_callback_urls: list[str] = Field(default_factory=list,
                                             description="Where the request's status changes are POSTed (signed).")
+    opendsr_status: Literal["pending", "in_progress", "completed", "cancelled"] = Field(
+        description="The status in OpenDSR's terms: running, needs_attention, failed and partially_succeeded are "
+                    "in_progress (the native status says which); succeeded is completed.")
+    external_id: str | None = Field(default=None, description="The controller's own ID for the request.")
+    received_at: datetime
+    due_at: datetime | None = Field(
+        default=None, description="The deadline: one calendar month after received_at (GDPR Art. 12(3)) unless "
+                                  "the service's window says otherwise or an operator extended it.")
+    days_left: int | None = Field(
+        default=None, description="Whole days until due_at, truncated toward zero (0 in its last day and "
+                                  "its first overdue day, negative after; null once the request is completed "
+                                  "or cancelled).")
+    overdue: bool = Field(default=False, description="due_at has passed and the request is still open.")
+    extension_reason: str | None = Field(default=None, description="Why an operator extended due_at.")
+    expected_completion_at: datetime | None = Field(
+        default=None, description="When the request is expected to be done, from the running jobs' ETAs and "
+                                  "the measured run times of earlier jobs of the same kind (null with nothing "
+                                  "to go on or while a job waits for a person; to the minute); for a finished "
+                                  "request, when its last job finished.")
+
+
+class DeletionRequestExtend(_Strict):
+    extend_to: AwareDatetime = Field(
+        description="The new deadline: later than the current due_at, at most two further months after the "
+                    "regulation window (received_at + 3 months by default).")
+    reason: StoredStr = Field(min_length=1, max_length=MAX_REASON_CHARS,
+                              description="Why (GDPR Art. 12(3): the request's complexity or number); audited.")
+
+    @field_validator("reason")
+    @classmethod
+    def _reason(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("reason must not be blank")
+        return value
 
 
 class CertificateOut(BaseModel):

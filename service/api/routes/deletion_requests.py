@@ -9,11 +9,12 @@ problem *before* anything is written; what it checks and writes, and how request
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from datetime import datetime, timedelta
+from typing import Annotated, Any
 
 import anyio
-from fastapi import APIRouter, Request, Response
-from sqlalchemy import select
+from fastapi import APIRouter, Query, Request, Response
+from sqlalchemy import and_, not_, select
 from sqlalchemy.orm import Session
 
 from service import idempotency
@@ -23,35 +24,51 @@ from service.api.common import (
     job_ref,
     problems,
 )
-from service.api.deps import AppState, Auditor, PageDep, Reader, SessionDep, StateDep, authenticates, require
+from service.api.deps import (
+    AppState,
+    Auditor,
+    Operator,
+    PageDep,
+    Reader,
+    SessionDep,
+    StateDep,
+    authenticates,
+    require,
+)
 from service.api.idempotent import respond
 from service.api.intake import LIST_CAP, ROUTE, Intake, too_many
 from service.api.json_body import declares_json_body, json_body
 from service.api.pagination import paginate
 from service.api.routes.webhooks import check_destinations
 from service.api.schemas import (
+    MAX_EXTERNAL_ID_CHARS,
     CertificateOut,
     CertificatesOut,
     DeletionRequestAccepted,
     DeletionRequestCreate,
+    DeletionRequestExtend,
     DeletionRequestOut,
     PageOf,
 )
 from service.attention import attention_summary
 from service.audit_chainer import chain_all
-from service.audit_log import CHAIN, GENESIS
-from service.erasure.status import overall_status
+from service.audit_log import CHAIN, GENESIS, append_event
+from service.erasure.deadlines import expected_completion_at, latest_due_at
+from service.erasure.status import open_request, opendsr_status, overall_status
 from service.models import (
     AuditChainHead,
     Certificate,
     DeletionRequest,
     Job,
     JobStatus,
+    utcnow,
 )
 from service.notify.signing import request_secret
 from service.problems import ProblemError
 
 __all__ = ["LIST_CAP", "overall_status", "router"]
+
+_DAY = timedelta(days=1)
 
 router = APIRouter(prefix="/v1/deletion-requests", tags=["deletion requests"])
 
@@ -106,13 +123,18 @@ def _jobs_of(session: Session, request: DeletionRequest) -> list[Job]:
                                 .order_by(Job.created_at, Job.id)).scalars())
 
 
-def _out(session: Session, request: DeletionRequest) -> DeletionRequestOut:
+def _out(session: Session, request: DeletionRequest, now: datetime | None = None) -> DeletionRequestOut:
+    now = now or utcnow()
     jobs = _jobs_of(session, request)
     counts: dict[str, int] = {}
     for j in jobs:
         counts[j.status] = counts.get(j.status, 0) + 1
+    status = overall_status([j.status for j in jobs])
+    dsr = opendsr_status(status)
+    is_open = dsr in ("pending", "in_progress")
+    days_left = None if request.due_at is None or not is_open else int((request.due_at - now) / _DAY)
     return DeletionRequestOut(
-        id=request.id, status=overall_status([j.status for j in jobs]),  # type: ignore[arg-type]
+        id=request.id, status=status, opendsr_status=dsr,  # type: ignore[arg-type]
         reason=request.reason, selector=request.selector, model_id=request.model_id, method=request.method,
         method_config=request.method_config or {}, num_trajectories=request.num_trajectories,
         created_at=request.created_at, job_counts=counts, jobs=[job_ref(j) for j in jobs],
@@ -120,19 +142,38 @@ def _out(session: Session, request: DeletionRequest) -> DeletionRequestOut:
         links={"self": f"/v1/deletion-requests/{request.id}",
                "certificate": f"/v1/deletion-requests/{request.id}/certificate",
                "audit_events": f"/v1/audit-events?request_id={request.id}",
-               "deliveries": f"/v1/deletion-requests/{request.id}/deliveries"},
-        status_callback_urls=list(request.status_callback_urls or []))
+               "deliveries": f"/v1/deletion-requests/{request.id}/deliveries",
+               "extend": f"/v1/deletion-requests/{request.id}/extend"},
+        status_callback_urls=list(request.status_callback_urls or []),
+        external_id=request.external_id, received_at=request.received_at, due_at=request.due_at,
+        days_left=days_left, overdue=is_open and request.due_at is not None and request.due_at < now,
+        extension_reason=request.extension_reason,
+        expected_completion_at=expected_completion_at(session, jobs, now))
 
 
 @router.get("", response_model=PageOf[DeletionRequestOut], operation_id="listDeletionRequests",
             summary="Deletion requests, newest first", responses=problems(400, 401, 403))
-def list_deletion_requests(principal: Reader, session: SessionDep, state: StateDep,
-                           page: PageDep) -> PageOf[DeletionRequestOut]:
-    result = paginate(session, select(DeletionRequest).where(DeletionRequest.tenant_id == principal.tenant_id),
+def list_deletion_requests(
+    principal: Reader, session: SessionDep, state: StateDep, page: PageDep,
+    external_id: Annotated[str | None, Query(max_length=MAX_EXTERNAL_ID_CHARS,
+                                             description="Only requests with this external_id.")] = None,
+    overdue: Annotated[bool | None, Query(description="true: only open requests past their due_at; false: only "
+                                                      "the others.")] = None,
+) -> PageOf[DeletionRequestOut]:
+    now = utcnow()
+    stmt = select(DeletionRequest).where(DeletionRequest.tenant_id == principal.tenant_id)
+    if external_id is not None:
+        stmt = stmt.where(DeletionRequest.external_id == external_id)
+    if overdue is not None:
+        late = and_(DeletionRequest.due_at.is_not(None), DeletionRequest.due_at < now, open_request())
+        stmt = stmt.where(late if overdue else not_(late))
+    # The scope binds a page token to its filters; "overdue" moves with the clock, so a later page may see a
+    # request cross its deadline (it is then counted where it now belongs).
+    result = paginate(session, stmt,
                       columns=[DeletionRequest.created_at, DeletionRequest.id],
-                      scope=["deletion-requests", principal.tenant_id], codec=state.codec, page_size=page.size,
-                      page_token=page.token, descending=True)
-    return PageOf[DeletionRequestOut](items=[_out(session, r) for r in result.items],
+                      scope=["deletion-requests", principal.tenant_id, external_id, overdue], codec=state.codec,
+                      page_size=page.size, page_token=page.token, descending=True)
+    return PageOf[DeletionRequestOut](items=[_out(session, r, now) for r in result.items],
                                       next_page_token=result.next_page_token)
 
 
@@ -144,6 +185,48 @@ def get_deletion_request(request_id: str, principal: Reader, session: SessionDep
     if out.status in ("pending", "running"):
         response.headers["Retry-After"] = POLL_AFTER_S  # how soon polling is worth it
     return out
+
+
+@router.post("/{request_id}/extend", response_model=DeletionRequestOut, operation_id="extendDeletionRequest",
+             summary="Extend a request's deadline, with a reason (operator scope; audited)",
+             responses=problems(400, 401, 403, 404, 409, 422))
+def extend_deletion_request(request_id: str, body: DeletionRequestExtend, principal: Operator,
+                            session: SessionDep, state: StateDep) -> DeletionRequestOut:
+    """GDPR Art. 12(3) lets the controller extend the month by two further months: ``extend_to`` must be later
+    than the current ``due_at`` and no later than :func:`service.erasure.deadlines.latest_due_at`."""
+    request = session.execute(select(DeletionRequest).where(
+        DeletionRequest.id == request_id, DeletionRequest.tenant_id == principal.tenant_id)
+        .with_for_update()).scalar_one_or_none()
+    if request is None:
+        raise ProblemError(404, "not-found", f"No deletion request with ID {request_id!r} exists.",
+                           resource="deletion request", id=request_id)
+    status = overall_status([j.status for j in _jobs_of(session, request)])
+    if opendsr_status(status) not in ("pending", "in_progress"):
+        raise ProblemError(409, "request-closed", f"Deletion request {request.id} is {status}: a closed request "
+                           "has no deadline to extend.", request_status=status)
+    latest = latest_due_at(request.received_at, state.settings.request_window_days)
+    previous = request.due_at
+    if body.extend_to > latest:
+        raise _bad_extension(f"extend_to may be at most {latest.isoformat()} (two further months after the "
+                             f"window, GDPR Art. 12(3)); got {body.extend_to.isoformat()}", latest=latest)
+    if previous is not None and body.extend_to <= previous:
+        raise _bad_extension(f"extend_to must be later than the current due_at {previous.isoformat()}; got "
+                             f"{body.extend_to.isoformat()}", latest=latest)
+    request.due_at = body.extend_to
+    request.extension_reason = body.reason
+    append_event(session, tenant_id=principal.tenant_id, event_type="deletion_request.extended",
+                 actor=principal.actor, request_id=request.id,
+                 payload={"previous_due_at": None if previous is None else previous.isoformat(),
+                          "due_at": body.extend_to.isoformat(), "reason": body.reason})
+    session.commit()
+    return _out(session, request)
+
+
+def _bad_extension(message: str, *, latest: datetime) -> ProblemError:
+    return ProblemError(422, "validation-error", f"1 field is invalid — extend_to: {message}.",
+                        latest_due_at=latest.isoformat(),
+                        errors=[{"location": ["body", "extend_to"], "field": "extend_to", "pointer": "#/extend_to",
+                                 "message": message, "type": "extension_out_of_range"}])
 
 
 def _job_state(job: Job) -> str:
