@@ -103,6 +103,11 @@ PROBLEM_TYPES: dict[str, tuple[str, str]] = {
     "line-moved": ("Dataset line moved",
                    "While the decision was pending, another model's request dropped trajectories the base holds; "
                    "the held weights still hold them, so accepting would misstate the data. Retry instead."),
+    "extension-out-of-range": ("Deadline extension out of range",
+                               "extend_to must be later than the request's current due_at and no later than two "
+                               "further months after its window (GDPR Art. 12(3)); 'latest_due_at' says how far."),
+    "request-closed": ("Request closed",
+                       "The deletion request is completed or cancelled: it has no deadline left to extend."),
     "decision-body-mismatch": ("Decision body does not fit the action",
                                "method and method_config belong to a retry; an accept takes the held run as it is."),
     "retry-unchanged": ("Retry unchanged",

@@ -132,6 +132,7 @@ def test_extension_is_audited_and_bounded(env) -> None:  # type: ignore[no-untyp
     assert _extend(env, rid, due + timedelta(days=20), scope="requester").status_code == 403
     beyond = _extend(env, rid, latest + timedelta(seconds=1))
     assert beyond.status_code == 422 and beyond.headers["content-type"] == "application/problem+json"
+    assert beyond.json()["type"] == "/problems/extension-out-of-range"
     assert beyond.json()["errors"][0]["field"] == "extend_to"
     assert _extend(env, rid, due - timedelta(days=1)).status_code == 422  # not later than the current due_at
     blank = _extend(env, rid, due + timedelta(days=1), reason="  ")
@@ -152,6 +153,11 @@ def test_extension_is_audited_and_bounded(env) -> None:  # type: ignore[no-untyp
         assert event.actor.startswith("key:")
     missing = _extend(env, "no-such-request", latest)
     assert missing.status_code == 404
+    with session_scope(env["settings"]) as s:  # a completed request has no deadline left to extend
+        for job in s.execute(select(Job).where(Job.deletion_request_id == rid)).scalars():
+            job.status = "succeeded"
+    closed = _extend(env, rid, latest)
+    assert closed.status_code == 409 and closed.json()["type"] == "/problems/request-closed"
 
 
 def _overdue_metric(env) -> float:  # type: ignore[no-untyped-def]

@@ -74,6 +74,7 @@ _STATE_DEPENDENT = {
     (422, "/problems/no-model-holds-trajectories"),  # or no model was trained on them
     (400, "/problems/tree-size-out-of-range"),  # a tree size the audit log has not reached (or first > second)
     (422, "/problems/callback-destination-refused"),  # a callback URL's host resolves (or not) per DNS, settings
+    (422, "/problems/extension-out-of-range"),  # a deadline extension must fit the request's own received_at/due_at
 }
 _CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
            response_schema_conformance]

@@ -223,7 +223,8 @@ def extend_deletion_request(request_id: str, body: DeletionRequestExtend, princi
 
 
 def _bad_extension(message: str, *, latest: datetime) -> ProblemError:
-    return ProblemError(422, "validation-error", f"1 field is invalid — extend_to: {message}.",
+    # Its own type, not validation-error: whether extend_to fits depends on the request's received_at and due_at.
+    return ProblemError(422, "extension-out-of-range", f"1 field is invalid — extend_to: {message}.",
                         latest_due_at=latest.isoformat(),
                         errors=[{"location": ["body", "extend_to"], "field": "extend_to", "pointer": "#/extend_to",
                                  "message": message, "type": "extension_out_of_range"}])
