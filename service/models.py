@@ -2,7 +2,8 @@
 
 Tables and what they hold::
 
-    tenants, api_keys            callers; keys stored as peppered SHA-256, with scopes
+    tenants, api_keys            callers (a tenant carries its regulation window); keys stored as peppered SHA-256,
+                                 with scopes
     datasets, dataset_versions   a dataset is a line of versions; each version is a bundle in the artifact store
     trajectories                 one row per trajectory ID per dataset: keyed hash, content hash, status; the raw
                                  ID is kept only while the trajectory is live (nulled on purge)
@@ -177,6 +178,9 @@ class Tenant(Base):
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    request_window_days: Mapped[int | None] = mapped_column(SmallInteger, default=None)
+    """The tenant's regulation window for deletion requests, in days (1–366); None: the deployment's
+    (``RFF_REQUEST_WINDOW_DAYS``, itself one calendar month when unset). See service.erasure.deadlines."""
 
 
 class ApiKey(Base):
@@ -329,7 +333,10 @@ class DeletionRequest(Base):
     """The controller's own ID for the request (OpenDSR's ``subject_request_id``; Fides' ``external_id``)."""
     received_at: Mapped[datetime] = mapped_column(default=utcnow)
     due_at: Mapped[datetime | None] = mapped_column(default=None)
-    """The deadline (service.erasure.deadlines): one calendar month after received_at unless extended."""
+    """The deadline (service.erasure.deadlines): the window after received_at unless extended."""
+    window_days: Mapped[int | None] = mapped_column(SmallInteger, default=None)
+    """The regulation window in force at intake, in days; None: one calendar month. due_at and the extension
+    limit are computed from it, so a tenant's later change of window leaves this request's alone."""
     extension_reason: Mapped[str | None] = mapped_column(Text, default=None)
     """Why due_at was extended (the extension's audit event holds it too); None while not extended."""
 

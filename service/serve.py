@@ -210,24 +210,75 @@ def unmigrated_reason(settings: Settings) -> str | None:
     return None
 
 
-def _cmd_create_key(args: argparse.Namespace) -> int:
-    from service.auth import bootstrap
-
+def _service_settings(command: str, data_dir: str | None, what: str) -> Settings | None:
+    """The settings of the service's (migrated) database, ``--data-dir`` applied; None (after saying why on
+    stderr) when that database is not one the service prepared."""
     settings = get_settings()
-    if args.data_dir is not None:
-        settings = settings.model_copy(update={"data_dir": Path(args.data_dir)})
+    if data_dir is not None:
+        settings = settings.model_copy(update={"data_dir": Path(data_dir)})
     # Absolute, as `rff serve` hands it to its children: a relative default is the current directory's.
     settings = settings.model_copy(update={"data_dir": settings.data_dir.resolve()})
     reason = unmigrated_reason(settings)
     if reason is not None:
-        print(f"rff create-key: {reason}. A key must go into the database the service uses: run `rff-service "
+        print(f"rff {command}: {reason}. {what} must go into the database the service uses: run `rff-service "
               "migrate` (or `rff serve`) first, or point at the service's data with --data-dir / RFF_DATA_DIR "
               f"(now {settings.data_dir}) or RFF_DATABASE_URL.", file=sys.stderr)
+        return None
+    return settings
+
+
+def _cmd_create_key(args: argparse.Namespace) -> int:
+    from service.auth import bootstrap
+
+    settings = _service_settings("create-key", args.data_dir, "A key")
+    if settings is None:
         return 2
     key = bootstrap(settings, args.tenant, scopes=tuple(args.scopes.split(",")))
     print(f"rff create-key: key for tenant {args.tenant!r} stored in {settings.resolved_database_url.split('@')[-1]}",
           file=sys.stderr)
     print(key)
+    return 0
+
+
+def _window_days(value: str) -> int:
+    from service.settings import MAX_REQUEST_WINDOW_DAYS
+
+    try:
+        days = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number of days: {value!r}") from None
+    if not 1 <= days <= MAX_REQUEST_WINDOW_DAYS:
+        raise argparse.ArgumentTypeError(f"must be from 1 to {MAX_REQUEST_WINDOW_DAYS} days, got {days}")
+    return days
+
+
+def _cmd_tenant(args: argparse.Namespace) -> int:
+    """Show a tenant's settings as JSON; with --request-window-days or --default-window, change its regulation
+    window first (audited as ``tenant.updated``, actor ``cli``)."""
+    import json
+
+    from sqlalchemy import select
+
+    from service.api.routes.tenant import tenant_out
+    from service.db import session_scope
+    from service.erasure.deadlines import set_request_window
+    from service.models import Tenant
+
+    settings = _service_settings("tenant", args.data_dir, "A tenant's setting")
+    if settings is None:
+        return 2
+    with session_scope(settings) as session:
+        tenant = session.execute(select(Tenant).where(Tenant.name == args.tenant).with_for_update()
+                                 ).scalar_one_or_none()
+        if tenant is None:
+            print(f"rff tenant: there is no tenant named {args.tenant!r} (`rff create-key --tenant NAME` creates "
+                  "one)", file=sys.stderr)
+            return 2
+        if args.default_window or args.request_window_days is not None:
+            set_request_window(session, tenant, None if args.default_window else args.request_window_days,
+                               actor="cli")
+        session.flush()
+        print(json.dumps(tenant_out(tenant, settings).model_dump(mode="json"), indent=2))
     return 0
 
 
@@ -329,7 +380,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``chain-audit``,
+    """Entry point of the ``rff.cli`` group: adds ``serve``, ``api``, ``migrate``, ``create-key``, ``tenant``,
+    ``chain-audit``,
     ``verify-audit``, ``verify-certificate``, ``generate-log-key``, ``repair-lineage``, ``service-demo`` and
     ``remote`` (the API's client, :mod:`service.remote`)."""
     from service.remote import add_remote_command
@@ -359,6 +411,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                                                     "runs/service under the current directory); the database must "
                                                     "exist (rff-service migrate)")
     p.set_defaults(func=_cmd_create_key)
+    p = sub.add_parser("tenant", help="show a tenant's settings (JSON); change its regulation window of deletion "
+                                      "requests (audited)")
+    p.add_argument("tenant", help="the tenant's name (as given to create-key --tenant)")
+    window = p.add_mutually_exclusive_group()
+    window.add_argument("--request-window-days", type=_window_days, metavar="W",
+                        help="deletion requests received from now on are due W days after receipt (1-366)")
+    window.add_argument("--default-window", action="store_true",
+                        help="back to the deployment's window (RFF_REQUEST_WINDOW_DAYS, else one calendar month)")
+    p.add_argument("--data-dir", default=None, help="the service's data directory (as for create-key)")
+    p.set_defaults(func=_cmd_tenant)
     p = sub.add_parser("chain-audit", help="move the audit events waiting in the outbox into the hash chain (API "
                                            "processes and the sweeper do this on their own)")
     p.set_defaults(func=_cmd_chain_audit)
@@ -394,8 +456,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rff-service", description="the RFF service's commands (serve, api, migrate, "
-                                     "create-key, chain-audit, verify-audit, verify-certificate, generate-log-key, "
-                                     "repair-lineage, service-demo)")
+                                     "create-key, tenant, chain-audit, verify-audit, verify-certificate, "
+                                     "generate-log-key, repair-lineage, service-demo)")
     register(parser.add_subparsers(required=True))
     args = parser.parse_args(argv)
     return int(args.func(args))

@@ -22,9 +22,11 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["PLACEHOLDER_SECRET", "Settings", "get_settings"]
+__all__ = ["MAX_REQUEST_WINDOW_DAYS", "PLACEHOLDER_SECRET", "Settings", "get_settings"]
 
 PLACEHOLDER_SECRET = "changethis"
+MAX_REQUEST_WINDOW_DAYS = 366
+"""The longest regulation window in days the deployment or a tenant may set (a year; no regulation allows more)."""
 _DEV_SECRET = "changethis-development-only"
 
 
@@ -119,9 +121,10 @@ class Settings(BaseSettings):
     max_trajectory_ids: int = Field(default=10_000, ge=1)
     """Most trajectory IDs one deletion request may name."""
 
-    request_window_days: int | None = Field(default=None, ge=1, le=366)
-    """A deletion request's deadline in days after receipt (``RFF_REQUEST_WINDOW_DAYS``); unset: one calendar
-    month, as GDPR Art. 12(3) (service.erasure.deadlines). An extension may add two further months."""
+    request_window_days: int | None = Field(default=None, ge=1, le=MAX_REQUEST_WINDOW_DAYS)
+    """The deployment's regulation window: a deletion request's deadline in days after receipt
+    (``RFF_REQUEST_WINDOW_DAYS``) for tenants that set none of their own (``PATCH /v1/tenant``); unset: one
+    calendar month, as GDPR Art. 12(3) (service.erasure.deadlines). An extension may add two further months."""
 
     page_size_default: int = Field(default=50, ge=1)
     page_size_max: int = Field(default=500, ge=1)

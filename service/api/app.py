@@ -52,6 +52,7 @@ from service.api.routes import (
     jobs,
     ledger,
     models,
+    tenant,
     trajectories,
     webhooks,
 )
@@ -89,9 +90,9 @@ make every model trained on them forget, and audit the result.
 # The routers carry the full /v1/... prefix themselves (not a nested /v1 router), so each route's own path is its
 # full template: what the metrics label requests by. The busiest route's router first: a request is matched against
 # the routes in order.
-_ROUTERS = (deletion_requests.router, jobs.router, api_keys.router, datasets.router, audit.router, ledger.router,
-            ledger.well_known_router, models.router, models.versions_router, trajectories.router, webhooks.router,
-            health.router)
+_ROUTERS = (deletion_requests.router, jobs.router, api_keys.router, tenant.router, datasets.router, audit.router,
+            ledger.router, ledger.well_known_router, models.router, models.versions_router, trajectories.router,
+            webhooks.router, health.router)
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:

@@ -51,7 +51,7 @@ from service.audit_log import append_event, take_deferred
 from service.auth import Principal
 from service.bulk import insert_tables
 from service.db import dialect_of, single_write_session
-from service.erasure.deadlines import due_at
+from service.erasure.deadlines import due_at, request_windows, window_duration
 from service.erasure.purge import PURGE
 from service.models import (
     AuditOutbox,
@@ -261,8 +261,8 @@ def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRe
            heads: dict[str, str], window_days: int | None) -> tuple[idempotency.StoredResponse, list[NewJob]]:
     """Queue the request's rows (request, named trajectories, jobs) on ``rows`` and its audit events on the
     session; the 202 answer and the jobs (transient: for the answer and the enqueue). ``heads``: the newest
-    version of each dataset of ``not_held`` (each gets a purge job); ``window_days``: the deadline's window
-    (:func:`service.erasure.deadlines.due_at`)."""
+    version of each dataset of ``not_held`` (each gets a purge job); ``window_days``: the tenant's regulation
+    window, kept on the request with the deadline it gives (:mod:`service.erasure.deadlines`)."""
     # Stamped in this transaction (saves a second commit per request): if the send after the commit fails, the
     # sweeper re-sends the job once enqueue_grace_s has passed, exactly as for a message lost later.
     now = utcnow()
@@ -274,7 +274,7 @@ def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRe
                           "method": body.method, "method_config": method_config, "num_trajectories": len(found)})
     rows.requests[-1]["status_callback_urls"] = list(body.status_callback_urls)  # checked by the route
     rows.requests[-1].update(external_id=body.external_id, created_at=now, received_at=now,
-                             due_at=due_at(now, window_days))
+                             due_at=due_at(now, window_days), window_days=window_days)
     rows.named += [{"request_id": request_id, "trajectory_id": t.id} for t in found]
     jobs = [NewJob(id=new_id(), tenant_id=principal.tenant_id, deletion_request_id=request_id, model_id=v.model_id,
                    base_version_id=v.id, dataset_version_id=v.dataset_version_id, method=body.method,
@@ -294,6 +294,7 @@ def _write(session: Session, rows: _Rows, principal: Principal, body: DeletionRe
                           "job_ids": [j.id for j in jobs], "model_version_ids": [v.id for v in versions],
                           "purged_dataset_ids": sorted({t.dataset_id for t in not_held}),
                           "due_at": rows.requests[-1]["due_at"].isoformat(),
+                          "window": window_duration(window_days),
                           "reason_sha256": hashlib.sha256(body.reason.encode()).hexdigest()})
     for job in jobs:
         append_event(session, tenant_id=principal.tenant_id, event_type="job.created", actor=principal.actor,
@@ -418,11 +419,13 @@ def _accept_in(session: Session, settings: Settings, items: Sequence[Intake], ru
             except ProblemError as exc:
                 refuse(i, exc)
         heads = _line_heads(session, {t.dataset_id for i in live for t in decided[i][2]})
+        windows = request_windows(session, (items[i].principal.tenant_id for i in live),
+                                  settings.request_window_days)
         for i in live:
             it = items[i]
             versions, covered, not_held = decided[i]
             response, jobs = _write(session, rows, it.principal, it.body, versions, covered, not_held, heads,
-                                    settings.request_window_days)
+                                    windows[it.principal.tenant_id])
             outcomes[i] = Accepted(response, jobs=jobs, trajectories=len(covered))
             if it.key is not None:
                 records.append((it.principal.tenant_id, it.key, response))

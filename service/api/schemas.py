@@ -26,6 +26,7 @@ from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import CoreSchema, core_schema
 
 from service.security import SCOPES, canonical_json
+from service.settings import MAX_REQUEST_WINDOW_DAYS
 
 __all__ = [
     "MAX_EXTERNAL_ID_CHARS",
@@ -69,6 +70,8 @@ __all__ = [
     "PurgeOut",
     "Selector",
     "StoredStr",
+    "TenantOut",
+    "TenantUpdate",
     "TrainRequest",
     "TrajectoryOut",
     "TrajectoryWhereabouts",
@@ -229,6 +232,27 @@ class Health(BaseModel):
 
 
 # ---------------------------------------------------------------------------------------------- api keys
+class TenantOut(_Out):
+    id: str
+    name: str
+    created_at: datetime
+    request_window_days: int | None = Field(
+        description="The tenant's regulation window for deletion requests, in days; null: the deployment's.")
+    effective_request_window: str = Field(
+        description="The window a deletion request received now gets, as an ISO 8601 duration: P<n>D (the "
+                    "tenant's or the deployment's window in days) or P1M (one calendar month, GDPR Art. 12(3)).")
+    links: dict[str, str] = Field(default_factory=dict)
+
+
+class TenantUpdate(_Strict):
+    request_window_days: int | None = Field(
+        default=None, ge=1, le=MAX_REQUEST_WINDOW_DAYS, strict=True,
+        description="The tenant's regulation window in days (a deletion request's due_at is this many days after "
+                    "its receipt; an extension may add two further months); null: the deployment's window "
+                    "(RFF_REQUEST_WINDOW_DAYS, else one calendar month). Left out: unchanged. Applies to requests "
+                    "received from now on.")
+
+
 class ApiKeyCreate(_Strict):
     name: StoredStr = Field(min_length=1, max_length=200)
     scopes: list[Scope] = Field(min_length=1, max_length=len(SCOPES))
@@ -598,8 +622,14 @@ class DeletionRequestOut(BaseModel):
     external_id: str | None = Field(default=None, description="The controller's own ID for the request.")
     received_at: datetime
     due_at: datetime | None = Field(
-        default=None, description="The deadline: one calendar month after received_at (GDPR Art. 12(3)) unless "
-                                  "the service's window says otherwise or an operator extended it.")
+        default=None, description="The deadline: the regulation window after received_at unless an operator "
+                                  "extended it.")
+    window: str = Field(default="P1M", description="The regulation window the request got at intake, as an ISO "
+                                                   "8601 duration: P1M (one calendar month, GDPR Art. 12(3)) or "
+                                                   "P<n>D (the tenant's or the deployment's window in days).")
+    latest_due_at: datetime | None = Field(
+        default=None, description="The furthest an extension may move due_at: two further months after the "
+                                  "window (GDPR Art. 12(3)).")
     days_left: int | None = Field(
         default=None, description="Whole days until due_at, truncated toward zero (0 in its last day and "
                                   "its first overdue day, negative after; null once the request is completed "

@@ -1,17 +1,27 @@
 """A deletion request's deadline (``due_at``), its audited extension, and when it is expected to complete.
 
 GDPR Art. 12(3): the controller answers "within one month of receipt", extendable "by two further months where
-necessary". Months are calendar months, as the courts read them (same day of the next month; when that month is
+necessary". Other regulations count days (the CCPA 45, Brazil's LGPD 15), so the window is per tenant — each tenant
+is a controller under its own jurisdiction — with the deployment's setting as the fallback:
+
+    W(tenant)        = tenants.request_window_days           when set (days, 1 ≤ W ≤ 366; PATCH /v1/tenant)
+                     = RFF_REQUEST_WINDOW_DAYS               otherwise, when set (the deployment's window)
+                     = one calendar month                    otherwise (GDPR Art. 12(3))
+
+W is resolved once, at intake, and kept on the request (``deletion_requests.window_days``; null: one calendar
+month), so a tenant's later change moves neither the deadline nor the extension limit of requests already
+received. Months are calendar months, as the courts read them (same day of the next month; when that month is
 shorter, its last day):
 
     add_months(t, n) = t with month + n (year carried), day = min(t.day, days in that month), time kept
-    due_at(r)        = add_months(received_at, 1)            (RFF_REQUEST_WINDOW_DAYS unset: the default)
-                     = received_at + W days                  (RFF_REQUEST_WINDOW_DAYS = W: another regulation)
-    latest(r)        = add_months(received_at, 1 + 2)        (the furthest an extension may move due_at;
-                     = add_months(received_at + W days, 2)    with a window of W days)
+    due_at(r)        = add_months(received_at, 1)             (W = one calendar month)
+                     = received_at + W days                   (W in days)
+    latest(r)        = add_months(received_at, 1 + 2)         (the furthest an extension may move due_at)
+                     = add_months(received_at + W days, 2)    (W in days)
 
-so Jan 31 → Feb 28 (Feb 29 in a leap year), Dec 15 → Jan 15 of the next year. The window is a service setting
-(``request_window_days``), not a per-tenant column: one deployment serves one jurisdiction's controllers.
+so Jan 31 → Feb 28 (Feb 29 in a leap year), Dec 15 → Jan 15 of the next year. A tenant's admin sets its window
+with ``PATCH /v1/tenant``, the deployment's operator with ``rff-service tenant NAME --request-window-days W``;
+both are audited (``tenant.updated``, the previous and the new value).
 
 Expected completion (``expected_completion_at``) is from measured durations, never from fixed guesses:
 
@@ -31,18 +41,21 @@ from __future__ import annotations
 
 import calendar
 import statistics
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from datetime import datetime, timedelta
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.models import Job, JobStatus
+from service.audit_log import append_event
+from service.models import Job, JobStatus, Tenant
 
-__all__ = ["EXTENSION_MONTHS", "add_months", "due_at", "expected_completion_at", "latest_due_at"]
+__all__ = ["EXTENSION_MONTHS", "add_months", "due_at", "expected_completion_at", "latest_due_at",
+           "request_windows", "set_request_window", "window_duration"]
 
 EXTENSION_MONTHS = 2
 """GDPR Art. 12(3): two further months at most."""
+
 
 _RECENT = 50
 
@@ -64,6 +77,34 @@ def latest_due_at(received_at: datetime, window_days: int | None) -> datetime:
     if window_days is None:
         return add_months(received_at, 1 + EXTENSION_MONTHS)
     return add_months(due_at(received_at, window_days), EXTENSION_MONTHS)
+
+
+def window_duration(window_days: int | None) -> str:
+    """The window as an ISO 8601 duration: ``P1M`` (one calendar month) or ``P<W>D``."""
+    return "P1M" if window_days is None else f"P{window_days}D"
+
+
+def request_windows(session: Session, tenant_ids: Iterable[str], default_days: int | None) -> dict[str, int | None]:
+    """``{tenant ID: W}`` (module docstring) for new requests of these tenants, in one query; ``default_days`` is
+    the deployment's setting (``request_window_days``)."""
+    ids = sorted(set(tenant_ids))
+    found = dict(session.execute(select(Tenant.id, Tenant.request_window_days).where(Tenant.id.in_(ids)))
+                 .tuples().all()) if ids else {}
+    return {t: default_days if found.get(t) is None else found[t] for t in ids}
+
+
+def set_request_window(session: Session, tenant: Tenant, window_days: int | None, *, actor: str) -> bool:
+    """Set ``tenant``'s window (None: the deployment's) in the caller's transaction, audited as ``tenant.updated``
+    with the previous and the new value; False (and no event) when it already is that. The caller checked the
+    bounds (1 ≤ W ≤ MAX_REQUEST_WINDOW_DAYS) and commits."""
+    previous = tenant.request_window_days
+    if previous == window_days:
+        return False
+    tenant.request_window_days = window_days
+    append_event(session, tenant_id=tenant.id, event_type="tenant.updated", actor=actor,
+                 payload={"tenant_id": tenant.id, "request_window_days": window_days,
+                          "previous_request_window_days": previous})
+    return True
 
 
 def _median_run_s(session: Session, kind: str, method: str) -> float | None:

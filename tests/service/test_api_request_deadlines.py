@@ -1,10 +1,13 @@
 """A deletion request's lifecycle with a deadline, on PostgreSQL and the embedded SQLite: external_id and its
 filter, received_at / due_at (one calendar month, GDPR Art. 12(3)), the operator's audited extension (at most two
 further months), the overdue filter, days_left and the ``rff_deletion_requests_overdue`` gauge, the OpenDSR
-status beside the native one, and expected_completion_at from earlier jobs' measured run times."""
+status beside the native one, expected_completion_at from earlier jobs' measured run times, and the per-tenant
+regulation window (PATCH /v1/tenant, rff-service tenant): due_at and the extension limit from the tenant's window at
+intake, the deployment's setting when the tenant has none, audited changes, bad values refused as problems."""
 
 from __future__ import annotations
 
+import json
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -16,7 +19,7 @@ from service.audit_chainer import chain_all
 from service.db import session_scope
 from service.erasure.deadlines import add_months, due_at, latest_due_at
 from service.erasure.status import OPENDSR_STATUS, REQUEST_STATUSES, opendsr_status, overall_status
-from service.models import AuditEvent, DeletionRequest, Job, utcnow
+from service.models import AuditEvent, DeletionRequest, Job, Tenant, utcnow
 from service.settings import Settings
 
 IDS = ["a/0", "a/1", "b/0", "c/0"]
@@ -219,3 +222,144 @@ def test_expected_completion_from_earlier_jobs(env) -> None:  # type: ignore[no-
         job = s.execute(select(Job).where(Job.deletion_request_id == first["request_id"])).scalar_one()
         job.status, job.finished_at = "succeeded", finished
     assert _parse(_get(env, first["request_id"])["expected_completion_at"]) == finished
+
+
+# ------------------------------------------------------------------------------------ the per-tenant window
+def _set_window(env, tenant, value, scope: str = "admin"):  # type: ignore[no-untyped-def]
+    return env["client"].patch("/v1/tenant", json={"request_window_days": value}, headers=tenant.headers(scope))
+
+
+def _tenant_requests(env, tenant, ids: list[str]) -> list[dict]:  # type: ignore[no-untyped-def]
+    """Requests of ``tenant`` (its own dataset holding ``ids``) received together, in one intake batch."""
+    rids = []
+    for traj_id in ids:
+        r = env["client"].post("/v1/deletion-requests", json={"trajectory_ids": [traj_id], "reason": "art. 17"},
+                               headers=tenant.headers("requester"))
+        assert r.status_code == 202, r.text
+        rids.append(r.json()["request_id"])
+    return [env["client"].get(f"/v1/deletion-requests/{rid}", headers=tenant.headers("auditor")).json()
+            for rid in rids]
+
+
+def test_tenants_with_different_windows_get_different_deadlines(env, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    settings = env["settings"]
+    other = make_tenant(settings)
+    upload_npz(env["client"], other, tmp_path, "ds", IDS)
+    got = env["client"].get("/v1/tenant", headers=other.headers("requester"))
+    assert got.status_code == 200 and got.json()["request_window_days"] is None
+    assert got.json()["effective_request_window"] == "P1M"  # the deployment sets none: one calendar month
+
+    set_to = _set_window(env, other, 15)
+    assert set_to.status_code == 200, set_to.text
+    assert set_to.json()["request_window_days"] == 15 and set_to.json()["effective_request_window"] == "P15D"
+    assert env["client"].get("/v1/tenant", headers=other.headers("auditor")).json()["request_window_days"] == 15
+    assert _set_window(env, env["tenant"], 45).status_code == 200
+
+    # Requests received at the same moment (the clock frozen at intake): 45 and 15 days later, and each one's
+    # extension limit is its own window + 2 months.
+    received = datetime(2027, 1, 31, 12, tzinfo=UTC)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("service.api.intake.utcnow", lambda: received)
+        mine, = _tenant_requests(env, env["tenant"], ["a/0"])
+        theirs, = _tenant_requests(env, other, ["a/0"])
+    assert _parse(mine["received_at"]) == _parse(theirs["received_at"]) == received
+    assert _parse(mine["due_at"]) == received + timedelta(days=45) and mine["window"] == "P45D"
+    assert _parse(theirs["due_at"]) == received + timedelta(days=15) and theirs["window"] == "P15D"
+    assert _parse(mine["latest_due_at"]) == add_months(received + timedelta(days=45), 2)
+    assert _parse(theirs["latest_due_at"]) == add_months(received + timedelta(days=15), 2)
+    beyond = _extend(env | {"tenant": other}, theirs["id"], _parse(theirs["latest_due_at"]) + timedelta(seconds=1))
+    assert beyond.status_code == 422 and beyond.json()["type"] == "/problems/extension-out-of-range"
+    assert _parse(beyond.json()["latest_due_at"]) == add_months(received + timedelta(days=15), 2)
+
+    # A later change of the window applies to new requests only: the earlier deadline and extension limit stay.
+    assert _set_window(env, other, 30).status_code == 200
+    assert _get(env | {"tenant": other}, theirs["id"])["due_at"] == theirs["due_at"]
+    ok = _extend(env | {"tenant": other}, theirs["id"], _parse(theirs["latest_due_at"]))
+    assert ok.status_code == 200, ok.text
+    newer, = _tenant_requests(env, other, ["b/0"])
+    assert newer["window"] == "P30D"
+    assert _parse(newer["due_at"]) == _parse(newer["received_at"]) + timedelta(days=30)
+
+
+def test_null_window_falls_back_to_the_deployment_setting(env, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    settings = env["settings"].model_copy(update={"request_window_days": 20})
+    client, _ = make_client(settings)
+    tenant = make_tenant(settings)
+    upload_npz(client, tenant, tmp_path, "ds", IDS)
+    local = {"client": client, "tenant": tenant, "settings": settings}
+    assert client.get("/v1/tenant", headers=tenant.headers("auditor")).json()["effective_request_window"] == "P20D"
+    first, = _tenant_requests(local, tenant, ["a/0"])
+    assert first["window"] == "P20D"
+    assert _parse(first["due_at"]) == _parse(first["received_at"]) + timedelta(days=20)
+    assert _set_window(local, tenant, 10).json()["effective_request_window"] == "P10D"
+    second, = _tenant_requests(local, tenant, ["b/0"])
+    assert _parse(second["due_at"]) == _parse(second["received_at"]) + timedelta(days=10)
+    back = _set_window(local, tenant, None)  # null: the deployment's window again
+    assert back.status_code == 200 and back.json()["request_window_days"] is None
+    assert back.json()["effective_request_window"] == "P20D"
+    third, = _tenant_requests(local, tenant, ["c/0"])
+    assert third["window"] == "P20D"
+    assert _parse(third["due_at"]) == _parse(third["received_at"]) + timedelta(days=20)
+    # Leaving the field out changes nothing (and writes no event).
+    assert client.patch("/v1/tenant", json={}, headers=tenant.headers("admin")).json()["request_window_days"] is None
+
+
+def test_window_change_is_audited_and_admin_only(env) -> None:  # type: ignore[no-untyped-def]
+    tenant = env["tenant"]
+    for scope in ("requester", "operator", "auditor"):
+        refused = _set_window(env, tenant, 45, scope=scope)
+        assert refused.status_code == 403 and refused.headers["content-type"] == "application/problem+json"
+    assert _set_window(env, tenant, 45).status_code == 200
+    assert _set_window(env, tenant, 45).status_code == 200  # unchanged: no second event
+    assert _set_window(env, tenant, None).status_code == 200
+    chain_all(env["settings"])
+    with session_scope(env["settings"]) as s:
+        events = s.execute(select(AuditEvent).where(AuditEvent.tenant_id == tenant.id,
+                                                    AuditEvent.event_type == "tenant.updated")
+                           .order_by(AuditEvent.seq)).scalars().all()
+        assert [(e.payload["previous_request_window_days"], e.payload["request_window_days"]) for e in events] == [
+            (None, 45), (45, None)]
+        assert all(e.actor.startswith("key:") for e in events)
+    listed = env["client"].get("/v1/audit-events", params={"event_type": "tenant.updated"},
+                               headers=tenant.headers("auditor"))
+    assert listed.status_code == 200 and len(listed.json()["items"]) == 2
+
+
+@pytest.mark.parametrize("value", [0, -1, -30, 367, 100_000, 10**12, 1.5, "45", True])
+def test_bad_windows_are_problems(env, value) -> None:  # type: ignore[no-untyped-def]
+    r = _set_window(env, env["tenant"], value)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    problem = r.json()
+    assert problem["status"] == 422 and problem["errors"][0]["field"] == "request_window_days", problem
+    assert env["client"].get("/v1/tenant", headers=env["tenant"].headers()).json()["request_window_days"] is None
+    unknown = env["client"].patch("/v1/tenant", json={"request_window": 45}, headers=env["tenant"].headers())
+    assert unknown.status_code == 422
+
+
+def test_operator_cli_sets_a_tenant_window(env, capsys) -> None:  # type: ignore[no-untyped-def]
+    from service import serve
+
+    settings = env["settings"]
+    with session_scope(settings) as s:
+        name = s.get(Tenant, env["tenant"].id).name
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(serve, "get_settings", lambda: settings)
+        mp.setattr(serve, "unmigrated_reason", lambda _settings: None)
+        assert serve.main(["tenant", name, "--request-window-days", "40"]) == 0
+        shown = json.loads(capsys.readouterr().out)
+        assert shown["request_window_days"] == 40 and shown["effective_request_window"] == "P40D"
+        with pytest.raises(SystemExit):
+            serve.main(["tenant", name, "--request-window-days", "0"])
+        assert "must be from 1 to 366 days" in capsys.readouterr().err
+        assert serve.main(["tenant", "no-such-tenant", "--request-window-days", "40"]) == 2
+        assert serve.main(["tenant", name, "--default-window"]) == 0
+        assert json.loads(capsys.readouterr().out)["request_window_days"] is None
+    rid = _create(env, ["a/0"])["request_id"]
+    assert _get(env, rid)["window"] == "P1M"
+    chain_all(settings)
+    with session_scope(settings) as s:
+        actors = s.execute(select(AuditEvent.actor, AuditEvent.payload).where(
+            AuditEvent.tenant_id == env["tenant"].id, AuditEvent.event_type == "tenant.updated")
+            .order_by(AuditEvent.seq)).all()
+    assert [(a, p["request_window_days"]) for a, p in actors] == [("cli", 40), ("cli", None)]

@@ -105,3 +105,42 @@ def test_downgrade_refuses_to_drop_unchained_outbox_events(empty_pg: str) -> Non
         assert conn.execute(text("SELECT id FROM audit_outbox")).scalars().all() == ["e1"]
         assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == head
     engine.dispose()
+
+
+def _window_backfill(url: str) -> None:
+    """0010 on a database at 0009 holding requests: each gets the window its due_at shows (null: one calendar
+    month, or extended so that it cannot tell), tenants get no window of their own; and back down to 0009."""
+    migrate(url, "0009")
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO tenants (id, name, created_at) VALUES ('t1', 'acme', "
+                          "'2027-01-01T00:00:00+00:00')"))
+        conn.execute(text("INSERT INTO api_keys (id, tenant_id, name, prefix, key_hash, scopes, created_at) VALUES "
+                          "('k1', 't1', 'k', 'p1', 'h', '[]', '2027-01-01T00:00:00+00:00')"))
+        for rid, due, extended in (("month", "2027-02-28T09:30:00+00:00", None),
+                                   ("days45", "2027-03-17T09:30:00+00:00", None),
+                                   ("extended", "2027-04-30T09:30:00+00:00", "complex")):
+            conn.execute(text(
+                "INSERT INTO deletion_requests (id, tenant_id, api_key_id, reason, method, method_config, "
+                "num_trajectories, created_at, status_callback_urls, received_at, due_at, extension_reason) VALUES "
+                "(:id, 't1', 'k1', 'r', 'rff', '{}', 1, '2027-01-31T09:30:00+00:00', '[]', "
+                "'2027-01-31T09:30:00+00:00', :due, :ext)"), {"id": rid, "due": due, "ext": extended})
+    migrate(url)
+    with engine.connect() as conn:
+        windows = dict(conn.execute(text("SELECT id, window_days FROM deletion_requests")).tuples().all())
+        tenant_window = conn.execute(text("SELECT request_window_days FROM tenants")).scalar_one()
+    assert windows == {"month": None, "days45": 45, "extended": None} and tenant_window is None
+    migrate(url, "0009", downgrade=True)
+    columns = {c["name"] for c in inspect(engine).get_columns("tenants")}
+    request_columns = {c["name"] for c in inspect(engine).get_columns("deletion_requests")}
+    engine.dispose()
+    assert "request_window_days" not in columns and "window_days" not in request_columns
+    assert "due_at" in request_columns  # 0009's columns stay
+
+
+def test_tenant_window_migration_postgresql(empty_pg: str) -> None:
+    _window_backfill(empty_pg)
+
+
+def test_tenant_window_migration_sqlite(tmp_path: Path) -> None:
+    _window_backfill(f"sqlite:///{tmp_path / 'w.sqlite3'}")

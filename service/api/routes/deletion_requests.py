@@ -53,7 +53,7 @@ from service.api.schemas import (
 from service.attention import attention_summary
 from service.audit_chainer import chain_all
 from service.audit_log import CHAIN, GENESIS, append_event
-from service.erasure.deadlines import expected_completion_at, latest_due_at
+from service.erasure.deadlines import expected_completion_at, latest_due_at, window_duration
 from service.erasure.status import open_request, opendsr_status, overall_status
 from service.models import (
     AuditChainHead,
@@ -146,7 +146,9 @@ def _out(session: Session, request: DeletionRequest, now: datetime | None = None
                "extend": f"/v1/deletion-requests/{request.id}/extend"},
         status_callback_urls=list(request.status_callback_urls or []),
         external_id=request.external_id, received_at=request.received_at, due_at=request.due_at,
-        days_left=days_left, overdue=is_open and request.due_at is not None and request.due_at < now,
+        window=window_duration(request.window_days),
+        latest_due_at=latest_due_at(request.received_at, request.window_days), days_left=days_left,
+        overdue=is_open and request.due_at is not None and request.due_at < now,
         extension_reason=request.extension_reason,
         expected_completion_at=expected_completion_at(session, jobs, now))
 
@@ -191,7 +193,7 @@ def get_deletion_request(request_id: str, principal: Reader, session: SessionDep
              summary="Extend a request's deadline, with a reason (operator scope; audited)",
              responses=problems(400, 401, 403, 404, 409, 422))
 def extend_deletion_request(request_id: str, body: DeletionRequestExtend, principal: Operator,
-                            session: SessionDep, state: StateDep) -> DeletionRequestOut:
+                            session: SessionDep) -> DeletionRequestOut:
     """GDPR Art. 12(3) lets the controller extend the month by two further months: ``extend_to`` must be later
     than the current ``due_at`` and no later than :func:`service.erasure.deadlines.latest_due_at`."""
     request = session.execute(select(DeletionRequest).where(
@@ -204,7 +206,7 @@ def extend_deletion_request(request_id: str, body: DeletionRequestExtend, princi
     if opendsr_status(status) not in ("pending", "in_progress"):
         raise ProblemError(409, "request-closed", f"Deletion request {request.id} is {status}: a closed request "
                            "has no deadline to extend.", request_status=status)
-    latest = latest_due_at(request.received_at, state.settings.request_window_days)
+    latest = latest_due_at(request.received_at, request.window_days)
     previous = request.due_at
     if body.extend_to > latest:
         raise _bad_extension(f"extend_to may be at most {latest.isoformat()} (two further months after the "
