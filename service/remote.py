@@ -1,6 +1,7 @@
 """``rff remote``: the service's HTTP API from the command line, for people who do not write Python.
 
     rff remote datasets upload teleop.npz --name teleop --env-id halfcheetah
+    rff remote datasets export teleop --out now.npz                   the current content (purged IDs absent)
     rff remote request operator-7/run-2 --reason "GDPR Art. 17"       prints the request ID and its jobs
     rff remote status REQUEST_ID --watch                              a live progress line until a final status
     rff remote certificate REQUEST_ID --out cert.json                 the verifiable certificate
@@ -146,8 +147,40 @@ class Remote:
             self._etags[path] = (response.headers["etag"], body)
         return body
 
+    def download(self, path: str, out: Path, *, max_429_waits: int = 5) -> httpx.Headers:
+        """GET ``path`` streamed into the file ``out``, written beside it and renamed at the end (a broken transfer
+        leaves no partial file); a 429 waits as :meth:`request` does; a refusal raises. Returns the headers."""
+        headers = {"Accept": "application/octet-stream, application/problem+json"}
+        for _ in range(max_429_waits + 1):
+            try:
+                with self._client.stream("GET", path, headers=headers) as response:
+                    self.last_retry_after = _retry_after_s(response)
+                    if response.status_code != 429:
+                        if response.status_code >= 400:
+                            response.read()
+                            raise describe_problem(response)
+                        _save_stream(response, out)
+                        return response.headers
+            except httpx.HTTPError as exc:
+                raise RemoteError(f"cannot download {path} from {self._client.base_url}: {exc}") from exc
+            time.sleep(self.last_retry_after if self.last_retry_after is not None else 1.0)
+        raise RemoteError(f"{path}: still rate limited after {max_429_waits} waits", status=429)
+
     def post_json(self, path: str, body: dict[str, Any], headers: dict[str, str] | None = None) -> Any:
         return self.request("POST", path, json=body, headers=headers or {}).json()
+
+
+def _save_stream(response: httpx.Response, out: Path) -> None:
+    partial = out.with_name(f".{out.name}.partial")
+    try:
+        with partial.open("wb") as fh:
+            for chunk in response.iter_bytes():
+                fh.write(chunk)
+        os.replace(partial, out)
+    except OSError as exc:
+        raise RemoteError(f"cannot write {out}: {exc}") from exc
+    finally:
+        partial.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------------------------ commands
@@ -327,6 +360,31 @@ def _cmd_datasets_list(remote: Remote, args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_id(remote: Remote, ref: str) -> str:
+    """The ID of the tenant's dataset named ``ref`` (names are unique per tenant), else ``ref`` taken as an ID."""
+    token = None
+    while True:
+        page = remote.get_json("/v1/datasets" + (f"?page_token={quote(token)}" if token else ""))
+        for item in page["items"]:
+            if item["name"] == ref:
+                return str(item["id"])
+        token = page.get("next_page_token")
+        if not token:
+            return ref
+
+
+def _cmd_datasets_export(remote: Remote, args: argparse.Namespace) -> int:
+    dataset_id = _dataset_id(remote, args.dataset)
+    out = Path(args.out)
+    headers = remote.download(f"/v1/datasets/{quote(dataset_id, safe='')}/export", out)
+    info = {"dataset_id": dataset_id, "dataset_version_id": headers.get("x-rff-dataset-version-id"),
+            "version": headers.get("x-rff-dataset-version"), "trajectories": headers.get("x-rff-trajectories"),
+            "file": str(out), "bytes": out.stat().st_size}
+    _emit(args, info, f"dataset {dataset_id} version {info['version']} ({info['trajectories']} trajectories) "
+                      f"exported to {out} ({info['bytes']} bytes)")
+    return 0
+
+
 def _cmd_verify_certificate(args: argparse.Namespace) -> int:
     from service.serve import _cmd_verify_certificate
 
@@ -401,7 +459,7 @@ def add_remote_command(sub: argparse._SubParsersAction) -> None:  # type: ignore
     p.add_argument("trajectory_id")
     p.set_defaults(func=_run(_cmd_trajectory))
 
-    datasets = rsub.add_parser("datasets", help="upload and list datasets")
+    datasets = rsub.add_parser("datasets", help="upload, list and export datasets")
     dsub = datasets.add_subparsers(dest="datasets_command", required=True)
     p = dsub.add_parser("upload", parents=[common], help="upload a dataset file (version 1)")
     p.add_argument("file")
@@ -412,3 +470,8 @@ def add_remote_command(sub: argparse._SubParsersAction) -> None:  # type: ignore
     p.set_defaults(func=_run(_cmd_datasets_upload))
     p = dsub.add_parser("list", parents=[common], help="the tenant's datasets")
     p.set_defaults(func=_run(_cmd_datasets_list))
+    p = dsub.add_parser("export", parents=[common], help="download a dataset's current content (purged "
+                                                         "trajectories absent) as one NPZ that upload takes back")
+    p.add_argument("dataset", metavar="DATASET", help="the dataset's name or ID")
+    p.add_argument("--out", required=True, help="the file to write (.npz)")
+    p.set_defaults(func=_run(_cmd_datasets_export))

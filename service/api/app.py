@@ -179,7 +179,8 @@ def _error_codes(operation: dict[str, Any]) -> set[int]:
 
 _RETRY_AFTER = {"Retry-After": {"description": "Seconds to wait before retrying", "required": True,
                                 "schema": {"type": "integer", "minimum": 1}}}
-_ETAG = {"ETag": {"description": "Strong entity tag of the representation: send it back in If-None-Match",
+_ETAG = {"ETag": {"description": "Entity tag of the representation (strong; weak on a dataset export, whose bytes "
+                                 "differ between exports): send it back in If-None-Match",
                   "schema": {"type": "string"}}}
 _IF_NONE_MATCH = {"name": "If-None-Match", "in": "header", "required": False, "schema": {"type": "string"},
                   "description": "The ETag of the representation the client holds (or several, or `*`): 304 with no "

@@ -16,7 +16,9 @@ Answers are marked ``Cache-Control: private, no-cache``: a browser may keep one 
 and no shared cache stores them (they depend on the API key, which ``X-API-Key`` carries outside
 ``Authorization``).
 
-Streamed answers (several body messages) pass through untouched.
+Streamed answers (several body messages) pass through untouched, and so does a 200 whose route set its own
+``ETag``: a download whose bytes are not reproducible (``GET /v1/datasets/{id}/export`` writes a fresh archive
+each time) carries a weak ETag of its content and answers ``If-None-Match`` itself, before doing the work.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class ConditionalGetMiddleware:
         async def conditional_send(message: Message) -> None:
             nonlocal held
             if message["type"] == "http.response.start":
-                if message["status"] == 200:
+                if message["status"] == 200 and not any(k == b"etag" for k, _ in message.get("headers", [])):
                     held = message  # sent with the body, once its ETag is known
                     return
                 await send(message)

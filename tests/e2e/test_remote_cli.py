@@ -1,5 +1,6 @@
 """``rff remote`` against the embedded service (``rff serve`` in a subprocess): the README's "Command-line
-client" block run verbatim by bash (only RFF_URL / RFF_API_KEY come from the test), a 422 problem printed as
+client" block run verbatim by bash (only RFF_URL / RFF_API_KEY come from the test; it ends with an export of the
+dataset whose purged trajectories must be absent), a 422 problem printed as
 ``title: detail`` with its type, conditional GETs answered 304, and a certificate fetched by the client that the
 offline verifier accepts and a tampered copy of which it refuses."""
 
@@ -17,7 +18,7 @@ import httpx
 import pytest
 from service_support import cheetah_dataset, free_port
 
-from rff_core.data.formats import to_npz
+from rff_core.data.formats import from_npz, to_npz
 from service.remote import Remote
 from service.serve import stop_process_groups, wait_ready
 
@@ -88,8 +89,15 @@ def test_readme_commands_run_verbatim(service: dict, tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "cert.json").read_text())
     assert doc["certificate"]["kind"] == "purge" and doc["checkpoint"] and doc["audit_entry"]["event_type"] == \
         "purge.completed"
-    where = json.loads(out[out.rindex("\n{"):])
+    where = json.loads(out[out.rindex("\n{"):out.rindex("\ndataset ")])
     assert "operator-7/run-2" in json.dumps(where)
+    # the export after the request: the dataset's line without the two purged trajectories, readable by rff_core
+    # and the upload alike
+    assert re.search(r"^dataset \S+ version 2 \(10 trajectories\) exported to teleop-now\.npz", out, flags=re.M), out
+    now = from_npz(tmp_path / "teleop-now.npz")
+    original = cheetah_dataset("operator-7", 1, name="teleop")
+    assert list(now.ids) == [i for i in original.ids if i not in ("operator-7/run-2", "operator-7/run-5")]
+    assert now.content_hashes() == {k: v for k, v in original.content_hashes().items() if k in now.ids}
 
     # the standard-library-and-cryptography verifier (docs/) agrees, isolated from this checkout
     alone = subprocess.run([sys.executable, "-I", str(ROOT / "docs" / "verify_certificate_standalone.py"), "cert.json",

@@ -84,3 +84,48 @@ def test_a_problem_body_is_title_detail_and_type() -> None:
         "Validation error: 1 field is invalid.",
         "  [type https://rff.dev/problems/validation-error, HTTP 422]",
         "  - reason: Field required"]
+
+
+def test_export_resolves_a_name_streams_to_the_file_and_waits_out_a_429(tmp_path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    import argparse
+
+    from service import remote as remote_module
+
+    payload = bytes(range(256)) * 1000  # several chunks
+    seen: list[httpx.Request] = []
+    answers = {
+        "/v1/datasets": iter([_ok({"items": [{"id": "d0", "name": "other"}], "next_page_token": "p2"}, '"l1"'),
+                              _ok({"items": [{"id": "d1", "name": "teleop"}], "next_page_token": None}, '"l2"')]),
+        "/v1/datasets/d1/export": iter([
+            httpx.Response(429, headers={"Retry-After": "0"}, json={"title": "Too Many Requests"}),
+            httpx.Response(200, content=payload, headers={"Content-Type": "application/octet-stream",
+                                                          "X-RFF-Dataset-Version": "2", "X-RFF-Trajectories": "7",
+                                                          "X-RFF-Dataset-Version-Id": "v2"})]),
+    }
+    slept: list[float] = []
+    monkeypatch.setattr(remote_module.time, "sleep", slept.append)
+    out = tmp_path / "now.npz"
+    args = argparse.Namespace(dataset="teleop", out=str(out), json=False)
+    with Remote("http://rff.test", "k", transport=_scripted(answers, seen)) as remote:
+        assert remote_module._cmd_datasets_export(remote, args) == 0
+    assert out.read_bytes() == payload and slept == [0.0]
+    assert [r.url.params.get("page_token") for r in seen if r.url.path == "/v1/datasets"] == [None, "p2"]
+    assert capsys.readouterr().out.strip() == (f"dataset d1 version 2 (7 trajectories) exported to {out} "
+                                               f"({len(payload)} bytes)")
+    assert list(tmp_path.iterdir()) == [out]  # no partial file left beside it
+
+
+def test_a_refused_export_leaves_no_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    problem = {"type": "/problems/dataset-deleted", "title": "Dataset deleted", "status": 410,
+               "detail": "Dataset 'teleop' was deleted."}
+
+    def handle(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(410, content=json.dumps(problem), headers={"Content-Type": "application/problem+json"})
+
+    out = tmp_path / "gone.npz"
+    with Remote("http://rff.test", "k", transport=httpx.MockTransport(handle)) as remote, \
+            pytest.raises(RemoteError) as caught:
+        remote.download("/v1/datasets/d1/export", out)
+    assert caught.value.status == 410 and "Dataset deleted: Dataset 'teleop' was deleted." in str(caught.value)
+    assert "dataset-deleted, HTTP 410" in str(caught.value)
+    assert list(tmp_path.iterdir()) == []

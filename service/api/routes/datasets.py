@@ -1,4 +1,4 @@
-"""Datasets: upload (multipart; native, Minari, D4RL-style HDF5 or NPZ), list, versions, trajectories.
+"""Datasets: upload (multipart; native, Minari, D4RL-style HDF5 or NPZ), list, versions, trajectories, export.
 
 An upload is streamed to a staging file with a server-generated name, parsed by :mod:`service.lineage` (in the
 threadpool: these are sync routes, so a multi-second parse never blocks the event loop), registered as
@@ -8,6 +8,16 @@ before any array is, so a compressed bomb costs no memory). The environment the 
 settled at upload, from the file or the ``env_id`` form field, so a file naming none (every D4RL file) is refused
 here rather than failing its training job later. Trajectory lookups go by keyed hash, so
 a deleted trajectory (whose raw ID is gone) still answers precisely: 410 Gone, naming the request that erased it.
+
+**Exporting** (operator scope): ``GET /v1/datasets/{id}/export`` streams the dataset's *current* content — the
+newest version of its line, so every trajectory a purge or an unlearning job took out of the line is absent — as one
+NPZ (:func:`rff_core.data.formats.to_npz`: the flat arrays, ``boundaries`` and the JSON manifest with every
+trajectory's ID, task, source and content hash), which ``POST /v1/datasets`` with ``format=npz`` takes back as it
+is. Personal data leaves the system, so each export is the audit event ``dataset.exported`` naming the version and
+the keyed hashes of the trajectories it held, committed before the first byte is sent. A dataset purged entirely
+answers 410 ``dataset-deleted``. The archive's bytes differ from one export to the next (zip timestamps), so its
+``ETag`` is weak, of the version's content; ``If-None-Match`` naming it answers 304 before any work (and no event:
+nothing left).
 
 **Deleting** (operator scope; :mod:`service.erasure.purge`, one transaction, blobs deleted after the commit, the
 sweeper finishing what a crash left): ``DELETE /v1/datasets/{id}/trajectories/{trajectory_id}`` takes one
@@ -22,16 +32,23 @@ under it: its trajectories are erased with deletion requests, which unlearn them
 
 from __future__ import annotations
 
+import shutil
+import tempfile
+from pathlib import Path as FilePath
 from typing import Annotated, Literal
 from urllib.parse import quote
 
-from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile
+from fastapi import APIRouter, File, Form, Path, Query, Request, Response, UploadFile
+from fastapi.responses import FileResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from starlette.background import BackgroundTask
 
+from rff_core.data import TrajectoryDataset
 from service import lineage
 from service.api.common import dataset_out, dataset_version_out, deletion_provenance, get_owned, problems
+from service.api.conditional import CACHE_CONTROL, matches
 from service.api.deps import Operator, PageDep, Reader, SessionDep, StateDep
 from service.api.pagination import paginate
 from service.api.schemas import DatasetCreated, DatasetDetail, DatasetOut, PageOf, PurgeOut, TrajectoryOut
@@ -41,13 +58,18 @@ from service.erasure.purge import Blockers, Purged, blockers, purge_dataset, pur
 from service.models import Dataset, DatasetVersion, Trajectory, TrajectoryStatus
 from service.problems import ProblemError
 from service.security import trajectory_key
+from service.storage import ArtifactError
 
-__all__ = ["UNPACK_FACTOR", "router"]
+__all__ = ["EXPORT_MEDIA_TYPE", "UNPACK_FACTOR", "router"]
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 
 UNPACK_FACTOR = 8
 """An archive upload (native, Minari) may unpack to at most this many times the upload cap (zip bombs)."""
+
+EXPORT_MEDIA_TYPE = "application/octet-stream"
+"""The export's media type (an NPZ is a zip of .npy files; there is no registered type for it)."""
+_EXPORT_ATTEMPTS = 3
 
 DatasetFormat = Literal["native", "minari", "hdf5", "npz"]
 assert set(DatasetFormat.__args__) == set(lineage.DATASET_FORMATS)  # type: ignore[attr-defined]
@@ -180,6 +202,93 @@ def list_datasets(principal: Reader, session: SessionDep, state: StateDep, page:
             summary="A dataset with its versions", responses=problems(401, 403, 404))
 def get_dataset(dataset_id: str, principal: Reader, session: SessionDep) -> DatasetDetail:
     return _detail(session, get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset"))
+
+
+def _gone(ds_name: str, dataset_id: str) -> ProblemError:
+    return ProblemError(410, "dataset-deleted", f"Dataset {ds_name!r} was deleted: every version was purged and its "
+                        "trajectories erased, so there is nothing to export.", dataset_id=dataset_id)
+
+
+def _export_etag(version: DatasetVersion) -> str:
+    # Weak (RFC 9110 §8.8.1): the same content, not the same bytes. A version's content never changes.
+    return f'W/"{version.id}-{version.fingerprint[:16]}"'
+
+
+_EXPORT_HEADERS = {
+    "X-RFF-Dataset-Version-Id": {"description": "The exported dataset version's ID", "schema": {"type": "string"}},
+    "X-RFF-Dataset-Version": {"description": "Its number on the dataset's line", "schema": {"type": "integer"}},
+    "X-RFF-Trajectories": {"description": "How many trajectories it holds", "schema": {"type": "integer"}},
+}
+
+
+def _write_export(state: StateDep, version: DatasetVersion, path: FilePath) -> TrajectoryDataset | None:
+    """``version`` written to ``path`` as NPZ (its blobs verified on the way); None when its blobs are gone (a
+    purge committed meanwhile)."""
+    try:
+        with lineage.materialize_dataset_version(state.store, version) as directory:
+            data = TrajectoryDataset.load(directory)
+    except (ArtifactError, FileNotFoundError):
+        return None
+    from rff_core.data.formats import to_npz
+
+    to_npz(data, path)
+    return data
+
+
+@router.get("/{dataset_id}/export", response_class=FileResponse, operation_id="exportDataset",
+            summary="Download the dataset's current content as one NPZ (operator scope; audited)",
+            description="The newest version of the dataset's line — without any trajectory a purge or an unlearning "
+                        "job removed — as one NPZ with every trajectory's ID in its manifest "
+                        "(rff_core.data.formats.to_npz); `POST /v1/datasets` with `format=npz` takes it back. "
+                        "Audited as `dataset.exported`. A dataset purged entirely is 410 `dataset-deleted`. The "
+                        "ETag is weak (the archive's bytes differ between exports, its content does not).",
+            responses={200: {"content": {EXPORT_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+                             "description": "The NPZ (Content-Disposition names it <dataset>-v<version>.npz).",
+                             "headers": _EXPORT_HEADERS},
+                       **problems(401, 403, 404, 409, 410)})
+def export_dataset(dataset_id: str, principal: Operator, session: SessionDep, state: StateDep,
+                   request: Request) -> Response:
+    ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
+    name = ds.name
+    conditions = [v.encode("latin-1") for v in request.headers.getlist("if-none-match")]
+    for _ in range(_EXPORT_ATTEMPTS):
+        newest = lineage.newest_dataset_version(session, dataset_id)
+        if newest is None or newest.bundle is None:
+            raise _gone(name, dataset_id)
+        etag = _export_etag(newest)
+        if conditions and matches(conditions, etag.removeprefix("W/").encode()):  # weak comparison
+            return Response(status_code=304, headers={"ETag": etag, "Cache-Control": CACHE_CONTROL.decode()})
+        version_id, number = newest.id, newest.version
+        keys = [t.id_key for t in lineage.dataset_version_members(session, newest)]
+        session.expunge(newest)  # kept readable after the rollback
+        session.rollback()  # the archive may take seconds: hold no transaction (on SQLite, the write lock) meanwhile
+        workdir = FilePath(tempfile.mkdtemp(dir=state.store.scratch, prefix="export-"))
+        path = workdir / f"{name}-v{number}.npz"
+        sent = False
+        try:
+            data = _write_export(state, newest, path)
+            current = lineage.newest_dataset_version(session, dataset_id, lock=True)
+            if data is None or current is None or current.id != version_id or current.bundle is None:
+                continue  # purged or moved on while the archive was written: export the line's new head
+            append_event(session, tenant_id=principal.tenant_id, event_type="dataset.exported", actor=principal.actor,
+                         trajectory_keys=keys,
+                         payload={"dataset_id": dataset_id, "dataset_version_id": version_id, "version": number,
+                                  "fingerprint": data.fingerprint(), "num_trajectories": data.num_trajectories,
+                                  "num_transitions": data.num_transitions, "format": "npz",
+                                  "bytes": path.stat().st_size})
+            session.commit()
+            sent = True
+            return FileResponse(path, media_type=EXPORT_MEDIA_TYPE, filename=path.name,
+                                background=BackgroundTask(shutil.rmtree, workdir, ignore_errors=True),
+                                headers={"ETag": etag, "Cache-Control": CACHE_CONTROL.decode(),
+                                         "X-RFF-Dataset-Version-Id": version_id, "X-RFF-Dataset-Version": str(number),
+                                         "X-RFF-Trajectories": str(data.num_trajectories)})
+        finally:
+            if not sent:
+                session.rollback()
+                shutil.rmtree(workdir, ignore_errors=True)
+    raise ProblemError(409, "conflict", f"Dataset {name!r} changed {_EXPORT_ATTEMPTS} times while it was being "
+                       "exported (trajectories purged meanwhile); retry.", dataset_id=dataset_id)
 
 
 def _trajectory_out(t: Trajectory, numbers: dict[str, int]) -> TrajectoryOut:
