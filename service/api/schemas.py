@@ -713,7 +713,12 @@ class JobOut(BaseModel):
 class DecisionIn(_Strict):
     """An operator's decision on a job in ``needs_attention`` (applies to every job of its run). ``method`` and
     ``method_config`` belong to a retry (an accept with them is refused, 422 ``decision-body-mismatch``); a retry
-    must change at least one of them (422 ``retry-unchanged``)."""
+    must change at least one of them (422 ``retry-unchanged``). The document states the first rule too
+    (``if``/``then``), so a client generating bodies from it does not send an accept with a method."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "if": {"properties": {"action": {"const": "accept"}}, "required": ["action"]},
+        "then": {"properties": {"method": {"type": "null"}, "method_config": {"type": "null"}}}})
 
     action: Literal["accept", "retry"]
     method: UnlearningMethod | None = Field(default=None, description="retry only: the method of the new run "
