@@ -157,3 +157,29 @@ def test_npz_bytes_helper_matches_make_dataset(tmp_path) -> None:
     path = tmp_path / "u.npz"
     path.write_bytes(npz_bytes(tmp_path, SMALL, name="teleop"))
     assert from_npz(path).fingerprint() == make_dataset(SMALL, name="teleop").fingerprint()
+
+
+def test_an_export_whose_blobs_vanish_retries_then_gives_up(env, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A purge that commits while the archive is written takes the version's blobs: the route writes the line's head
+    again (here: the same version, its blobs back), and after three such losses answers 409 with nothing audited."""
+    from service.api.routes import datasets as routes
+
+    client, tenant, settings = env
+    ds = upload_npz(client, tenant, tmp_path, "teleop", SMALL)
+    real = routes._write_export
+    calls: list[int] = []
+
+    def flaky(store, version, path):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return None if len(calls) == 1 else real(store, version, path)
+
+    monkeypatch.setattr(routes, "_write_export", flaky)
+    r, path = _export(client, tenant, ds["id"], tmp_path)
+    assert r.status_code == 200 and len(calls) == 2 and list(from_npz(path).ids) == SMALL
+    assert len(_exports(settings, tenant.id)) == 1
+
+    monkeypatch.setattr(routes, "_write_export", lambda store, version, path: None)
+    given_up, _ = _export(client, tenant, ds["id"], tmp_path)
+    assert given_up.status_code == 409 and given_up.json()["type"] == "/problems/conflict"
+    assert len(_exports(settings, tenant.id)) == 1
+    assert list((settings.resolved_artifact_root / "tmp").iterdir()) == []

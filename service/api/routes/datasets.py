@@ -58,7 +58,7 @@ from service.erasure.purge import Blockers, Purged, blockers, purge_dataset, pur
 from service.models import Dataset, DatasetVersion, Trajectory, TrajectoryStatus
 from service.problems import ProblemError
 from service.security import trajectory_key
-from service.storage import ArtifactError
+from service.storage import ArtifactError, ArtifactStore
 
 __all__ = ["EXPORT_MEDIA_TYPE", "UNPACK_FACTOR", "router"]
 
@@ -221,11 +221,11 @@ _EXPORT_HEADERS = {
 }
 
 
-def _write_export(state: StateDep, version: DatasetVersion, path: FilePath) -> TrajectoryDataset | None:
+def _write_export(store: ArtifactStore, version: DatasetVersion, path: FilePath) -> TrajectoryDataset | None:
     """``version`` written to ``path`` as NPZ (its blobs verified on the way); None when its blobs are gone (a
     purge committed meanwhile)."""
     try:
-        with lineage.materialize_dataset_version(state.store, version) as directory:
+        with lineage.materialize_dataset_version(store, version) as directory:
             data = TrajectoryDataset.load(directory)
     except (ArtifactError, FileNotFoundError):
         return None
@@ -266,7 +266,7 @@ def export_dataset(dataset_id: str, principal: Operator, session: SessionDep, st
         path = workdir / f"{name}-v{number}.npz"
         sent = False
         try:
-            data = _write_export(state, newest, path)
+            data = _write_export(state.store, newest, path)
             current = lineage.newest_dataset_version(session, dataset_id, lock=True)
             if data is None or current is None or current.id != version_id or current.bundle is None:
                 continue  # purged or moved on while the archive was written: export the line's new head
