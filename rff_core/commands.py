@@ -164,20 +164,33 @@ def train_run(request: TrainRequest) -> tuple[DiffusionQL, TrainingResult, dict[
     return agent, result, summary
 
 
-def evaluate_agent(agent: DiffusionQL, dataset: TrajectoryDataset, *, episodes: int, generator_seed: int,
-                   seed: int = 100) -> dict[str, Any]:
+def rollout_agent(agent: DiffusionQL, dataset: TrajectoryDataset, *, episodes: int, generator_seed: int,
+                  seed: int = 100, record_positions: bool = False) -> EvaluationResult:
     """Seeded rollouts of ``agent`` in ``dataset``'s environment (multi-task suites normalised by the data's
-    per-task return range). It acts with its own generator, so the agent's training RNG streams are untouched."""
+    per-task return range), optionally recording the torso's positions (the visitation densities). It acts with
+    its own generator, so the agent's training RNG streams are untouched."""
     suite = get_suite(dataset.env_id)
     return_range = task_return_range(dataset) if suite.multi_task else None
     generator = torch.Generator(device=agent.device).manual_seed(generator_seed)
-    result = evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
-                             seed=seed, return_range=return_range)
+    return evaluate_policy(lambda obs: agent.act(obs, generator=generator), suite.name, episodes=episodes,
+                           seed=seed, return_range=return_range, record_positions=record_positions)
+
+
+def evaluation_metrics(result: EvaluationResult) -> dict[str, Any]:
+    """The JSON record of an evaluation: means, per-task means, and per-episode returns with each episode's task."""
     return {"mean_return": result.mean_return, "std_return": result.std_return,
             "mean_normalized": result.mean_normalized, "per_task": {str(k): v for k, v in result.per_task.items()},
             "episode_returns": [e.episode_return for e in result.episodes],
+            "episode_tasks": [e.task for e in result.episodes],
             "episode_normalized": (None if result.mean_normalized is None
                                    else [e.normalized_score for e in result.episodes])}
+
+
+def evaluate_agent(agent: DiffusionQL, dataset: TrajectoryDataset, *, episodes: int, generator_seed: int,
+                   seed: int = 100) -> dict[str, Any]:
+    """:func:`evaluation_metrics` of :func:`rollout_agent`."""
+    return evaluation_metrics(rollout_agent(agent, dataset, episodes=episodes, generator_seed=generator_seed,
+                                            seed=seed))
 
 
 def _periodic_evaluation(dataset: TrajectoryDataset, run_dir: Path, episodes: int) -> Any:

@@ -82,6 +82,7 @@ __all__ = [
     "per_sample_grads",
     "spearman",
     "split_half_reliability",
+    "weight_histogram",
 ]
 
 Params = dict[str, torch.Tensor]
@@ -543,3 +544,25 @@ def fisher_summary(
     flat_r = torch.cat([retain[n].detach().flatten() for n in forget])
     total = _layer_summary(flat_f, flat_r, eps, top_k)
     return {"eps": float(eps), "total_parameters": total["parameters"], "total": total, "layers": layers}
+
+
+def weight_histogram(weights: Mapping[str, torch.Tensor], bins: int = 40) -> dict[str, Any]:
+    """The distribution of the update's per-parameter weights w (Eq. 3, as applied: normalised and clipped) over
+    every parameter, on a log scale: ``counts`` of log10 w in ``bins`` equal bins between ``log10_edges[0]`` and
+    ``log10_edges[-1]``, and the parameters whose weight is exactly 0 (``zeros``, no logarithm). About 2·bins
+    numbers, so it can ride along with the Fisher summary; the evidence plot ``fisher`` draws it."""
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    flat = torch.cat([w.detach().double().flatten() for w in weights.values()])
+    positive = flat[flat > 0]
+    out: dict[str, Any] = {"parameters": int(flat.numel()), "zeros": int((flat == 0).sum()), "bins": bins}
+    if positive.numel() == 0:
+        return {**out, "log10_edges": [], "counts": []}
+    logs = positive.log10()
+    lo, hi = float(logs.min()), float(logs.max())
+    if hi - lo < 1e-9:  # every weight equal (e.g. a constant weighting): one bin around it
+        lo, hi = lo - 0.5, hi + 0.5
+    counts = torch.histc(logs, bins=bins, min=lo, max=hi)
+    edges = torch.linspace(lo, hi, bins + 1, dtype=torch.float64)
+    return {**out, "log10_edges": [float(e) for e in edges], "counts": [int(c) for c in counts],
+            "median": float(positive.median()), "mean": float(flat.mean())}

@@ -25,7 +25,13 @@ knows about databases or queues; the worker turns the outputs into rows.
   ``eval_episodes`` per task; each reports its episodes, per-episode returns and a Student-t 95 % interval of the
   mean); the agent *before* is not rolled out again when ``spec.evaluation_before`` is that same computation (an
   earlier job's evaluation of the same weights: the previous request's "after"). The utility gate on their
-  per-episode (normalised where defined) returns is ``result["verdict"]["utility"]``.
+  per-episode (normalised where defined) returns is ``result["verdict"]["utility"]``. When the request forgets
+  whole tasks of a multi-task suite (a behaviour-level request, ``output.forget_tasks``), both agents are rolled
+  out with the torso positions recorded (``output.visitation``, in memory only: the ``visitation`` evidence plot
+  of :mod:`rff_core.evidence_plots`), so the "before" is rolled out again rather than reused;
+* the numbers the evidence plots are drawn from stay in the output: the audits' per-trajectory scores (their
+  reports), the evaluations' per-episode returns and tasks, and RFF's weight histogram
+  (``result["fisher_summary"]["weights_histogram"]``);
 
 Audit reports name trajectories; ``spec.redact`` (e.g. a keyed hash) maps every trajectory ID appearing in the
 returned JSON, so a caller that must not keep raw IDs (the audit log) never receives them.
@@ -47,7 +53,6 @@ import dataclasses
 import json
 import math
 import shutil
-import statistics
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -61,6 +66,7 @@ from rff_core.commands import TrainRequest, config_for_dataset
 from rff_core.data.dataset import HoldoutStrategy, TrajectoryDataset
 from rff_core.device import resolve_device
 from rff_core.envs import get_suite
+from rff_core.evaluation import EvaluationResult
 
 if TYPE_CHECKING:
     from rff_core.audit import TrajAuditorConfig
@@ -158,14 +164,10 @@ def _suite_name(dataset: TrajectoryDataset) -> str | None:
 
 def _mean_ci95(values: Any) -> list[float] | None:
     """Student-t 95 % interval of the mean of ``values`` (None for fewer than 2)."""
-    from scipy import stats
+    from rff_core.audit.intervals import mean_interval
 
-    x = [float(v) for v in values or () if v is not None]
-    if len(x) < 2:
-        return None
-    mean = sum(x) / len(x)
-    half = float(stats.t.ppf(0.975, len(x) - 1)) * statistics.stdev(x) / math.sqrt(len(x))
-    return [mean - half, mean + half]
+    interval = mean_interval([v for v in values or () if v is not None])
+    return None if interval is None else list(interval)
 
 
 def _evaluation_key(dataset: TrajectoryDataset, episodes: int, seed: int) -> dict[str, Any]:
@@ -180,16 +182,31 @@ def _evaluation_key(dataset: TrajectoryDataset, episodes: int, seed: int) -> dic
             "return_range": json.loads(json.dumps(return_range)) if return_range is not None else None}
 
 
-def _evaluate(agent: Any, dataset: TrajectoryDataset, episodes: int, seed: int) -> dict[str, Any]:
-    """Seeded rollouts of ``agent``: the returns per episode, their mean and its 95 % interval (``episodes`` per
-    task, so ``len(episode_returns)`` is the sample size of the interval)."""
-    from rff_core.commands import evaluate_agent
+def _evaluate(agent: Any, dataset: TrajectoryDataset, episodes: int, seed: int,
+              positions: bool = False) -> tuple[dict[str, Any], EvaluationResult]:
+    """Seeded rollouts of ``agent``: the returns per episode (with each episode's task), their mean and its 95 %
+    interval (``episodes`` per task, so ``len(episode_returns)`` is the sample size of the interval); and the
+    rollouts themselves (with the torso positions when ``positions``: the visitation densities)."""
+    from rff_core.commands import evaluation_metrics, rollout_agent
 
-    metrics = {**_evaluation_key(dataset, episodes, seed),
-               **evaluate_agent(agent, dataset, episodes=episodes, generator_seed=seed, seed=seed)}
+    rollouts = rollout_agent(agent, dataset, episodes=episodes, generator_seed=seed, seed=seed,
+                             record_positions=positions)
+    metrics = {**_evaluation_key(dataset, episodes, seed), **evaluation_metrics(rollouts)}
     metrics["ci95_mean_return"] = _mean_ci95(metrics.get("episode_returns"))
     metrics["ci95_mean_normalized"] = _mean_ci95(metrics.get("episode_normalized"))
-    return metrics
+    return metrics, rollouts
+
+
+def _forgotten_tasks(trained: TrajectoryDataset, forget_ids: tuple[str, ...]) -> tuple[int, ...]:
+    """The tasks of a multi-task suite whose every training trajectory is forgotten: a behaviour-level request
+    (however it named them), whose evidence includes the state-visitation densities."""
+    suite = _suite_name(trained)
+    if suite is None or not get_suite(trained.env_id).multi_task:
+        return ()
+    forget = set(forget_ids)
+    named = {i.task for i in trained.infos if i.id in forget and i.task is not None}
+    kept = {i.task for i in trained.infos if i.id not in forget}
+    return tuple(sorted(int(t) for t in named - kept))
 
 
 def _reusable(stored: Mapping[str, Any] | None, dataset: TrajectoryDataset, episodes: int,
@@ -286,7 +303,7 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
     evaluation = None
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
-        evaluation = _evaluate(agent, dataset, spec.eval_episodes, seed=_EVAL_SEED)
+        evaluation = _evaluate(agent, dataset, spec.eval_episodes, seed=_EVAL_SEED)[0]
     checkpoint = run_dir / CHECKPOINT_DIR
     report("evaluating", 1.0, "done")
     return TrainJobOutput(checkpoint_dir=checkpoint, config=agent.config.to_dict(),
@@ -390,6 +407,11 @@ class UnlearnJobOutput:
     weights_sha256_before: str
     weights_sha256_after: str
     wall_time_s: float
+    forget_tasks: tuple[int, ...] = ()
+    """The tasks forgotten whole (a behaviour-level request on a multi-task suite), else empty."""
+    visitation: Mapping[str, EvaluationResult] | None = None
+    """The before / after rollouts with the torso positions (behaviour-level requests with evaluations): the
+    numbers of the ``visitation`` evidence plot (``rff_core.evidence_plots``), in memory only."""
 
 
 def _redact_json(value: Any, ids: frozenset[str], redact: Callable[[str], str] | None) -> Any:
@@ -609,19 +631,25 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
                 audits.extend(membership)
             result["verdict"] = verdict
     evaluations: list[dict[str, Any]] = []
+    forget_tasks = _forgotten_tasks(trained, forget_trained)
+    visitation: dict[str, EvaluationResult] | None = None
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
         report("evaluating")
-        if _reusable(spec.evaluation_before, dataset, spec.eval_episodes, _EVAL_SEED):
+        positions = bool(forget_tasks)  # the visitation densities need both sides' positions: no reuse then
+        rollouts: dict[str, EvaluationResult] = {}
+        if not positions and _reusable(spec.evaluation_before, dataset, spec.eval_episodes, _EVAL_SEED):
             assert spec.evaluation_before is not None
             evaluations.append({"subject": "before", "metrics": {**dict(spec.evaluation_before), "reused": True}})
         else:
             report("evaluating", 0.0, "rolling out the agent before")
-            evaluations.append({"subject": "before",
-                                "metrics": _evaluate(agent_before, dataset, spec.eval_episodes, _EVAL_SEED)})
+            metrics, rollouts["before"] = _evaluate(agent_before, dataset, spec.eval_episodes, _EVAL_SEED, positions)
+            evaluations.append({"subject": "before", "metrics": metrics})
         report("evaluating", 0.5, "rolling out the agent after")
-        evaluations.append({"subject": "after",
-                            "metrics": _evaluate(agent_after, dataset, spec.eval_episodes, _EVAL_SEED)})
+        metrics, rollouts["after"] = _evaluate(agent_after, dataset, spec.eval_episodes, _EVAL_SEED, positions)
+        evaluations.append({"subject": "after", "metrics": metrics})
         result.setdefault("verdict", {})["utility"] = _utility(evaluations, options)
+        if positions:
+            visitation = rollouts
 
     report("writing")
     checkpoint = save_agent(agent_after, out / "checkpoint")
@@ -641,4 +669,6 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
         weights_sha256_before=sha_before,
         weights_sha256_after=weights_sha256(checkpoint),
         wall_time_s=time.perf_counter() - start,
+        forget_tasks=forget_tasks,
+        visitation=visitation,
     )

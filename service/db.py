@@ -94,7 +94,8 @@ def get_engine(settings: Settings) -> Engine:
 def get_sessionmaker(settings: Settings) -> sessionmaker[Session]:
     key = (os.getpid(), settings.resolved_database_url)
     if key not in _makers:
-        _makers[key] = sessionmaker(get_engine(settings), expire_on_commit=False)
+        # ``info["settings"]``: what a function given only a session needs to reach the artifact store
+        _makers[key] = sessionmaker(get_engine(settings), expire_on_commit=False, info={"settings": settings})
     return _makers[key]
 
 

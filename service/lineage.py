@@ -1010,7 +1010,8 @@ def purge_trajectories(
 
 
 def referenced_blobs(db: Session | Connection) -> set[str]:
-    """Every digest a live dataset-version or model-version bundle points at (``db``: a session, or a connection
+    """Every digest a live dataset-version or model-version bundle points at, and every evidence plot an
+    unlearning job's result names (``result["plots"]``: ``{name: sha256}``) (``db``: a session, or a connection
     of its own that sees only what is committed)."""
     used: set[str] = set()
     for (bundle,) in db.execute(select(DatasetVersion.bundle).where(DatasetVersion.bundle.is_not(None))):
@@ -1018,6 +1019,9 @@ def referenced_blobs(db: Session | Connection) -> set[str]:
     for bundle, references in db.execute(select(ModelVersion.bundle, ModelVersion.reference_bundle)):
         used.update((bundle or {}).values())
         used.update((references or {}).values())
+    for (plots,) in db.execute(select(Job.result["plots"]).where(Job.kind == "unlearn", Job.result.is_not(None))):
+        if isinstance(plots, dict):
+            used.update(str(d) for d in plots.values())
     return used
 
 

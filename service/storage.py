@@ -14,7 +14,10 @@ both backends:
 * **digests are verified on every read** (``read_bytes``, ``materialize``): a corrupt or substituted object is
   an :class:`ArtifactError`, never data;
 * **paths are derived from digests only** — no caller-supplied name reaches the filesystem or a key — and only
-  safetensors, ``.npy`` (loaded with ``allow_pickle=False``) and JSON ever go in: the store holds no pickles.
+  safetensors, ``.npy`` (loaded with ``allow_pickle=False``), JSON and PNG images ever go in: the store holds no
+  pickles. PNGs (the evidence plots a job renders) go in through :meth:`ArtifactStore.put_png` and come out
+  through :meth:`ArtifactStore.read_png`, which both check the PNG structure (:func:`check_png`), so bytes that
+  merely claim to be an image are never stored or served as one.
 
 A *bundle* is a flat directory of files (a checkpoint, a native dataset) stored as ``{file name: sha256}``;
 :meth:`ArtifactStore.materialize` rebuilds it (hard links into a local store; a verified download from a
@@ -43,7 +46,7 @@ import fsspec
 if TYPE_CHECKING:
     from service.settings import Settings
 
-__all__ = ["ArtifactError", "ArtifactStore", "is_remote_url"]
+__all__ = ["PNG_SIGNATURE", "ArtifactError", "ArtifactStore", "check_png", "is_remote_url"]
 
 _DIGEST = re.compile(r"^[0-9a-f]{64}$")
 _BUNDLE_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
@@ -52,6 +55,45 @@ _CHUNK = 1 << 20
 
 class ArtifactError(RuntimeError):
     """A missing, corrupt or malformed artifact."""
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_MAX_BYTES = 8 << 20
+"""An evidence plot is tens of kilobytes; a larger "image" is refused."""
+
+
+def check_png(data: bytes) -> None:
+    """Raise :class:`ArtifactError` unless ``data`` is a whole PNG file: the 8-byte signature, a 13-byte ``IHDR``
+    chunk first, every chunk's CRC-32 right, and ``IEND`` last with nothing after it (RFC 2083 §3, §4.1). A file
+    that only starts like a PNG, is cut short or has something appended fails."""
+    import zlib
+
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise ArtifactError(f"a PNG must be bytes, not {type(data).__name__}")
+    data = bytes(data)
+    if len(data) > _PNG_MAX_BYTES:
+        raise ArtifactError(f"PNG of {len(data)} bytes exceeds the limit of {_PNG_MAX_BYTES}")
+    if not data.startswith(PNG_SIGNATURE):
+        raise ArtifactError("not a PNG: the file does not start with the PNG signature")
+    pos, first = len(PNG_SIGNATURE), True
+    while True:
+        if pos + 12 > len(data):
+            raise ArtifactError("not a PNG: truncated (no IEND chunk)")
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        end = pos + 12 + length
+        if length > len(data) or end > len(data):
+            raise ArtifactError(f"not a PNG: chunk {kind!r} runs past the end of the file")
+        if zlib.crc32(data[pos + 4:pos + 8 + length]) != int.from_bytes(data[end - 4:end], "big"):
+            raise ArtifactError(f"not a PNG: chunk {kind!r} fails its CRC")
+        if first and (kind != b"IHDR" or length != 13):
+            raise ArtifactError("not a PNG: the first chunk is not a 13-byte IHDR")
+        first = False
+        pos = end
+        if kind == b"IEND":
+            break
+    if pos != len(data):
+        raise ArtifactError(f"not a PNG: {len(data) - pos} byte(s) after the IEND chunk")
 
 
 def is_remote_url(location: str | os.PathLike[str]) -> bool:
@@ -182,6 +224,11 @@ class ArtifactStore:
     def put_bytes(self, data: bytes) -> str:
         return self.put_stream(io.BytesIO(data))[0]
 
+    def put_png(self, data: bytes) -> str:
+        """Store a PNG image (checked whole first, :func:`check_png`; nothing is written otherwise); its sha256."""
+        check_png(data)
+        return self.put_bytes(bytes(data))
+
     def put_bundle(self, directory: str | os.PathLike[str]) -> dict[str, str]:
         """Store every regular file of a flat directory; returns ``{file name: sha256}``."""
         out: dict[str, str] = {}
@@ -209,6 +256,12 @@ class ArtifactStore:
         with self._open(digest) as f:
             data = f.read()
         self._check(digest, hashlib.sha256(data))
+        return data
+
+    def read_png(self, digest: str) -> bytes:
+        """A stored PNG, verified against its digest and checked to be a PNG (:func:`check_png`)."""
+        data = self.read_bytes(digest)
+        check_png(data)
         return data
 
     def verify(self, digest: str) -> None:

@@ -15,7 +15,8 @@ version writes nothing either, :class:`BaseSuperseded`):
    (raw ID nulled), the bundles of the older dataset versions and of the model versions trained on the data
    (the base and its ancestors on this dataset) emptied; it returns the blob digests to delete;
 4. evidence rows (Fisher statistics, auditor reports, evaluations), one ``unlearning.completed`` audit event
-   and one certificate per job of the run (merged jobs included), the jobs succeeded with their result links.
+   and one certificate per job of the run (merged jobs included), the jobs succeeded with their result links
+   and the run's evidence plots (PNGs rendered before the transaction, stored in it: ``result["plots"]``).
 
 Before step 1 the **utility gate** judges the run (:mod:`worker.gate`: the return after vs the share of the base's and
 of the lineage's original version's). When it flags a utility loss the run is *held* instead (:func:`_hold`): the
@@ -37,7 +38,7 @@ concurrent write of the same content waits on them, so it cannot lose a blob it 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -81,7 +82,7 @@ from service.notify.outbox import request_changed
 from service.reference_sets import put_reference_set
 from service.security import trajectory_key
 from service.settings import Settings
-from service.storage import ArtifactStore
+from service.storage import ArtifactError, ArtifactStore
 from worker.certificate import (
     CERTIFICATE_FORMAT,
     auditor_summary,
@@ -234,10 +235,11 @@ def _succeed(job: Job, now: datetime, result: dict[str, Any], output_version_id:
 
 
 def write_unlearn_results(settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
-                          phases: list[dict[str, Any]]) -> Written:
-    """Commit an ``rff_core.jobs.UnlearnJobOutput`` for the run (see the module docstring)."""
+                          phases: list[dict[str, Any]], plots: Mapping[str, bytes] | None = None) -> Written:
+    """Commit an ``rff_core.jobs.UnlearnJobOutput`` for the run (see the module docstring), with its rendered
+    evidence plots (``{name: PNG bytes}``, stored and named in every job's ``result["plots"]``)."""
     result = _transaction(settings, store, lambda session, written: _write_unlearn(
-        session, settings, store, plan, output, phases, written))
+        session, settings, store, plan, output, phases, written, plots or {}))
     log.info("job %s: model version %s, dataset version %s, %d certificate(s), %d blob(s) to delete",
              plan.job_id, result.output_version_id, result.output_dataset_version_id,
              len(result.certificate_ids), len(result.doomed_blobs))
@@ -265,8 +267,23 @@ def _transaction(settings: Settings, store: ArtifactStore,
         raise
 
 
+def _store_plots(store: ArtifactStore, plots: Mapping[str, bytes], written: set[str]) -> dict[str, str]:
+    """Put the evidence plots in the store (each checked to be a PNG); ``{name: sha256}`` of those stored. A plot
+    the store refuses is logged and left out: a picture never fails the job it illustrates."""
+    out: dict[str, str] = {}
+    for name, png in plots.items():
+        try:
+            digest = store.put_png(png)
+        except (ArtifactError, OSError):
+            log.exception("evidence plot %r could not be stored; it is left out", name)
+            continue
+        written.add(digest)
+        out[name] = digest
+    return out
+
+
 def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
-                   phases: list[dict[str, Any]], written: set[str]) -> Written:
+                   phases: list[dict[str, Any]], written: set[str], plots: Mapping[str, bytes]) -> Written:
     assert plan.base_version is not None
     now = utcnow()
     jobs = _locked_run(session, plan)
@@ -293,9 +310,10 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
               "unlearning": {"method": output.method, "config": output.method_config,
                              "base_version_id": base.id, "job_id": primary.id,
                              "forget_count": len(plan.forget_ids)}}
+    plot_digests = _store_plots(store, plots, written)
     if gate.hold:
         return _hold(session, settings, store, plan, output, phases, written, jobs=jobs, model=model, base=base,
-                     dv_before=dv_before, config=config, gate=gate, now=now)
+                     dv_before=dv_before, config=config, gate=gate, now=now, plots=plot_digests)
     caught_up = [t.id_key for t in left_line(session, dv_before) if t.external_id in set(plan.forget_ids)]
     dv_after = derive_dataset_version(session, store, settings, tenant_id=plan.tenant_id, dataset=dataset,
                                       base=dv_before, retained=output.retained_dataset_dir,
@@ -308,7 +326,7 @@ def _write_unlearn(session: Session, settings: Settings, store: ArtifactStore, p
                                    holdout_ids=plan.holdout_ids, job_id=primary.id, actor=actor,
                                    written=written)
     _evidence_rows(session, plan.tenant_id, primary.id, base, after, output)
-    run = _run_record(plan, output, phases, gate)
+    run = _run_record(plan, output, phases, gate, plot_digests)
     return _finish(session, store, settings, jobs=jobs, model=model, dataset=dataset, base=base, after=after,
                    dv_before=dv_before, dv_after=dv_after, per_job=per_job, superseded=superseded, run=run,
                    caught_up=caught_up, now=now, acceptance=None)
@@ -350,9 +368,12 @@ def _evidence_rows(session: Session, tenant_id: str, job_id: str, base: ModelVer
                                subject=str(evaluation["subject"]), metrics=normalise(evaluation["metrics"])))
 
 
-def _run_record(plan: RunPlan, output: Any, phases: list[dict[str, Any]], gate: GateDecision) -> dict[str, Any]:
+def _run_record(plan: RunPlan, output: Any, phases: list[dict[str, Any]], gate: GateDecision,
+                plots: Mapping[str, str]) -> dict[str, Any]:
     """Everything about the computation that the certificate and the job result say, as JSON: kept on the
-    primary job of a held run, so an acceptance certifies exactly what was computed."""
+    primary job of a held run, so an acceptance certifies exactly what was computed. The job result names the
+    stored evidence plots (``plots``: ``{name: sha256}``); the certificate does not (pictures are not evidence a
+    verifier recomputes)."""
     result = output.result
     verdict = {**(result.get("verdict") or {"membership": None, "reason": "not audited"}),
                "utility_gate": gate.to_dict()}
@@ -368,7 +389,8 @@ def _run_record(plan: RunPlan, output: Any, phases: list[dict[str, Any]], gate: 
                        "weights_sha256_after": output.weights_sha256_after,
                        "gradient_steps": result.get("gradient_steps"),
                        "unlearning_skipped": bool(result.get("unlearning_skipped")),
-                       "wall_time_s": output.wall_time_s, "phases": phases, "verdict": verdict},
+                       "wall_time_s": output.wall_time_s, "phases": phases, "verdict": verdict,
+                       "plots": dict(plots)},
     })
 
 
@@ -458,7 +480,7 @@ def _attention_actions(job: Job, held: ModelVersion) -> list[dict[str, Any]]:
 def _hold(session: Session, settings: Settings, store: ArtifactStore, plan: RunPlan, output: Any,
           phases: list[dict[str, Any]], written: set[str], *, jobs: Sequence[Job], model: Model,
           base: ModelVersion, dv_before: DatasetVersion, config: dict[str, Any], gate: GateDecision,
-          now: datetime) -> Written:
+          now: datetime, plots: Mapping[str, str]) -> Written:
     """The gate flagged a utility loss: the new weights are registered as a ``held`` version (no alias moves,
     no dataset version, nothing purged: the base stays the live model and still needs its data); evidence rows
     are written; the run's jobs end ``needs_attention`` with the gate's numbers and the operator's choices."""
@@ -469,7 +491,7 @@ def _hold(session: Session, settings: Settings, store: ArtifactStore, plan: RunP
                                   method=output.method, config=normalise(config), holdout_ids=plan.holdout_ids,
                                   job_id=primary.id, actor=actor, written=written, held=True)
     _evidence_rows(session, plan.tenant_id, primary.id, base, held, output)
-    run = _run_record(plan, output, phases, gate)
+    run = _run_record(plan, output, phases, gate, plots)
     forget_keys = sorted(trajectory_key(settings.secret_key, dv_before.dataset_id, i) for i in plan.forget_ids)
     flagged = " and ".join(f"{name} version {gate_dict['version']}" for name, gate_dict in
                            (("the base", gate.base), ("the original", gate.original))

@@ -8,7 +8,8 @@
       ├─ Heartbeat thread renews the lease every lease_s / 3
       ├─ materialise the base checkpoint and the dataset version into temporary directories
       ├─ rff_core.jobs.unlearn_job / train_job / reference_set_job, with a ProgressRecorder writing phase /
-      │  progress / ETA
+      │  progress / ETA; an unlearning run's evidence plots drawn (rff_core.evidence_plots; one that cannot be
+      │  drawn is left out, never a failure) and stored as PNGs with its results
       ├─ success → results.write_*_results / references.write_reference_results (ONE transaction), then the
       │  purged blobs it recorded are deleted; the jobs it created (an unlearned version's reference-set
       │  follow-up) or that wait for it (:mod:`worker.references`) are sent (``Outcome.send``)
@@ -159,8 +160,9 @@ def run_claimed(settings: Settings, plan: RunPlan) -> Outcome:
             else:
                 output = _compute_unlearn(settings, store, plan, work, recorder)
                 recorder.phase("writing-results", 0.98)
+                plots = _render_plots(job_id, output)  # under the heartbeat: it takes a second or two
                 heartbeat.stop()
-                written = write_unlearn_results(settings, store, plan, output, recorder.history)
+                written = write_unlearn_results(settings, store, plan, output, recorder.history, plots)
         _pause_after_commit()
         if written.doomed_blobs:
             _delete_purged(settings, store, plan.job_id)
@@ -260,6 +262,20 @@ def _compute_unlearn(settings: Settings, store: ArtifactStore, plan: RunPlan, wo
                               threads=settings.worker_threads, redact=redact,
                               evaluation_before=_stored_evaluation(settings, plan, options.eval_episodes))
         return unlearn_job(spec, progress=recorder)
+
+
+def _render_plots(job_id: str, output: Any) -> dict[str, bytes]:
+    """The run's evidence plots as PNG bytes (:mod:`rff_core.evidence_plots`); whatever cannot be drawn is logged
+    and left out — never a failed job."""
+    try:
+        from rff_core.evidence_plots import job_figures, render_pngs
+
+        plots = render_pngs(job_figures(output))
+    except Exception:
+        log.exception("job %s: the evidence plots could not be drawn; the job goes on without them", job_id)
+        return {}
+    log.info("job %s: evidence plots %s", job_id, ", ".join(plots) or "none")
+    return plots
 
 
 def _stored_evaluation(settings: Settings, plan: RunPlan, episodes: int) -> dict[str, Any] | None:

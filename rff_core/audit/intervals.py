@@ -42,6 +42,7 @@ __all__ = [
     "auc_null_se",
     "bootstrap_auc_tpr",
     "delong_auc",
+    "mean_interval",
     "tpr_at_fpr",
     "welch_contrast",
 ]
@@ -191,3 +192,14 @@ def welch_contrast(a: ArrayLike, b: ArrayLike, *, weight: float = 1.0, level: fl
     df = (va + vb) ** 2 / (va * va / (xa.size - 1) + vb * vb / (xb.size - 1))
     t = float(sps.t.ppf((1.0 + level) / 2.0, df))
     return ContrastInterval(estimate, se, df, level, estimate - t * se, estimate + t * se, xa.size, xb.size)
+
+
+def mean_interval(values: ArrayLike, level: float = 0.95) -> tuple[float, float] | None:
+    """Student-t interval of the mean of ``values`` at ``level`` (None for fewer than 2 values); the evaluations'
+    ``ci95_mean_return`` and the evidence plots' error bars."""
+    x = np.asarray([float(v) for v in np.ravel(np.asarray(values, dtype=object)) if v is not None], dtype=np.float64)
+    if x.size < 2:
+        return None
+    mean = float(x.mean())
+    half = float(sps.t.ppf((1.0 + level) / 2.0, x.size - 1)) * float(x.std(ddof=1)) / math.sqrt(x.size)
+    return (mean - half, mean + half)

@@ -114,6 +114,7 @@ from rff_core.fisher import (
     fisher_summary,
     forget_gradient,
     split_half_reliability,
+    weight_histogram,
 )
 from rff_core.unlearning.base import ProgressReporter
 from rff_core.unlearning.primitives import derive_seed, make_sampler, resolve_batch_size
@@ -444,6 +445,8 @@ class _Run:
         summary["reliability"] = split_half_reliability(est_f, est_r, self.eps_abs)
         summary["at_actor_update"] = self.actor_updates
         summary["weighting"] = cfg.fisher_weighting
+        if self.weights is not None:
+            summary["weights_histogram"] = weight_histogram(self.weights)  # the evidence plot "fisher"
         self.summaries.append(summary)
 
     # ------------------------------------------------------------------------------------ actor

@@ -22,6 +22,7 @@ from service.api.schemas import (
     ProblemDetails,
 )
 from service.db import session_scope
+from service.evidence import plot_links
 from service.job_phases import phase_durations
 from service.lineage import newest_model_version
 from service.models import (
@@ -210,7 +211,7 @@ def job_out(job: Job, *, has_certificate: bool = False) -> JobOut:
                   model_id=job.model_id, base_version_id=job.base_version_id,
                   dataset_version_id=job.dataset_version_id, output_version_id=job.output_version_id,
                   merged_into_job_id=job.merged_into_job_id, timings=timings, error=job.error, result=job.result,
-                  attention=job.attention or None, links=links)
+                  attention=job.attention or None, links=links, plots=plot_links(job))
 
 
 def enqueue_committed(state: AppState, jobs: Sequence[JobRow]) -> list[str]:

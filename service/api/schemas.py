@@ -678,6 +678,11 @@ class JobOut(BaseModel):
                     "held_version_id, utility_gate (against the base and the original version, with intervals), "
                     "actions (what POST /v1/jobs/{id}/decision accepts) and, once taken, decision.")
     links: dict[str, str]
+    plots: dict[str, str] = Field(
+        default_factory=dict,
+        description="The job's evidence plots (unlearning jobs, once finished): name (membership, returns, fisher, "
+                    "visitation) → URL of the PNG (GET /v1/jobs/{id}/plots/{name}.png). A plot whose numbers the "
+                    "run did not have (e.g. no evaluation rollouts: no returns) is absent.")
 
 
 class DecisionIn(_Strict):

@@ -11,6 +11,11 @@ gate held (:mod:`service.attention`): ``{"action": "accept"}`` or ``{"action": "
 first new job of a retry); 409 when the job waits for no decision or the decision can no longer be applied; 422 on
 a body that does not fit the action. Each decision is an audit event (``job.decision``) naming the key.
 
+``GET /v1/jobs/{id}/plots/{name}.png`` answers an unlearning job's evidence plot (``membership``, ``returns``,
+``fisher``, ``visitation``: whichever the worker could draw, :mod:`service.evidence`) as ``image/png``, with the same
+scope and tenancy as the job itself; ``GET /v1/jobs/{id}`` lists them (``plots``: name → URL). An unknown job,
+another tenant's, or a plot the job does not have is a 404 problem.
+
 Kinds: ``train``, ``unlearn`` (a deletion request's job) and ``references`` — the follow-up an unlearning job
 enqueues when its result commits, which builds the new model version's membership-audit reference set
 (``base_version_id`` is that version; see ``worker.references``). Cancelling a pending ``references`` job (operator
@@ -22,7 +27,7 @@ from __future__ import annotations
 import logging
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Path, Query, Response
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
@@ -33,6 +38,7 @@ from service.api.pagination import paginate
 from service.api.schemas import DecisionIn, DecisionOut, JobOut, PageOf
 from service.audit_log import append_event
 from service.db import session_scope
+from service.evidence import PLOT_NAMES, plot_digests, read_plot
 from service.lineage import drain_blob_deletions
 from service.models import Certificate, Job, JobStatus, utcnow
 from service.notify.outbox import requests_changed
@@ -59,6 +65,23 @@ def get_job(job_id: str, principal: Reader, session: SessionDep, response: Respo
     if job.status not in JobStatus.FINISHED:
         response.headers["Retry-After"] = POLL_AFTER_S  # how soon polling is worth it
     return job_out(job, has_certificate=_has_certificate(session, job))
+
+
+@router.get("/{job_id}/plots/{name}.png", operation_id="getJobPlot",
+            summary="An evidence plot of an unlearning job (PNG)", response_class=Response,
+            responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+                             "description": "The PNG image (a strong ETag; If-None-Match answers 304)"},
+                       **problems(401, 403, 404)})
+def get_job_plot(job_id: Annotated[str, Path(max_length=36)],
+                 name: Annotated[str, Path(max_length=40, description=f"One of: {', '.join(PLOT_NAMES)}.")],
+                 principal: Reader, session: SessionDep, state: StateDep) -> Response:
+    job = get_owned(session, Job, job_id, principal.tenant_id, "job")
+    data = read_plot(session, principal.tenant_id, job.id, name, store=state.store)
+    if data is None:
+        available = ", ".join(plot_digests(job.result)) or "none"
+        raise ProblemError(404, "not-found", f"Job {job.id} has no evidence plot {name!r} (available: {available}).",
+                           resource="plot", id=name)
+    return Response(content=data, media_type="image/png")
 
 
 @router.get("", response_model=PageOf[JobOut], operation_id="listJobs", summary="Jobs, newest first",
