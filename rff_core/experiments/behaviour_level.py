@@ -20,7 +20,7 @@ and of the retained tasks, before and after, with their intervals.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from rff_core.audit.verdict import behaviour_verdict
@@ -50,6 +50,8 @@ class BehaviourRuns:
     """(seed, model label) → ``eval`` stage; the label ``original`` is the base agent."""
     forget_tasks: dict[int, int]
     """seed → the task forgotten under that seed."""
+    unlearnings: dict[tuple[int, str], StageRecord] = field(default_factory=dict)
+    """(seed, variant label) → ``unlearn`` stage (its ``result.json`` holds the Fisher summary)."""
 
 
 def behaviour_runs(ctx: ExperimentContext, variants: Sequence[Variant], *, task: int | None = None) -> BehaviourRuns:
@@ -65,6 +67,7 @@ def behaviour_runs(ctx: ExperimentContext, variants: Sequence[Variant], *, task:
     rows: list[dict[str, Any]] = []
     evaluations: dict[tuple[int, str], StageRecord] = {}
     forget_tasks: dict[int, int] = {}
+    unlearnings: dict[tuple[int, str], StageRecord] = {}
     for seed in ctx.profile.seeds:
         base = ctx.base_agent(split.train, seed)
         forget_task = choose_forget_task(split.train, seed) if task is None else int(task)
@@ -75,7 +78,7 @@ def behaviour_runs(ctx: ExperimentContext, variants: Sequence[Variant], *, task:
         retain_tasks = sorted(set(before.per_task) - {forget_task})
         targets = [("original", base, before_record)]
         for v in variants:
-            record = ctx.unlearning(base, split.train, forget_ids, v, seed)
+            record = unlearnings[(seed, v.label)] = ctx.unlearning(base, split.train, forget_ids, v, seed)
             targets.append((v.label, record, ctx.evaluation(record, return_range, record.path.name)))
         for label, record, ev in targets:
             evaluations[(seed, label)] = ev
@@ -109,4 +112,4 @@ def behaviour_runs(ctx: ExperimentContext, variants: Sequence[Variant], *, task:
                 "verdict_detail": verdict.to_dict(),
                 "stages": {"model": record.name, "eval": ev.name},
             })
-    return BehaviourRuns(rows=rows, evaluations=evaluations, forget_tasks=forget_tasks)
+    return BehaviourRuns(rows=rows, evaluations=evaluations, forget_tasks=forget_tasks, unlearnings=unlearnings)

@@ -178,7 +178,9 @@ def test_behaviour_resumes_and_figures_reuse_its_stages(behaviour_dir: Path, mon
     ctx = _ctx(behaviour_dir, "cheetah-dir")
     report = run_figures(ctx, ("rff",), task=1)
     assert ctx.runner.computed == []
-    assert [p.name for p in report.extra_paths] == ["cheetah-dir-s0-all.png", "cheetah-dir-s0-rff.png"]
+    # the visitation densities, and beside them the service's evidence figures of the run: returns, RFF's weights
+    assert [p.name for p in report.extra_paths] == ["cheetah-dir-s0-all.png", "cheetah-dir-s0-rff.png",
+                                                    "cheetah-dir-s0-rff-returns.png", "cheetah-dir-s0-rff-fisher.png"]
     for path in report.extra_paths:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -165,3 +165,41 @@ def test_the_before_evaluation_reuses_an_earlier_one_of_the_same_weights_only_wh
     for stale in ({**after, "episodes": 3}, {**after, "seed": 7}, {k: v for k, v in after.items() if k != "seed"},
                   {**after, "episode_returns": []}, None):
         assert not _reusable(stale, dataset, 2, 100)
+
+
+def test_a_request_forgetting_a_whole_task_records_the_visitation_and_gets_every_evidence_plot(
+        tmp_path: Path) -> None:
+    from rff_core.evidence_plots import PLOT_NAMES, job_figures, render_pngs
+    from rff_core.jobs import _forgotten_tasks
+
+    rng = np.random.default_rng(5)
+    episodes = []
+    for k in range(12):  # Cheetah-Dir's shapes (20 / 6), tasks 0 and 1 alternating; the last two held out
+        length = 12
+        obs = rng.normal(size=(length + 1, 20)).astype(np.float32)
+        timeouts = np.zeros(length, dtype=bool)
+        timeouts[-1] = True
+        episodes.append(Episode(observations=obs[:-1], actions=rng.uniform(-1, 1, (length, 6)).astype(np.float32),
+                                rewards=rng.normal(k % 2, 1.0, length).astype(np.float32), next_observations=obs[1:],
+                                terminals=np.zeros(length, dtype=bool), timeouts=timeouts, id=f"dir-{k}",
+                                task=k % 2))
+    dataset = TrajectoryDataset.from_episodes("dirs", "rff/CheetahDir-v0", episodes)
+    data_dir = dataset.save(tmp_path / "data")
+    trained = train_job(TrainJobSpec(dataset_dir=data_dir, out_dir=tmp_path / "run", steps=3, device="cpu",
+                                     holdout=2 / 12, holdout_strategy="tail",
+                                     agent_overrides={**TINY_AGENT, "eval_candidates": 2}, threads=1))
+    train_ids = dataset.without(trained.holdout_ids)
+    task_one = tuple(i.id for i in train_ids.infos if i.task == 1)
+    assert _forgotten_tasks(train_ids, task_one) == (1,)
+    assert _forgotten_tasks(train_ids, task_one[:-1]) == ()  # part of a task is not behaviour-level
+    out = unlearn_job(UnlearnJobSpec(
+        checkpoint_dir=trained.checkpoint_dir, dataset_dir=data_dir, forget_ids=task_one,
+        holdout_ids=trained.holdout_ids, method="rff", method_config=TINY_RFF, out_dir=tmp_path / "u", device="cpu",
+        audit_overrides={**TINY_AUDIT, "trajauditor": False}, eval_episodes=1))
+    assert out.forget_tasks == (1,) and out.visitation is not None and set(out.visitation) == {"before", "after"}
+    assert all(e.positions for r in out.visitation.values() for e in r.episodes)
+    after = {e["subject"]: e["metrics"] for e in out.evaluations}["after"]
+    assert after["episode_tasks"] == [0, 1] and len(after["episode_returns"]) == 2
+    assert "weights_histogram" in out.result["fisher_summary"]
+    pngs = render_pngs(job_figures(out))
+    assert tuple(pngs) == PLOT_NAMES and all(p[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs.values())

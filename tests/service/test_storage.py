@@ -107,6 +107,42 @@ def test_reads_verify_the_digest(store: ArtifactStore, tmp_path: Path) -> None:
     assert list(dest.iterdir()) == []  # no file, not even a partial one
 
 
+def _png(size: tuple[int, int] = (12, 8)) -> bytes:
+    import io
+
+    from PIL import Image
+
+    out = io.BytesIO()
+    Image.new("RGB", size, (200, 30, 30)).save(out, format="PNG")
+    return out.getvalue()
+
+
+def test_pngs_are_admitted_only_when_they_are_whole_pngs(store: ArtifactStore) -> None:
+    png = _png()
+    digest = store.put_png(png)
+    assert digest == hashlib.sha256(png).hexdigest() and store.read_png(digest) == png
+    crc_broken = bytearray(png)
+    crc_broken[29] ^= 0xFF  # the IHDR chunk's CRC
+    posing = {
+        "a GIF": b"GIF89a" + b"\x00" * 64,
+        "the signature and then anything": png[:8] + b"<script>alert(1)</script>" * 4,
+        "a PNG cut short": png[:-12],
+        "a PNG with something appended": png + b"PK\x03\x04 a zip after the image",
+        "a PNG with a bad CRC": bytes(crc_broken),
+        "an empty file": b"",
+    }
+    for what, data in posing.items():
+        with pytest.raises(ArtifactError, match="not a PNG"):
+            store.put_png(data)
+        assert not store.exists(hashlib.sha256(data).hexdigest()), what
+    assert [d for d, _ in store.blobs()] == [digest]  # nothing but the real image went in
+    assert list(store.scratch.iterdir()) == []
+    # a blob that is not a PNG (put as bytes) is never read out as one
+    other = store.put_bytes(posing["the signature and then anything"])
+    with pytest.raises(ArtifactError, match="not a PNG"):
+        store.read_png(other)
+
+
 def test_bundles_round_trip_into_local_scratch(store: ArtifactStore, tmp_path: Path) -> None:
     src = tmp_path / "bundle-src"
     src.mkdir()
