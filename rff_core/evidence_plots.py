@@ -266,7 +266,8 @@ def membership_figure(evidence: MembershipEvidence, *, title: str = "") -> Figur
                        capsize=4, label=f"{name}: AUC {test.auc:.2f} [{test.low:.2f}, {test.high:.2f}]")
     right.set_yticks(range(len(rows)), [r[0] for r in rows], fontsize=8)
     right.set_ylim(-0.7, len(rows) - 0.3 + 0.9)
-    right.set_xlim(min(0.0, min(t.low for _, t, _ in rows) - 0.05), max(1.0, max(t.high for _, t, _ in rows) + 0.05))
+    right.set_xlim(0.0, 1.0)  # an AUC's range; a normal-approximation bound beyond it is cut at the edge (the
+    # legend keeps its number)
     right.set_xlabel(f"AUC vs held-out, {level:.0%} TOST interval")
     right.set_ylabel("set scored")
     right.set_title(f"Verdict: {evidence.verdict}" if evidence.verdict else "AUC against held-out (no verdict)",
