@@ -54,13 +54,15 @@ def _membership_report(shift: float, groups: tuple[str, ...] = ("forget", "holdo
     return {"rows": rows}
 
 
+def _policy_report() -> dict[str, Any]:
+    return {g: [{"score": float(v)} for v in RNG.normal(size=8)] for g in ("forget", "members", "holdout")}
+
+
 def _audits() -> list[dict[str, Any]]:
     return [{"auditor": "membership", "subject": "before", "report": _membership_report(1.5)},
             {"auditor": "membership", "subject": "after", "report": _membership_report(0.0)},
-            {"auditor": "policy_membership", "subject": "before",
-             "report": {g: [{"score": float(v)} for v in RNG.normal(size=8)] for g in ("forget", "members", "holdout")}},
-            {"auditor": "policy_membership", "subject": "after",
-             "report": {g: [{"score": float(v)} for v in RNG.normal(size=8)] for g in ("forget", "members", "holdout")}}]
+            {"auditor": "policy_membership", "subject": "before", "report": _policy_report()},
+            {"auditor": "policy_membership", "subject": "after", "report": _policy_report()}]
 
 
 VERDICT = {"membership": {"label": "forgotten (indistinguishable from never seen)",
