@@ -14,7 +14,7 @@ knows about databases or queues; the worker turns the outputs into rows.
 * the retained dataset ``D ∖ F`` is written in the native format for the new dataset version;
 * audits (``spec.audit``) judge the agent *before* and *after*: the policy-only membership audit (D_f against
   the held-out trajectories, calibrated on a D_r sample) and, when ``audit_overrides["trajauditor"]`` is true,
-  TrajAuditor with shadows fine-tuned on D_r (cached under ``audit_overrides["shadow_dir"]`` if given);
+  TrajAuditor with its shadows (below);
 * with ``audit_overrides["membership"]`` true, the calibrated membership audit (``rff_core.audit.membership``):
   K reference agents trained from scratch on random halves of the whole dataset version (training and held-out
   trajectories; loaded from ``audit_overrides["reference_dir"]`` when a set covering the data is there, else
@@ -26,6 +26,20 @@ knows about databases or queues; the worker turns the outputs into rows.
   mean); the agent *before* is not rolled out again when ``spec.evaluation_before`` is that same computation (an
   earlier job's evaluation of the same weights: the previous request's "after"). The utility gate on their
   per-episode (normalised where defined) returns is ``result["verdict"]["utility"]``.
+
+TrajAuditor's shadows (``audit_overrides["trajauditor_shadow_data"]``):
+
+* ``"retain"`` (the reference protocol, anchors §2.5; the default here and in experiments): copies of the agent
+  before, fine-tuned on D_r = D_train ∖ D_f — they depend on D_f, so every request trains its own (cached under
+  ``audit_overrides["shadow_dir"]`` if given);
+* ``"version"`` (the service's default, ``RFF_AUDIT_SHADOW_DATA``): fine-tuned on the version's whole training
+  data D_train, which does not depend on D_f, so they are built once per model version beside its reference set
+  (:attr:`TrainJobSpec.shadows`, :attr:`ReferenceJobSpec.shadows`; stored in the same directory) and a request
+  only scores. Departure: D_f's ``shadow_steps`` extra updates are in the shadows' data, so the shadows are, if
+  anything, more familiar with D_f than the reference's, and an unlearned model's D_f values are likelier to fall
+  outside their lists (TrajAuditor reads that as "unlearned"). TrajAuditor is the paper's metric, reported
+  beside the calibrated membership audit, which alone decides the verdict; each TrajAuditor report's
+  ``shadows`` entry names the data they were fine-tuned on and whether this job built them.
 
 Audit reports name trajectories; ``spec.redact`` (e.g. a keyed hash) maps every trajectory ID appearing in the
 returned JSON, so a caller that must not keep raw IDs (the audit log) never receives them.
@@ -95,6 +109,7 @@ DEFAULT_AUDIT: dict[str, Any] = {
     "utility_share": 0.9,
     "trajauditor_noisy_evals": None,
     "trajauditor_pairing": "original_critic",
+    "trajauditor_shadow_data": "retain",
 }
 """Audit options of :class:`UnlearnJobSpec` (``audit_overrides`` replaces any of them)."""
 
@@ -223,6 +238,10 @@ class TrainJobSpec:
     """When given, build the membership audit's reference set for the new model version (``ReferenceConfig``
     fields, e.g. ``{"count": 8, "steps": 1000}``) on the whole dataset, under ``out_dir/references``; unlearning
     jobs reuse it through ``audit_overrides["reference_dir"]``."""
+    shadows: Mapping[str, Any] | None = None
+    """With ``references``: also fine-tune TrajAuditor's shadows on the version's training data (``ShadowConfig``
+    fields, e.g. ``{"count": 2, "steps": 250}``) and save them in the reference set's directory, for unlearning
+    jobs with ``trajauditor_shadow_data="version"`` (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -251,10 +270,11 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
                                   "evaluating": 2 if spec.eval_episodes else 0})
     report("loading")
     reference_config = None
+    shadow_config = _version_shadow_config(spec.shadows)  # validates before any work
     if spec.references is not None:
         from rff_core.audit.membership import reference_config as make_reference_config
 
-        reference_config = make_reference_config(**dict(spec.references))  # validates before any work
+        reference_config = make_reference_config(**dict(spec.references))
     dataset = TrajectoryDataset.load(spec.dataset_dir)
     split = dataset.split_holdout(spec.holdout, spec.holdout_seed, strategy=spec.holdout_strategy)
     overrides = tuple(sorted(dict(spec.agent_overrides).items()))
@@ -279,9 +299,11 @@ def train_job(spec: TrainJobSpec, progress: ProgressFn | None = None) -> TrainJo
         began = time.perf_counter()
         reference_dir = ReferenceSet.build(
             agent, dataset, reference_config,
-            progress=lambda k, step: report("references", (k * reference_config.steps + step) / total,
+            progress=lambda k, step: report("references", 0.9 * (k * reference_config.steps + step) / total,
                                             f"reference {k + 1}/{reference_config.count}"),
         ).save(run_dir / REFERENCE_DIR, overwrite=True)
+        if shadow_config is not None:
+            _save_version_shadows(agent, split.train, shadow_config, reference_dir, report)
         reference_seconds = time.perf_counter() - began
     evaluation = None
     if spec.eval_episodes > 0 and _suite_name(dataset) is not None:
@@ -309,6 +331,10 @@ class ReferenceJobSpec:
     """``ReferenceConfig`` fields, e.g. ``{"count": 8, "steps": 1000}`` (as :attr:`TrainJobSpec.references`)."""
     device: str = "auto"
     threads: int = 0
+    shadows: Mapping[str, Any] | None = None
+    """TrajAuditor's version shadows to add to the set (as :attr:`TrainJobSpec.shadows`), fine-tuned on the
+    dataset without ``holdout_ids`` (the version's training data)."""
+    holdout_ids: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -332,6 +358,7 @@ def reference_set_job(spec: ReferenceJobSpec, progress: ProgressFn | None = None
     _threads(spec.threads)
     start = time.perf_counter()
     config = make_reference_config(**dict(spec.references))  # validates before any work
+    shadow_config = _version_shadow_config(spec.shadows)
     report = _Progress(progress, {"loading": 1, "references": 99})
     report("loading")
     dataset = TrajectoryDataset.load(spec.dataset_dir)
@@ -340,16 +367,46 @@ def reference_set_job(spec: ReferenceJobSpec, progress: ProgressFn | None = None
 
     def step(k: int, done: int) -> None:
         if done % max(1, config.steps // 20) == 0:
-            report("references", (k * config.steps + done) / total, f"reference {k + 1}/{config.count}")
+            report("references", 0.9 * (k * config.steps + done) / total, f"reference {k + 1}/{config.count}")
 
     report("references", 0.0, f"reference 1/{config.count}")
     references = ReferenceSet.build(agent, dataset, config, progress=step)
     path = references.save(Path(spec.out_dir) / REFERENCE_DIR, overwrite=True)
+    if shadow_config is not None:
+        holdout = tuple(i for i in spec.holdout_ids if i in dataset)
+        _save_version_shadows(agent, dataset.without(holdout) if holdout else dataset, shadow_config, path, report)
     report("references", 1.0, "done")
     return ReferenceJobOutput(reference_dir=path, fingerprint=references.fingerprint, count=config.count,
                               steps=config.steps, population_size=len(references.population),
                               train_seconds=references.train_seconds, score_seconds=references.score_seconds,
                               wall_time_s=time.perf_counter() - start)
+
+
+def _version_shadow_config(fields: Mapping[str, Any] | None) -> Any:
+    """The ``ShadowConfig`` of a version's shadows (None: none to build); raises ValueError on a bad field."""
+    if fields is None:
+        return None
+    from rff_core.audit import ShadowConfig
+
+    try:
+        return ShadowConfig(**dict(fields))
+    except TypeError as exc:
+        raise ValueError(f"bad shadow config {dict(fields)}: {exc}") from None
+
+
+def _save_version_shadows(agent: Any, train_data: TrajectoryDataset, config: Any, directory: Path,
+                          report: _Progress) -> None:
+    """Fine-tune the version's TrajAuditor shadows on its training data and add them to its reference set."""
+    from rff_core.audit import ShadowSet
+
+    total = config.count * config.steps
+
+    def step(j: int, done: int) -> None:
+        if done % max(1, config.steps // 10) == 0:
+            report("references", 0.9 + 0.1 * (j * config.steps + done) / max(1, total),
+                   f"shadow {j + 1}/{config.count}")
+
+    ShadowSet.train(agent, train_data, config, progress=step).save_into(directory)
 
 
 # -------------------------------------------------------------------------------------------------- unlearning
@@ -501,15 +558,49 @@ def _trajauditor_config(options: Mapping[str, Any]) -> TrajAuditorConfig:
     """TrajAuditorConfig of the audit options (raises ValueError on a bad value, so a job can refuse it up front)."""
     from rff_core.audit import ShadowConfig, TrajAuditorConfig
 
+    if options["trajauditor_shadow_data"] not in _SHADOW_DATA:
+        raise ValueError(f"trajauditor_shadow_data must be one of {', '.join(_SHADOW_DATA)}, "
+                         f"got {options['trajauditor_shadow_data']!r}")
     shadow_config = ShadowConfig(count=int(options["shadow_count"]), steps=int(options["shadow_steps"]))
     evals = options["trajauditor_noisy_evals"] or math.ceil(20 / shadow_config.count)
     return TrajAuditorConfig(shadows=shadow_config, noisy_evals=int(evals), pairing=options["trajauditor_pairing"])
 
 
-def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, retain: TrajectoryDataset,
-            holdout: TrajectoryDataset, options: Mapping[str, Any], device: torch.device,
+_SHADOW_DATA = ("retain", "version")
+
+
+def _shadows(agent_before: Any, trained: TrajectoryDataset, retain: TrajectoryDataset, config: Any,
+             options: Mapping[str, Any], device: torch.device) -> tuple[Any, dict[str, Any]]:
+    """TrajAuditor's shadows for this audit and how they were had (see the module docstring)."""
+    from rff_core.audit import ShadowMismatchError, ShadowSet
+
+    start = time.perf_counter()
+    if options["trajauditor_shadow_data"] == "version":
+        stored = options.get("reference_dir")
+        note = None
+        if stored and ShadowSet.present(stored):
+            try:
+                shadows = ShadowSet.load(stored, device=device)
+                shadows.verify(agent_before, trained, config)
+                return shadows, {"data": "version", "built_in_this_job": False,
+                                 "train_seconds": shadows.train_seconds, "seconds": time.perf_counter() - start}
+            except ShadowMismatchError as exc:  # made for another config or data: build this job's own
+                note = str(exc)
+        shadows = ShadowSet.train(agent_before, trained, config)
+        return shadows, {"data": "version", "built_in_this_job": True, "train_seconds": shadows.train_seconds,
+                         "seconds": time.perf_counter() - start, **({"stored_set_refused": note} if note else {})}
+    if options.get("shadow_dir"):
+        shadows = ShadowSet.load_or_train(Path(options["shadow_dir"]), agent_before, retain, config, device=device)
+    else:
+        shadows = ShadowSet.train(agent_before, retain, config)
+    return shadows, {"data": "retain", "built_in_this_job": True, "train_seconds": shadows.train_seconds,
+                     "seconds": time.perf_counter() - start}
+
+
+def _audits(agent_before: Any, agent_after: Any, trained: TrajectoryDataset, forget: TrajectoryDataset,
+            retain: TrajectoryDataset, holdout: TrajectoryDataset, options: Mapping[str, Any], device: torch.device,
             report: _Progress) -> list[dict[str, Any]]:
-    from rff_core.audit import PolicyMembershipAuditor, ShadowSet, TrajAuditor
+    from rff_core.audit import PolicyMembershipAuditor, TrajAuditor
 
     out: list[dict[str, Any]] = []
     if options["policy_audit"] and holdout.num_trajectories > 0 and retain.num_trajectories > 0:
@@ -521,18 +612,13 @@ def _audits(agent_before: Any, agent_after: Any, forget: TrajectoryDataset, reta
     report("auditing", 0.2, "policy audit done")
     if options["trajauditor"] and retain.num_trajectories > 0:
         traj_config = _trajauditor_config(options)
-        shadow_config = traj_config.shadows
-        if options.get("shadow_dir"):
-            shadows = ShadowSet.load_or_train(Path(options["shadow_dir"]), agent_before, retain, shadow_config,
-                                              device=device)
-        else:
-            shadows = ShadowSet.train(agent_before, retain, shadow_config)
+        shadows, how = _shadows(agent_before, trained, retain, traj_config.shadows, options, device)
         report("auditing", 0.8, "shadows ready")
         traj = TrajAuditor(agent_before, shadows, traj_config)
         for subject, agent in (("before", agent_before), ("after", agent_after)):
-            r = traj.audit(agent, forget, retain)
+            r = traj.audit(agent, forget, retain, shadow_data=trained if how["data"] == "version" else None)
             out.append({"auditor": "trajauditor", "subject": subject, "positive_rate": r.forget_positive_rate,
-                        "auc": None, "report": r.to_dict()})
+                        "auc": None, "report": {**r.to_dict(), "shadows": how}})
     return out
 
 
@@ -597,7 +683,8 @@ def unlearn_job(spec: UnlearnJobSpec, progress: ProgressFn | None = None) -> Unl
         forget_set = trained.subset(forget_trained)
         retain_set = trained.without(forget_trained)
         holdout_set = dataset.subset(tuple(i for i in holdout_ids if i not in set(forget_all)))
-        audits = _audits(agent_before, agent_after, forget_set, retain_set, holdout_set, options, device, report)
+        audits = _audits(agent_before, agent_after, trained, forget_set, retain_set, holdout_set, options, device,
+                         report)
         if options["membership"]:
             if holdout_set.num_trajectories < 2 or retain_set.num_trajectories < 2:
                 verdict = {"membership": {"verdict": "inconclusive", "label": "inconclusive (no audit power)",

@@ -240,6 +240,12 @@ class Settings(BaseSettings):
     audit_trajauditor: bool = True
     """Run TrajAuditor (needs shadows) besides the policy-only audit on every unlearning job."""
 
+    audit_shadow_data: Literal["version", "retain"] = "version"
+    """What TrajAuditor's shadows are fine-tuned on (``RFF_AUDIT_SHADOW_DATA``). ``version``: the model version's
+    training data, built once per version with its reference set (train job, reference follow-up) so a request
+    only scores — a documented departure; ``retain``: D_r of each request, the reference protocol, trained inside
+    every request (rff_core.jobs, "TrajAuditor's shadows")."""
+
     audit_membership: bool = True
     """Run the calibrated membership audit and compute the verdict on every unlearning job; train jobs build the
     version's reference set for it (rff_core.audit.membership, rff_core.audit.verdict)."""

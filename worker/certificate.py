@@ -67,9 +67,11 @@ def auditor_summary(audits: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]
     for a in audits:
         row = {"auditor": a.get("auditor"), "subject": a.get("subject"), "positive_rate": a.get("positive_rate"),
                "auc": a.get("auc")}
-        rule = (a.get("report") or {}).get("decision_rule")
-        if rule is not None:
-            row["decision_rule"] = rule
+        report = a.get("report") or {}
+        if report.get("decision_rule") is not None:
+            row["decision_rule"] = report["decision_rule"]
+        if report.get("shadows") is not None:  # what TrajAuditor's shadows were fine-tuned on, and by whom
+            row["shadows"] = {k: report["shadows"].get(k) for k in ("data", "built_in_this_job")}
         out.append(row)
     return out
 

@@ -348,7 +348,8 @@ def _claim_references(session: Session, settings: Settings, job: Job, owner: str
     _lease_group(session, settings, [job], owner, now, base_version_id=version.id, dataset_version_id=dv.id)
     plan = RunPlan(job_id=job.id, tenant_id=job.tenant_id, kind=REFERENCES, method=job.method,
                    config=dict(job.config or {}), owner=owner, attempt=job.attempts, group=(job.id,),
-                   model_id=job.model_id, dataset_version=dv, base_version=version)  # type: ignore[arg-type]
+                   model_id=job.model_id, dataset_version=dv, base_version=version,  # type: ignore[arg-type]
+                   holdout_ids=tuple(holdout_ids_for_version(session, version)))
     return Claim("run", job.id, "claimed", plan=plan)
 
 

@@ -55,7 +55,7 @@ from worker.claim import RunPlan, job_actor, lock_jobs
 from worker.lease import LeaseLost
 from worker.results import _transaction as result_transaction
 from worker.results import normalise
-from worker.specs import reference_options, unlearn_options
+from worker.specs import reference_options, unlearn_options, version_shadow_options
 
 __all__ = [
     "METHOD",
@@ -95,9 +95,12 @@ def create_reference_job(session: Session, settings: Settings, *, version: Model
                          dataset_version: DatasetVersion, created_by: Job, now: datetime) -> Job | None:
     """The follow-up job for ``version`` (in the caller's transaction), or None when the deployment's membership
     audit is off (no request would use the set)."""
-    options = reference_options(settings)
+    options: dict[str, Any] | None = reference_options(settings)
     if options is None:
         return None
+    shadows = version_shadow_options(settings)
+    if shadows is not None:  # TrajAuditor's shadows of the version, stored in the same bundle
+        options["shadows"] = shadows
     job = Job(tenant_id=version.tenant_id, kind=REFERENCES, model_id=version.model_id, base_version_id=version.id,
               dataset_version_id=dataset_version.id, method=METHOD, config=options, enqueued_at=now, created_at=now)
     session.add(job)

@@ -74,7 +74,7 @@ from worker.results import (
     write_train_results,
     write_unlearn_results,
 )
-from worker.specs import reference_options, train_options, unlearn_options
+from worker.specs import reference_options, train_options, unlearn_options, version_shadow_options
 
 __all__ = ["Outcome", "run_claimed", "run_job"]
 
@@ -286,8 +286,11 @@ def _compute_references(settings: Settings, store: ArtifactStore, plan: RunPlan,
     with ExitStack() as stack:
         checkpoint = stack.enter_context(materialize_model_version(store, plan.base_version))
         data = stack.enter_context(materialize_dataset_version(store, plan.dataset_version))
+        config = dict(plan.config)
+        shadows = config.pop("shadows", None)  # TrajAuditor's version shadows (worker.references)
         spec = ReferenceJobSpec(checkpoint_dir=checkpoint, dataset_dir=data, out_dir=work / "out",
-                                references=dict(plan.config), device=settings.device, threads=settings.worker_threads)
+                                references=config, device=settings.device, threads=settings.worker_threads,
+                                shadows=shadows, holdout_ids=plan.holdout_ids)
         return reference_set_job(spec, progress=recorder)
 
 
@@ -300,5 +303,6 @@ def _compute_train(settings: Settings, store: ArtifactStore, plan: RunPlan, opti
                             device=settings.device, holdout=options.holdout,
                             holdout_strategy=options.holdout_strategy, holdout_seed=options.holdout_seed,
                             agent_overrides=options.agent_overrides, eval_episodes=options.eval_episodes,
-                            threads=settings.worker_threads, references=reference_options(settings))
+                            threads=settings.worker_threads, references=reference_options(settings),
+                            shadows=version_shadow_options(settings))
         return train_job(spec, progress=recorder)

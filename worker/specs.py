@@ -8,9 +8,11 @@
 
 The structured form is recognised by its ``method_config`` key (no method has a field of that name). What a job
 does not say comes from the deployment's settings: ``eval_episodes``, and the audit's ``trajauditor``,
-``shadow_count``, ``shadow_steps``, ``membership``, ``reference_count`` and ``reference_steps`` (``RFF_AUDIT_*``),
-and the utility gate's ``utility_share`` (``RFF_UTILITY_SHARE``), so operators size the per-request evidence in
-one place; train jobs build the reference set those settings describe (:func:`reference_options`).
+``shadow_count``, ``shadow_steps``, ``shadow_data``, ``membership``, ``reference_count`` and ``reference_steps``
+(``RFF_AUDIT_*``), and the utility gate's ``utility_share`` (``RFF_UTILITY_SHARE``), so operators size the
+per-request evidence in one place; train jobs and reference follow-ups build the reference set those settings
+describe (:func:`reference_options`) and, with ``shadow_data=version``, TrajAuditor's shadows beside it
+(:func:`version_shadow_options`).
 
 ``train`` jobs: ``{"steps": 1000, "seed": 0, "holdout": 0.1, "holdout_strategy": "stratified", "holdout_seed": 0,
 "agent_overrides": {...}, "eval_episodes": 0}``,
@@ -28,8 +30,8 @@ from typing import Any
 from rff_core.data.dataset import HOLDOUT_STRATEGIES
 from service.settings import Settings
 
-__all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "reference_options", "train_options",
-           "unlearn_options"]
+__all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "reference_options", "train_options", "unlearn_options",
+           "version_shadow_options"]
 
 _UNLEARN_KEYS = ("method_config", "seed", "audit", "audit_overrides", "eval_episodes")
 _TRAIN_KEYS = ("steps", "seed", "holdout", "holdout_strategy", "holdout_seed", "agent_overrides", "eval_episodes")
@@ -81,7 +83,8 @@ def _check_keys(config: Mapping[str, Any], valid: tuple[str, ...], kind: str) ->
 
 def _audit_defaults(settings: Settings) -> dict[str, Any]:
     return {"trajauditor": settings.audit_trajauditor, "shadow_count": settings.audit_shadow_count,
-            "shadow_steps": settings.audit_shadow_steps, "membership": settings.audit_membership,
+            "shadow_steps": settings.audit_shadow_steps, "trajauditor_shadow_data": settings.audit_shadow_data,
+            "membership": settings.audit_membership,
             "reference_count": settings.audit_reference_count, "reference_steps": settings.audit_reference_steps,
             "utility_share": settings.utility_share}
 
@@ -91,6 +94,14 @@ def reference_options(settings: Settings) -> dict[str, int] | None:
     if not settings.audit_membership:
         return None
     return {"count": settings.audit_reference_count, "steps": settings.audit_reference_steps}
+
+
+def version_shadow_options(settings: Settings) -> dict[str, int] | None:
+    """TrajAuditor's shadows built with a version's reference set (None: each request trains its own — TrajAuditor
+    off, shadows on each request's D_r, or no reference set to store them with)."""
+    if not (settings.audit_trajauditor and settings.audit_shadow_data == "version" and settings.audit_membership):
+        return None
+    return {"count": settings.audit_shadow_count, "steps": settings.audit_shadow_steps}
 
 
 def unlearn_options(config: Mapping[str, Any] | None, settings: Settings) -> UnlearnOptions:

@@ -39,6 +39,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -220,6 +221,25 @@ class ShadowSet:
         }
         return save_agent_set(path, self.agents, names, _MANIFEST, json.dumps(manifest, indent=2, sort_keys=True),
                               overwrite=overwrite, extra={"shadow_set_source": self.source_fingerprint})
+
+    def save_into(self, directory: str | os.PathLike[str]) -> Path:
+        """Add the set's files (``shadowset.json``, ``shadow_XX/``) to an existing ``directory`` — a model version's
+        reference-set directory, so that one artifact bundle carries both (:meth:`load` reads it back from there).
+        Written under a temporary sibling first, so a crash leaves no half-written shadow in ``directory``."""
+        target = Path(directory)
+        staged = self.save(target.parent / f".{target.name}.shadows", overwrite=True)
+        for entry in sorted(staged.iterdir(), key=lambda e: e.name == _MANIFEST):  # the manifest last
+            dest = target / entry.name
+            if dest.is_dir():
+                shutil.rmtree(dest)
+            entry.replace(dest)
+        staged.rmdir()
+        return target
+
+    @staticmethod
+    def present(directory: str | os.PathLike[str]) -> bool:
+        """Whether ``directory`` holds a saved set (its manifest)."""
+        return (Path(directory) / _MANIFEST).is_file()
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], *, device: str | torch.device | None = "auto") -> ShadowSet:

@@ -387,18 +387,21 @@ class TrajAuditor:
             )
         return tuple(verdicts)
 
-    def audit(self, target: DiffusionQL, forget: TrajectoryDataset, retain: TrajectoryDataset) -> TrajAuditReport:
+    def audit(self, target: DiffusionQL, forget: TrajectoryDataset, retain: TrajectoryDataset, *,
+              shadow_data: TrajectoryDataset | None = None) -> TrajAuditReport:
         """Positive rates of ``target`` on D_f and on the retain sample, with the reference's pairings.
 
-        ``retain`` must be the D_r the shadows were fine-tuned on (checked by fingerprint); D_f must be
-        disjoint from it.
+        ``shadow_data`` must be the data the shadows were fine-tuned on (checked by fingerprint): by default
+        ``retain``, the D_r of the reference protocol; a model version's whole training data D_f ∪ D_r for shadows
+        built once per version (``rff_core.jobs``, "TrajAuditor's shadows"). D_f must be disjoint from ``retain``.
         """
         if agent_fingerprint(self.original) != self._original_fingerprint:
             raise ShadowMismatchError("the original agent changed since the auditor was built; build a new one")
-        if retain.fingerprint() != self.shadows.dataset_fingerprint:
+        tuned_on = retain if shadow_data is None else shadow_data
+        if tuned_on.fingerprint() != self.shadows.dataset_fingerprint:
             raise ShadowMismatchError(
-                f"retain dataset {retain.name!r} is not the one the shadows were fine-tuned on "
-                f"(fingerprint {retain.fingerprint()[:12]}… vs {self.shadows.dataset_fingerprint[:12]}…)"
+                f"dataset {tuned_on.name!r} is not the one the shadows were fine-tuned on "
+                f"(fingerprint {tuned_on.fingerprint()[:12]}… vs {self.shadows.dataset_fingerprint[:12]}…)"
             )
         overlap = sorted(set(forget.ids) & set(retain.ids))
         if overlap:

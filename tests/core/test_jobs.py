@@ -137,6 +137,61 @@ def test_reference_set_job_builds_the_set_a_later_unlearn_job_only_loads(trained
                                            references={"count": 2, "steps": 2}, device="cpu"))
 
 
+def _trajauditor_shadows(out) -> list[dict]:
+    return [a["report"]["shadows"] for a in out.audits if a["auditor"] == "trajauditor"]
+
+
+def test_version_shadows_are_built_with_the_reference_set_and_a_request_only_loads_them(trained,
+                                                                                       tmp_path: Path) -> None:
+    from rff_core.audit import ShadowSet
+
+    data_dir, checkpoint, holdout = trained
+    train_data = TrajectoryDataset.load(data_dir).without(holdout)
+    built = reference_set_job(ReferenceJobSpec(
+        checkpoint_dir=checkpoint, dataset_dir=data_dir, out_dir=tmp_path / "r", references={"count": 4, "steps": 2},
+        device="cpu", shadows={"count": 1, "steps": 2}, holdout_ids=holdout))
+    stored = ShadowSet.load(built.reference_dir, device="cpu")
+    # fine-tuned on the version's training data (never on held-out trajectories), from the version's own agent
+    stored.verify(load_agent(checkpoint, device="cpu")[0], train_data)
+    assert (built.reference_dir / "referenceset.json").is_file() and len(stored.agents) == 1
+
+    def request(out: str, **audit: object):
+        return unlearn_job(UnlearnJobSpec(
+            checkpoint_dir=checkpoint, dataset_dir=data_dir, forget_ids=("driver-2",), holdout_ids=holdout,
+            method="rff", method_config=TINY_RFF, out_dir=tmp_path / out, device="cpu",
+            audit_overrides={**TINY_AUDIT, "reference_dir": str(built.reference_dir), **audit}))
+
+    loaded = _trajauditor_shadows(request("u1", trajauditor_shadow_data="version"))
+    assert [s["data"] for s in loaded] == ["version", "version"] and not any(s["built_in_this_job"] for s in loaded)
+    # a stored set made for another budget is not used: this job fine-tunes its own, and says why
+    refused = _trajauditor_shadows(request("u2", trajauditor_shadow_data="version", shadow_steps=3))[0]
+    assert refused["built_in_this_job"] is True and "shadow config" in refused["stored_set_refused"]
+    # the reference protocol: shadows on this request's D_r, whatever is stored
+    retain = _trajauditor_shadows(request("u3", trajauditor_shadow_data="retain"))[0]
+    assert retain["data"] == "retain" and retain["built_in_this_job"] is True
+    with pytest.raises(ValueError, match="trajauditor_shadow_data must be one of"):
+        request("u4", trajauditor_shadow_data="everything")
+    assert not (tmp_path / "u4").exists()
+
+
+def test_a_train_job_adds_version_shadows_to_the_set_it_builds(tmp_path: Path) -> None:
+    from rff_core.audit import ShadowSet
+
+    data_dir = _dataset().save(tmp_path / "data")
+    out = train_job(TrainJobSpec(dataset_dir=data_dir, out_dir=tmp_path / "run", steps=2, seed=0, device="cpu",
+                                 holdout=0.2, holdout_strategy="tail", agent_overrides=TINY_AGENT,
+                                 references={"count": 4, "steps": 1}, shadows={"count": 2, "steps": 1}))
+    assert out.reference_dir is not None
+    shadows = ShadowSet.load(out.reference_dir, device="cpu")
+    shadows.verify(load_agent(out.checkpoint_dir, device="cpu")[0],
+                   TrajectoryDataset.load(data_dir).without(out.holdout_ids))
+    assert len(shadows.agents) == 2
+    with pytest.raises(ValueError, match="bad shadow config"):
+        train_job(TrainJobSpec(dataset_dir=data_dir, out_dir=tmp_path / "bad", steps=2, device="cpu",
+                               agent_overrides=TINY_AGENT, references={"count": 4, "steps": 1},
+                               shadows={"count": 2, "epochs": 1}))
+
+
 def test_the_before_evaluation_reuses_an_earlier_one_of_the_same_weights_only_when_it_is_the_same(
         trained, tmp_path: Path) -> None:
     data_dir, checkpoint, holdout = trained

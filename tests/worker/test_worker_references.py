@@ -32,7 +32,7 @@ from worker_harness import (
 from service.api.common import job_out
 from service.db import session_scope
 from service.lineage import materialize_dataset_version, materialize_model_version, referenced_blobs
-from service.models import AuditEvent, DatasetVersion, Evaluation, Job, JobStatus, ModelVersion, utcnow
+from service.models import AuditEvent, AuditorReport, DatasetVersion, Evaluation, Job, JobStatus, ModelVersion, utcnow
 from service.queue import enqueue_job
 from service.storage import ArtifactStore
 from worker.claim import claim_job
@@ -68,6 +68,13 @@ def _add_follow_up(settings, version_id: str) -> str:  # type: ignore[no-untyped
         return job.id
 
 
+def _shadows_used(settings, job_id: str) -> list[dict]:  # type: ignore[no-untyped-def]
+    """How the job's TrajAuditor reports had their shadows (one entry per subject)."""
+    with session_scope(settings) as s:
+        return [r["shadows"] for r in s.execute(select(AuditorReport.report).where(
+            AuditorReport.job_id == job_id, AuditorReport.auditor == "trajauditor")).scalars()]
+
+
 def test_the_follow_up_builds_the_new_versions_set_and_the_next_request_only_scores(pg_settings,
                                                                                       tmp_path: Path) -> None:
     settings = worker_settings(pg_settings)
@@ -83,7 +90,8 @@ def test_the_follow_up_builds_the_new_versions_set_and_the_next_request_only_sco
         train = wait_finished(settings, train_id, worker, timeout=120)
         assert train.status == "succeeded", (train.error, worker.log_tail())
         v1 = train.output_version_id
-        assert _version(settings, v1).reference_bundle  # the train job built version 1's set itself
+        # the train job built version 1's set itself, TrajAuditor's shadows (RFF_AUDIT_SHADOW_DATA=version) with it
+        assert {"referenceset.json", "shadowset.json"} <= set(_version(settings, v1).reference_bundle or {})
         assert _follow_ups(settings, v1) == []
 
         # --- the first request: scores against version 1's set; its result enqueues version 2's follow-up
@@ -93,13 +101,16 @@ def test_the_follow_up_builds_the_new_versions_set_and_the_next_request_only_sco
         assert first.status == "succeeded", (first.error, worker.log_tail())
         v2 = first.output_version_id
         assert first.result["verdict"]["reference_set"]["built_in_this_job"] is False
+        assert _shadows_used(settings, first_id) and all(
+            s["data"] == "version" and s["built_in_this_job"] is False for s in _shadows_used(settings, first_id))
         [follow_up] = _follow_ups(settings, v2)
         assert first.result["reference_job_id"] == follow_up.id
         assert follow_up.method == METHOD and follow_up.dataset_version_id == _version(settings, v2).dataset_version_id
         follow_up = wait_finished(settings, follow_up.id, worker, timeout=120)  # sent by the worker, no test help
         assert follow_up.status == "succeeded", (follow_up.error, worker.log_tail())
         stored = _version(settings, v2).reference_bundle
-        assert stored and "referenceset.json" in stored and set(stored.values()) <= store_blobs(settings)
+        assert stored and {"referenceset.json", "shadowset.json"} <= set(stored)
+        assert set(stored.values()) <= store_blobs(settings)
         # visible in the API like any job, with its phases and what it built
         view = job_out(follow_up)
         assert view.kind == "references" and view.output_version_id == v2 and view.progress == 1.0
@@ -119,6 +130,7 @@ def test_the_follow_up_builds_the_new_versions_set_and_the_next_request_only_sco
         assert second.base_version_id == v2
         reference_set = second.result["verdict"]["reference_set"]
         assert reference_set["built_in_this_job"] is False and reference_set["fingerprint"] == fingerprint
+        assert [s["built_in_this_job"] for s in _shadows_used(settings, second_id)] == [False, False]
         with session_scope(settings) as s:
             evaluations = {(e.job_id, e.subject): e.metrics for e in s.execute(select(Evaluation)).scalars()}
         before, earlier_after = evaluations[(second_id, "before")], evaluations[(first_id, "after")]
