@@ -111,6 +111,9 @@ def test_checkpoints_consistency_and_inclusion_proofs(env) -> None:  # type: ign
                       headers=other.headers("auditor")).status_code == 404
     too_small = client.get(f"/v1/audit-events/{seq}/inclusion-proof", params={"tree_size": seq - 1}, headers=h)
     assert too_small.status_code == 400
+    for absent in (0, -1, 2**63, 21415795141723037624172544):  # past BIGINT: a 404, not a database error
+        gone = client.get(f"/v1/audit-events/{absent}/inclusion-proof", headers=h)
+        assert gone.status_code == 404 and gone.json()["type"].endswith("/not-found")
 
 
 def test_the_tree_is_append_only_and_rebuilt_after_an_upgrade(sqlite_settings) -> None:  # type: ignore[no-untyped-def]

@@ -107,8 +107,9 @@ def inclusion(seq: int, principal: Auditor, session: SessionDep, state: StateDep
                                                       description="The tree to prove it in (default: the current "
                                                                   "one).")] = None) -> InclusionProofOut:
     current = _current_size(state.settings, session)
-    event = session.execute(select(AuditEvent).where(AuditEvent.seq == seq,
-                                                     AuditEvent.tenant_id == principal.tenant_id)).scalar_one_or_none()
+    # seq is a BIGINT: a number past its range names no event (and must not reach the database as one)
+    event = None if not 1 <= seq < 2**63 else session.execute(select(AuditEvent).where(
+        AuditEvent.seq == seq, AuditEvent.tenant_id == principal.tenant_id)).scalar_one_or_none()
     if event is None:
         raise ProblemError(404, "not-found", f"No audit event with seq {seq} exists.", resource="audit event",
                            id=str(seq))
