@@ -291,6 +291,14 @@ class Settings(BaseSettings):
     webhook_dispatch_interval_s: float = Field(default=2.0, gt=0)
     """How often beat sends the dispatcher (``rff.deliver_webhooks``), which sends every delivery that is due."""
 
+    dashboard_session_s: int = Field(default=8 * 3600, ge=60)
+    """How long a dashboard sign-in lasts (seconds): the session cookie's signed timestamp older than this is
+    refused and the browser is sent back to the sign-in page (service.dashboard.session)."""
+
+    dashboard_poll_s: float = Field(default=2.0, ge=0.2)
+    """How often an open request page asks for its jobs' state (with ``If-None-Match``: an unchanged answer is a
+    304 with no body). benchmarks/dashboard_load.py measures the API CPU one open page costs at this rate."""
+
     @model_validator(mode="after")
     def _refuse_placeholders(self) -> Settings:
         if self.env == "production" and (PLACEHOLDER_SECRET in self.secret_key or len(self.secret_key) < 32):

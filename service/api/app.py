@@ -59,6 +59,7 @@ from service.api.schemas import STORABLE_PATTERN
 from service.api.url_text import UrlTextMiddleware
 from service.audit_chainer import AuditChainer
 from service.batching import BatchRunner
+from service.dashboard import install as install_dashboard
 from service.db import dispose_engines
 from service.ledger.keys import log_signer
 from service.metrics import Metrics, MetricsMiddleware
@@ -287,9 +288,10 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
 
     for router in _ROUTERS:
         app.include_router(router)
+    install_dashboard(app, settings)
 
     # Added inner to outer: metrics sees every answer, the 413s of the body limit and the 304s included.
-    app.add_middleware(ConditionalGetMiddleware, prefix="/v1/")
+    app.add_middleware(ConditionalGetMiddleware, prefixes=("/v1/", "/dashboard/api/"))
     app.add_middleware(UrlTextMiddleware, routes=_api_routes())
     app.add_middleware(BodyLimitMiddleware, default_limit=settings.max_request_bytes,
                        upload_limit=settings.max_upload_bytes + MULTIPART_OVERHEAD, upload_routes=UPLOAD_ROUTES)

@@ -47,14 +47,15 @@ def matches(if_none_match: list[bytes], etag: bytes) -> bool:
 
 
 class ConditionalGetMiddleware:
-    """Pure ASGI middleware: ETags on the 200 answers of GET requests under ``prefix``, 304 on a match."""
+    """Pure ASGI middleware: ETags on the 200 answers of GET requests under ``prefixes`` (the API, and the JSON
+    the dashboard's request page polls), 304 on a match."""
 
-    def __init__(self, app: ASGIApp, prefix: str = "/v1/") -> None:
+    def __init__(self, app: ASGIApp, prefixes: tuple[str, ...] = ("/v1/",)) -> None:
         self.app = app
-        self.prefix = prefix
+        self.prefixes = prefixes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["method"] != "GET" or not scope["path"].startswith(self.prefix):
+        if scope["type"] != "http" or scope["method"] != "GET" or not scope["path"].startswith(self.prefixes):
             await self.app(scope, receive, send)
             return
         conditions = [value for name, value in scope["headers"] if name == b"if-none-match"]

@@ -46,6 +46,7 @@ __all__ = [
     "SessionDep",
     "SettingsDep",
     "StateDep",
+    "authenticate_key",
     "authenticates",
     "get_principal",
     "require",
@@ -174,7 +175,8 @@ async def unlimited_principal(request: Request) -> Principal:
                   if authorization else "No API key: send 'Authorization: Bearer <key>' or 'X-API-Key: <key>'.")
         raise ProblemError(401, "unauthenticated", detail, headers=_CHALLENGE)
     raw = raw.strip()
-    principal = await state.auth_cache.get_or_load(raw, lambda: run_in_threadpool(_authenticate, state.settings, raw))
+    principal = await state.auth_cache.get_or_load(raw, lambda: run_in_threadpool(authenticate_key, state.settings,
+                                                                                  raw))
     if principal is None:
         raise ProblemError(401, "unauthenticated", "The API key is malformed, unknown or revoked.",
                            headers={"WWW-Authenticate": 'Bearer realm="rff", error="invalid_token"'})
@@ -182,7 +184,8 @@ async def unlimited_principal(request: Request) -> Principal:
     return principal
 
 
-def _authenticate(settings: Settings, raw: str) -> Principal | None:
+def authenticate_key(settings: Settings, raw: str) -> Principal | None:
+    """The principal of a presented key (None: malformed, unknown or revoked), read on a short connection."""
     # Its own short connection, released before the route runs; a lone SELECT needs no transaction (and on SQLite
     # must not take the write lock a transaction takes there).
     with autocommit_connection(settings) as conn:

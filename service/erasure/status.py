@@ -32,7 +32,8 @@ from sqlalchemy import and_, exists, not_, or_, select
 
 from service.models import DeletionRequest, Job, JobStatus
 
-__all__ = ["OPENDSR_STATUS", "REQUEST_STATUSES", "open_request", "opendsr_status", "overall_status"]
+__all__ = ["OPENDSR_STATUS", "REQUEST_STATUSES", "open_request", "opendsr_status", "overall_status",
+           "with_opendsr_status"]
 
 REQUEST_STATUSES = (
     "pending", "running", "needs_attention", "succeeded", "failed", "cancelled", "partially_succeeded",
@@ -68,15 +69,32 @@ def opendsr_status(status: str) -> str:
     return OPENDSR_STATUS[status]
 
 
+def _has(*statuses: str, other: bool = False) -> Any:
+    """SQL: the request has a counted job in ``statuses`` (``other``: in any status but those)."""
+    cond = Job.status.not_in([*statuses, JobStatus.RETRIED]) if other else Job.status.in_(statuses)
+    return exists(select(Job.id).where(Job.deletion_request_id == DeletionRequest.id, cond))
+
+
+def _only(status: str) -> Any:
+    return and_(_has(status), not_(_has(status, other=True)))
+
+
 def open_request() -> Any:
     """SQL: the request's OpenDSR status is ``pending`` or ``in_progress`` — not every counted job succeeded and
     not every counted job was cancelled (``retried`` jobs do not count; a request without counted jobs is
     ``failed``, so open), exactly when :func:`overall_status` maps to an open status."""
+    return not_(or_(_only(JobStatus.SUCCEEDED), _only(JobStatus.CANCELLED)))
 
-    def has(*statuses: str, other: bool = False) -> Any:
-        cond = Job.status.not_in([*statuses, JobStatus.RETRIED]) if other else Job.status.in_(statuses)
-        return exists(select(Job.id).where(Job.deletion_request_id == DeletionRequest.id, cond))
 
-    only_succeeded = and_(has(JobStatus.SUCCEEDED), not_(has(JobStatus.SUCCEEDED, other=True)))
-    only_cancelled = and_(has(JobStatus.CANCELLED), not_(has(JobStatus.CANCELLED, other=True)))
-    return not_(or_(only_succeeded, only_cancelled))
+def with_opendsr_status(status: str) -> Any:
+    """SQL: the request's OpenDSR status is ``status`` (what the dashboard's status filter selects): ``pending``
+    (every counted job pending), ``in_progress`` (open, not pending), ``completed``, ``cancelled``."""
+    if status == "pending":
+        return _only(JobStatus.PENDING)
+    if status == "in_progress":
+        return and_(open_request(), not_(_only(JobStatus.PENDING)))
+    if status == "completed":
+        return _only(JobStatus.SUCCEEDED)
+    if status == "cancelled":
+        return _only(JobStatus.CANCELLED)
+    raise ValueError(f"unknown OpenDSR status {status!r}")

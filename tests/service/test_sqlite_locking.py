@@ -11,7 +11,7 @@ from typing import Any
 from sqlalchemy import select, text
 from test_api_support import make_tenant
 
-from service.api.deps import _authenticate
+from service.api.deps import authenticate_key
 from service.audit_chainer import chain_all
 from service.db import autocommit_connection, session_scope
 from service.models import Tenant
@@ -47,7 +47,7 @@ def test_reads_through_autocommit_connection_take_no_write_lock(sqlite_settings)
 
         assert tenant.id in _finishes(read)
         assert _finishes(lambda: chain_all(sqlite_settings)) == 0  # the chainer's idle poll
-        principal = _finishes(lambda: _authenticate(sqlite_settings, tenant.keys["requester"]))
+        principal = _finishes(lambda: authenticate_key(sqlite_settings, tenant.keys["requester"]))
         assert principal is not None and principal.tenant_id == tenant.id
     finally:
         other.rollback()

@@ -66,7 +66,7 @@ from service.models import (
 from service.notify.signing import request_secret
 from service.problems import ProblemError
 
-__all__ = ["LIST_CAP", "overall_status", "router"]
+__all__ = ["LIST_CAP", "overall_status", "request_out", "router"]
 
 _DAY = timedelta(days=1)
 
@@ -123,7 +123,7 @@ def _jobs_of(session: Session, request: DeletionRequest) -> list[Job]:
                                 .order_by(Job.created_at, Job.id)).scalars())
 
 
-def _out(session: Session, request: DeletionRequest, now: datetime | None = None) -> DeletionRequestOut:
+def request_out(session: Session, request: DeletionRequest, now: datetime | None = None) -> DeletionRequestOut:
     now = now or utcnow()
     jobs = _jobs_of(session, request)
     counts: dict[str, int] = {}
@@ -173,7 +173,7 @@ def list_deletion_requests(
                       columns=[DeletionRequest.created_at, DeletionRequest.id],
                       scope=["deletion-requests", principal.tenant_id, external_id, overdue], codec=state.codec,
                       page_size=page.size, page_token=page.token, descending=True)
-    return PageOf[DeletionRequestOut](items=[_out(session, r, now) for r in result.items],
+    return PageOf[DeletionRequestOut](items=[request_out(session, r, now) for r in result.items],
                                       next_page_token=result.next_page_token)
 
 
@@ -181,7 +181,7 @@ def list_deletion_requests(
             summary="A deletion request and the status of its jobs", responses=problems(401, 403, 404))
 def get_deletion_request(request_id: str, principal: Reader, session: SessionDep,
                          response: Response) -> DeletionRequestOut:
-    out = _out(session, get_owned(session, DeletionRequest, request_id, principal.tenant_id, "deletion request"))
+    out = request_out(session, get_owned(session, DeletionRequest, request_id, principal.tenant_id, "deletion request"))
     if out.status in ("pending", "running"):
         response.headers["Retry-After"] = POLL_AFTER_S  # how soon polling is worth it
     return out
@@ -219,7 +219,7 @@ def extend_deletion_request(request_id: str, body: DeletionRequestExtend, princi
                  payload={"previous_due_at": None if previous is None else previous.isoformat(),
                           "due_at": body.extend_to.isoformat(), "reason": body.reason})
     session.commit()
-    return _out(session, request)
+    return request_out(session, request)
 
 
 def _bad_extension(message: str, *, latest: datetime) -> ProblemError:
