@@ -277,8 +277,8 @@ def request_page(request: Request, request_id: str, signed: Page, session: Sessi
     names = _model_names(session, principal.tenant_id, [j.model_id for j in jobs] + [out.model_id])
     trajectories = list(session.execute(select(DeletionRequestTrajectory.trajectory_id).where(
         DeletionRequestTrajectory.request_id == out.id).limit(50)).scalars())
-    raw_ids = [raw or "(erased: only its keyed hash is kept)" for raw in session.execute(
-        select(Trajectory.external_id).where(Trajectory.id.in_(trajectories))).scalars()] if trajectories else []
+    raw_ids = list(session.execute(select(Trajectory.external_id).where(Trajectory.id.in_(trajectories)))
+                   .scalars()) if trajectories else []  # None: erased, only its keyed hash is kept
     events = None
     certificates: list[Certificate] = []
     if principal.has("auditor"):
