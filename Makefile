@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install services demo test lint bench clean
+.PHONY: install services browser demo test lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,7 +24,11 @@ demo: install
 services:
 	bash .ci/services.sh
 
-test: install services
+# Debian's chromium for the dashboard's browser tests (installed with apt-get when missing; never a download).
+browser:
+	bash .ci/browser.sh
+
+test: install services browser
 	$(BIN)/python -m pytest -q
 
 lint: install
@@ -35,6 +39,7 @@ bench: install
 	$(BIN)/python benchmarks/unlearn_speed.py
 	$(BIN)/python benchmarks/api_load.py
 	$(BIN)/python benchmarks/poll_load.py
+	$(BIN)/python benchmarks/dashboard_load.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

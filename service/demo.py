@@ -5,7 +5,9 @@
 3. collect the ``small`` HalfCheetah medium-expert behaviour data (cached in ``<out>/data``), upload it as NPZ;
 4. train a small Diffusion-QL model through the API (a job), polling it with a progress display;
 5. POST a deletion request for three trajectory IDs (with an Idempotency-Key), poll the unlearning job;
-6. print the deletion certificate (before/after weights, auditor results, returns) and the audit-chain check.
+6. print the deletion certificate (before/after weights, auditor results, returns) and the audit-chain check;
+7. sign in to the dashboard (``/dashboard``) with an auditor+requester key and find the request there; print the one
+   command that serves the demo's state again, the dashboard's URL and that key.
 
 Only HTTP is used after step 2 (``httpx``); the client process, not the API, imports torch to collect the data.
 """
@@ -137,6 +139,9 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
             key = subprocess.run([sys.executable, "-m", "service.serve", "create-key", "--tenant", "demo"], env=env,
                                  check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
             client.headers["Authorization"] = f"Bearer {key}"
+            dashboard_key = subprocess.run(
+                [sys.executable, "-m", "service.serve", "create-key", "--tenant", "demo", "--scopes",
+                 "auditor,requester"], env=env, check=True, capture_output=True, text=True).stdout.split()[-1]
 
             t = time.perf_counter()
             print("[3/6] behaviour data: SAC on HalfCheetah, 'small' profile (cached), uploaded as NPZ")
@@ -165,7 +170,8 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
                 f"/v1/datasets/{ds['id']}/trajectories", params={"page_size": forget}), 200)["items"]]
             t = time.perf_counter()
             print(f"[5/6] deletion request for {', '.join(ids)} (method rff)")
-            body = {"trajectory_ids": ids, "reason": "GDPR Art. 17 request from the data subject (demo)"}
+            body = {"trajectory_ids": ids, "reason": "GDPR Art. 17 request from the data subject (demo)",
+                    "external_id": DEMO_EXTERNAL_ID}
             idem = str(uuid.uuid4())
             resp = client.post("/v1/deletion-requests", json=body, headers={"Idempotency-Key": idem})
             accepted = _check(resp, 202)
@@ -178,6 +184,7 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
             cert = _check(client.get(f"/v1/deletion-requests/{accepted['request_id']}/certificate"), 200)
             verify = _check(client.get("/v1/audit/verify"), 200)
             after = client.get(f"/v1/datasets/{ds['id']}/trajectories/{ids[0]}")
+            dashboard = dashboard_check(f"http://127.0.0.1:{port}", dashboard_key, DEMO_EXTERNAL_ID)
     finally:
         stop_process_groups([proc], 60.0)
         for sig, handler in previous.items():
@@ -193,4 +200,28 @@ def run_service_demo(out: Path, *, port: int = 8765, train_steps: int = 3000, fo
     print(_table(rows))
     (out / "service_demo_results.json").write_text(json.dumps({"certificate": cert, "verify": verify,
                                                                "timings": timings}, indent=2, sort_keys=True))
+    rff = Path(sys.executable).with_name("rff")
+    command = f"RFF_DATA_DIR={state.resolve()} {rff if rff.exists() else 'rff'} serve --port {port}"
+    print(f"\nDashboard ({dashboard}). Serve the demo's state again with:\n\n  {command}\n\nthen open "
+          f"http://127.0.0.1:{port}/dashboard and sign in with the key\n\n  {dashboard_key}\n")
     return 0 if verify.get("ok") else 1
+
+
+DEMO_EXTERNAL_ID = "DSR-DEMO-0001"
+
+
+def dashboard_check(base_url: str, key: str, external_id: str) -> str:
+    """Sign in to the dashboard as a browser would (the form's CSRF token, the session cookie) and find the
+    request by its external ID on the Requests page; a short description of what was seen."""
+    import re
+
+    with httpx.Client(base_url=base_url, timeout=30, follow_redirects=True) as browser:
+        form = browser.get("/dashboard/sign-in")
+        token = re.search(r'name="csrf_token" value="([^"]+)"', form.text)
+        if form.status_code != 200 or token is None:
+            raise RuntimeError(f"GET /dashboard/sign-in → {form.status_code}")
+        signed = browser.post("/dashboard/sign-in", data={"api_key": key, "csrf_token": token.group(1)})
+        listing = browser.get("/dashboard/requests", params={"q": external_id})
+        if signed.status_code != 200 or external_id not in listing.text:
+            raise RuntimeError(f"the dashboard did not list request {external_id} ({listing.status_code})")
+        return f"signed in, request {external_id} listed"

@@ -207,6 +207,16 @@ def test_the_certificate_opens_and_verifies(page: Any, unlearning: dict[str, Any
     assert doc["certificate"]["deletion_request"]["id"] == unlearning["request_id"]
 
 
+def test_the_demos_dashboard_check_signs_in_and_finds_the_request(served: dict[str, Any]) -> None:
+    """What ``make demo`` does before it prints the dashboard's URL and key (service.demo.dashboard_check)."""
+    from service.demo import dashboard_check
+
+    seen = dashboard_check(served["url"], served["reader"], "DSR-2026-0041")
+    assert seen == "signed in, request DSR-2026-0041 listed"
+    with pytest.raises(RuntimeError):
+        dashboard_check(served["url"], served["reader"], "OTHER-TENANT-1")
+
+
 def test_another_tenants_request_is_not_found(page: Any, served: dict[str, Any]) -> None:
     response = page.goto(f"/dashboard/requests/{served['other_request']}")
     assert response is not None and response.status == 404

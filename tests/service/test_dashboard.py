@@ -226,3 +226,22 @@ def test_scope_pages_and_other_pages_render(world) -> None:  # type: ignore[no-u
     assert cert.status_code == 404 and "No certificate has been issued yet" in cert.text
     assert auditor.get("/dashboard/no-such-page").status_code == 404
     assert auditor.get("/dashboard/static/dashboard.css").status_code == 200
+
+
+@pytest.mark.parametrize(("opendsr", "days_left", "overdue", "expected"), [
+    ("in_progress", 20, False, ("ok", "20 days left")),
+    ("pending", 9, False, ("amber", "9 days left — soon")),
+    ("in_progress", 4, False, ("red", "4 days left — urgent")),
+    ("in_progress", 1, False, ("red", "1 day left — urgent")),
+    ("in_progress", 0, True, ("overdue", "OVERDUE")),
+    ("in_progress", -3, True, ("overdue", "OVERDUE by 3 days")),
+    ("completed", None, False, ("closed", "completed")),
+])
+def test_days_left_has_a_class_and_words(opendsr, days_left, overdue, expected) -> None:  # type: ignore[no-untyped-def]
+    from datetime import UTC, datetime
+    from types import SimpleNamespace
+
+    from service.dashboard.render import deadline
+
+    out = SimpleNamespace(opendsr_status=opendsr, due_at=datetime.now(UTC), days_left=days_left, overdue=overdue)
+    assert deadline(out) == expected  # type: ignore[arg-type]

@@ -169,6 +169,10 @@ def test_the_installed_wheel_migrates_serves_trains_and_unlearns(installed: Path
             cert = client.get(f"/v1/deletion-requests/{r.json()['request_id']}/certificate").json()
             assert cert["complete"] is True and len(cert["certificates"]) == 1
             assert client.get("/v1/audit/verify").json()["ok"] is True
+            # the dashboard's templates and static files are package data of the wheel
+            assert "API key" in client.get("/dashboard/sign-in").text
+            assert client.get("/dashboard/static/dashboard.css").status_code == 200
+            assert "If-None-Match" in client.get("/dashboard/static/dashboard.js").text
             assert client.get(f"/v1/datasets/{dataset['id']}/trajectories/{forget[0]}").status_code == 410
         # The jobs ran the installed package's Mish kernel, compiled from the C source the wheel ships.
         assert list((tmp_path / "kernels").glob("rff_kernels_*.so"))
