@@ -34,7 +34,6 @@ import shutil
 import statistics
 import sys
 import tempfile
-import threading
 import time
 import uuid
 from datetime import timedelta
@@ -56,10 +55,10 @@ from benchmarks.api_load import (  # noqa: E402
     _vacuum,
     seed,
 )
+from benchmarks.poll_load import ProgressWriter  # noqa: E402
 from rff_core.reporting import format_table, write_json  # noqa: E402
 
 REDIS_URL = os.environ.get("RFF_BENCH_REDIS_URL", "redis://127.0.0.1:6379/13")
-PROGRESS_INTERVAL_S = 0.5
 
 
 def _seed_requests(settings: Any, n: int) -> dict[str, Any]:
@@ -157,23 +156,6 @@ def _loads(client: Any, path: str, params: dict[str, str], n: int, expect: str |
             "min_ms": times[0], "bytes": len(r.content)}
 
 
-class ProgressWriter(threading.Thread):
-    def __init__(self, settings: Any, job_id: str) -> None:
-        super().__init__(daemon=True, name="progress-writer")
-        self.settings, self.job_id, self.stop = settings, job_id, threading.Event()
-
-    def run(self) -> None:
-        from sqlalchemy import update
-
-        from service.db import session_scope
-        from service.models import Job
-
-        while not self.stop.wait(PROGRESS_INTERVAL_S):
-            with session_scope(self.settings) as s:
-                s.execute(update(Job).where(Job.id == self.job_id)
-                          .values(progress=Job.progress + 0.0001, eta_s=Job.eta_s - 0.5))
-
-
 def _open_dashboard(client: Any | None, api_pid: int, request_id: str | None, seconds: float,
                     period_s: float) -> dict[str, float]:
     """One open request page for ``seconds`` (None: no client, the idle baseline): API CPU and what it answered."""
@@ -248,7 +230,7 @@ def main() -> int:
             results["request_page"] = _loads(client, f"/dashboard/requests/{running_request}", {}, args.loads, None)
             period = settings.dashboard_poll_s
             idle = _open_dashboard(None, api.pid, None, args.seconds, period)
-            writer = ProgressWriter(settings, running_job)
+            writer = ProgressWriter(settings, [running_job])  # the worker's progress writes, every 0.5 s
             writer.start()
             moving = _open_dashboard(client, api.pid, running_request, args.seconds, period)
             writer.stop.set()

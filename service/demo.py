@@ -222,6 +222,7 @@ def dashboard_check(base_url: str, key: str, external_id: str) -> str:
             raise RuntimeError(f"GET /dashboard/sign-in → {form.status_code}")
         signed = browser.post("/dashboard/sign-in", data={"api_key": key, "csrf_token": token.group(1)})
         listing = browser.get("/dashboard/requests", params={"q": external_id})
-        if signed.status_code != 200 or external_id not in listing.text:
+        row = re.search(r'<a href="/dashboard/requests/[^"]+">' + re.escape(external_id) + "</a>", listing.text)
+        if signed.status_code != 200 or row is None:
             raise RuntimeError(f"the dashboard did not list request {external_id} ({listing.status_code})")
         return f"signed in, request {external_id} listed"

@@ -112,7 +112,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]
             assert r.status_code == 202, r.text
             other_request = r.json()["request_id"]
         yield {"url": url, "admin": admin, "reader": reader, "model_id": model["id"], "found": found,
-               "other_request": other_request}
+               "other_request": other_request, "data_dir": tmp / "svc"}
     finally:
         stop_process_groups([proc], 60.0)
 
@@ -225,10 +225,54 @@ def test_another_tenants_request_is_not_found(page: Any, served: dict[str, Any])
     assert page.locator("table.requests").count() == 0 and "No request matches" in page.inner_text("main")
 
 
+def _requests_due_soon(served: dict[str, Any]) -> None:
+    """Four open requests of tenant "dash" due in 20, 7 and 3 days and overdue by 2, each with a job that a worker
+    holds (a running job with a live lease, written straight into the served database: no worker will run it), so
+    the Requests page shows every deadline state."""
+    from datetime import timedelta
+
+    from sqlalchemy import select
+
+    from service.db import dispose_engines, session_scope
+    from service.models import ApiKey, DeletionRequest, Job, JobStatus, ModelVersion, Tenant, utcnow
+    from service.settings import Settings
+
+    settings = Settings(env="development", data_dir=served["data_dir"])
+    now = utcnow()
+    try:
+        with session_scope(settings) as s:
+            tenant_id = s.execute(select(Tenant.id).where(Tenant.name == "dash")).scalar_one()
+            key_id = s.execute(select(ApiKey.id).where(ApiKey.tenant_id == tenant_id)).scalars().first()
+            version = s.execute(select(ModelVersion).where(ModelVersion.model_id == served["model_id"])
+                                .order_by(ModelVersion.version.desc())).scalars().first()
+            for n, days in enumerate((20, 7, 3, -2)):
+                due = now + timedelta(days=days, hours=1 if days > 0 else -1)
+                request = DeletionRequest(tenant_id=tenant_id, api_key_id=key_id, reason="consent withdrawn",
+                                          method="rff", num_trajectories=1, model_id=served["model_id"],
+                                          external_id=f"DSR-2026-003{n}", received_at=due - timedelta(days=30),
+                                          created_at=now - timedelta(minutes=10 - n), due_at=due)
+                s.add(request)
+                s.flush()
+                s.add(Job(tenant_id=tenant_id, kind="unlearn", deletion_request_id=request.id,
+                          model_id=served["model_id"], base_version_id=version.id,
+                          dataset_version_id=version.dataset_version_id, method="rff", config={},
+                          status=JobStatus.RUNNING, phase="unlearning", progress=0.2 * (n + 1), eta_s=90.0 * (4 - n),
+                          attempts=1, started_at=now, enqueued_at=now, lease_owner="screenshot",
+                          lease_expires_at=now + timedelta(days=1)))
+    finally:
+        dispose_engines()
+
+
 def test_screenshots_of_the_main_pages(browser: Any, page: Any, served: dict[str, Any],
                                        unlearning: dict[str, Any], tmp_path: Path) -> None:
     out = SCREENSHOTS if os.environ.get("RFF_UPDATE_SCREENSHOTS") == "1" else tmp_path
     out.mkdir(parents=True, exist_ok=True)
+    _requests_due_soon(served)
+    page.goto("/dashboard/requests")
+    for state, text in (("ok", "days left"), ("amber", "days left — soon"), ("red", "days left — urgent"),
+                        ("overdue", "OVERDUE by 2 days")):
+        cell = page.locator(f".deadline-{state}").first
+        assert text in cell.inner_text(), state  # each deadline state in words, beside its colour
     shots = {"requests": "/dashboard/requests", "request": f"/dashboard/requests/{unlearning['request_id']}",
              "certificate": f"/dashboard/requests/{unlearning['request_id']}/certificate",
              "trajectory": "/dashboard/trajectories?id=arm-3/run-1", "models": "/dashboard/models",
