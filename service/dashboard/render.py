@@ -72,10 +72,10 @@ def eta_text(eta_s: float | None, status: str) -> str:
     return f"{seconds // 60} min {seconds % 60:02d} s" if seconds >= 60 else f"{seconds} s"
 
 
-def job_live(job: dict[str, Any]) -> dict[str, Any]:
-    """The few fields of a job (the API's JSON) that the request page shows and updates."""
-    return {"id": job["id"], "status": job["status"], "phase": job["phase"],
-            "progress_percent": job["progress_percent"], "eta": eta_text(job.get("eta_s"), job["status"])}
+def job_live(job: JobOut) -> dict[str, Any]:
+    """The few fields of a job that the request page shows and updates (rendered, and polled as JSON)."""
+    return {"id": job.id, "status": job.status, "phase": job.phase, "progress_percent": job.progress_percent,
+            "eta": eta_text(job.eta_s, job.status)}
 
 
 def number(value: Any) -> str:

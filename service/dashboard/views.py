@@ -27,7 +27,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
-from service.api.common import get_owned, job_out
+from service.api.common import get_owned
 from service.api.deps import PageParams, SessionDep, StateDep, authenticate_key
 from service.api.pagination import paginate
 from service.api.routes import audit as audit_routes
@@ -36,7 +36,7 @@ from service.api.routes import jobs as job_routes
 from service.api.routes import ledger as ledger_routes
 from service.api.routes import models as model_routes
 from service.api.routes import trajectories as trajectory_routes
-from service.api.schemas import AuditEventOut
+from service.api.schemas import AuditEventOut, DeletionRequestOut, JobOut
 from service.auth import Principal
 from service.dashboard import render
 from service.dashboard.render import page
@@ -249,31 +249,27 @@ def _owned_request(session: Session, principal: Principal, request_id: str) -> D
     return get_owned(session, DeletionRequest, request_id, principal.tenant_id, "deletion request")
 
 
-def _request_state(session: Session, principal: Principal, request_id: str) -> dict[str, Any]:
-    """The JSON the request page polls: the API's request and job representations."""
+def _request_and_jobs(session: Session, principal: Principal, request_id: str) -> tuple[DeletionRequestOut,
+                                                                                         list[JobOut]]:
+    """The API's representations of a request and of each of its jobs (a 404 problem for another tenant's)."""
     out = request_routes.get_deletion_request(request_id, principal, session, Response())
-    jobs = [job_routes.get_job(ref.id, principal, session, Response()) for ref in out.jobs]
-    return {"request": out.model_dump(mode="json"),
-            "deadline": dict(zip(("class", "text"), render.deadline(out), strict=True)),
-            "jobs": [render.job_live(j.model_dump(mode="json")) for j in jobs]}
+    return out, [job_routes.get_job(ref.id, principal, session, Response()) for ref in out.jobs]
 
 
 @router.get("/api/requests/{request_id}")
-def request_state(request_id: str, signed: Page, session: SessionDep, state: StateDep) -> Response:
-    """What ``dashboard.js`` polls (ETag and 304 by :class:`service.api.conditional.ConditionalGetMiddleware`)."""
-    body = _request_state(session, signed.principal, request_id)
-    finished = body["request"]["status"] not in ("pending", "running")
-    return JSONResponse(body, headers={"X-Poll-After": "0" if finished else str(state.settings.dashboard_poll_s)})
+def request_state(request_id: str, signed: Page, session: SessionDep) -> Response:
+    """What ``dashboard.js`` polls: the request and the few fields of each job the page shows (an ETag, and 304 on
+    a match, from :class:`service.api.conditional.ConditionalGetMiddleware`)."""
+    out, jobs = _request_and_jobs(session, signed.principal, request_id)
+    css, text = render.deadline(out)
+    return JSONResponse({"request": out.model_dump(mode="json"), "deadline": {"class": css, "text": text},
+                         "jobs": [render.job_live(j) for j in jobs]})
 
 
 @router.get("/requests/{request_id}", response_class=HTMLResponse)
 def request_page(request: Request, request_id: str, signed: Page, session: SessionDep, state: StateDep) -> Response:
     principal = signed.principal
-    live = _request_state(session, principal, request_id)
-    out = request_routes.get_deletion_request(request_id, principal, session, Response())
-    jobs = [job_out(j) for j in session.execute(select(Job).where(
-        Job.deletion_request_id == out.id, Job.tenant_id == principal.tenant_id)
-        .order_by(Job.created_at, Job.id)).scalars()]
+    out, jobs = _request_and_jobs(session, principal, request_id)
     names = _model_names(session, principal.tenant_id, [j.model_id for j in jobs] + [out.model_id])
     trajectories = list(session.execute(select(DeletionRequestTrajectory.trajectory_id).where(
         DeletionRequestTrajectory.request_id == out.id).limit(50)).scalars())
@@ -288,9 +284,9 @@ def request_page(request: Request, request_id: str, signed: Page, session: Sessi
             Certificate.deletion_request_id == out.id, Certificate.tenant_id == principal.tenant_id)
             .order_by(Certificate.audit_seq)).scalars())
     return page(request, "request.html", title=f"Request {out.external_id or out.id}", signed_in=signed, out=out,
-                deadline=render.deadline(out), jobs=jobs, live=live, model_names=names, trajectory_ids=raw_ids,
-                outcomes=[render.outcome(j) for j in jobs if j.result], events=events, certificates=certificates,
-                poll_s=state.settings.dashboard_poll_s, plot_names=PLOT_NAMES)
+                deadline=render.deadline(out), jobs=[(j, render.job_live(j)) for j in jobs], model_names=names,
+                trajectory_ids=raw_ids, outcomes=[render.outcome(j) for j in jobs if j.result], events=events,
+                certificates=certificates, poll_s=state.settings.dashboard_poll_s, plot_names=PLOT_NAMES)
 
 
 # ---------------------------------------------------------------------------------------------- certificates
