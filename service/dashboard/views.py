@@ -285,7 +285,8 @@ def request_page(request: Request, request_id: str, signed: Page, session: Sessi
             .order_by(Certificate.audit_seq)).scalars())
     return page(request, "request.html", title=f"Request {out.external_id or out.id}", signed_in=signed, out=out,
                 deadline=render.deadline(out), jobs=[(j, render.job_live(j)) for j in jobs], model_names=names,
-                trajectory_ids=raw_ids, outcomes=[render.outcome(j) for j in jobs if j.result], events=events,
+                trajectory_ids=raw_ids, events=events,
+                outcomes=[render.outcome(j, pictures=_plot_reader() is not None) for j in jobs if j.result],
                 certificates=certificates, poll_s=state.settings.dashboard_poll_s, plot_names=PLOT_NAMES)
 
 
@@ -332,13 +333,20 @@ def plot(job_id: str, name: str, signed: Page, session: SessionDep) -> Response:
     return Response(data, media_type="image/png", headers={"Cache-Control": "private, max-age=3600"})
 
 
-def read_plot(session: Session, tenant_id: str, job_id: str, name: str) -> bytes | None:
-    """The stored PNG of one evidence plot, or None (also when this build has no :mod:`service.evidence`)."""
+def _plot_reader() -> Any:
+    """:func:`service.evidence.read_plot`, or None in a build without the evidence renderer (then the pages show
+    the numbers alone)."""
     try:
         from service.evidence import read_plot as read  # type: ignore[import-not-found,unused-ignore]
     except ImportError:
         return None
-    data = read(session, tenant_id, job_id, name)
+    return read
+
+
+def read_plot(session: Session, tenant_id: str, job_id: str, name: str) -> bytes | None:
+    """The stored PNG of one evidence plot, or None (also when this build has no :mod:`service.evidence`)."""
+    read = _plot_reader()
+    data = None if read is None else read(session, tenant_id, job_id, name)
     return data if isinstance(data, bytes) else None
 
 

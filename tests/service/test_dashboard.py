@@ -287,10 +287,13 @@ def test_evidence_pictures_go_through_service_evidence(world, monkeypatch: pytes
     monkeypatch.setitem(sys.modules, "service.evidence", None)  # a build without the renderer: ImportError
     without = session.get(f"/dashboard/requests/{request_id}")
     assert "forgotten (indistinguishable from never seen)" in without.text and "[0.44, 0.58]" in without.text
-    assert f"/dashboard/jobs/{job_id}/plots/membership.png" in without.text
+    assert "plots/membership.png" not in without.text and "No evidence pictures" in without.text
     assert session.get(f"/dashboard/jobs/{job_id}/plots/membership.png").status_code == 404  # no renderer
 
     monkeypatch.setitem(sys.modules, "service.evidence", types.SimpleNamespace(read_plot=read_plot))
+    pictured = session.get(f"/dashboard/requests/{request_id}")
+    assert f'src="/dashboard/jobs/{job_id}/plots/membership.png"' in pictured.text
+    assert 'alt="membership evidence plot' in pictured.text
     image = session.get(f"/dashboard/jobs/{job_id}/plots/membership.png")
     assert image.status_code == 200 and image.headers["content-type"] == "image/png" and image.content == png
     assert calls == [(t.id, job_id, "membership")]
