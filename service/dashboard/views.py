@@ -92,8 +92,8 @@ def _codec(request: Request) -> SessionCodec:
 
 
 @router.get("/sign-in", response_class=HTMLResponse)
-def sign_in_form(request: Request, next: str | None = None, error: str | None = None) -> Response:
-    return _sign_in_page(request, _safe_next(next), error, 200)
+def sign_in_form(request: Request, next: Annotated[str | None, Query(max_length=2000)] = None) -> Response:
+    return _sign_in_page(request, _safe_next(next), None, 200)
 
 
 def _sign_in_page(request: Request, next_path: str, error: str | None, status: int) -> Response:
