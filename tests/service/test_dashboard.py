@@ -300,3 +300,32 @@ def test_evidence_pictures_go_through_service_evidence(world, monkeypatch: pytes
     assert session.get(f"/dashboard/jobs/{job_id}/plots/returns.png").status_code == 404  # named, not stored
     assert session.get(f"/dashboard/jobs/{job_id}/plots/secret.png").status_code == 404  # not a plot name
     assert len(calls) == 2 and ds["latest_version"]["id"]
+
+
+def test_the_request_list_is_paginated(world) -> None:  # type: ignore[no-untyped-def]
+    """55 requests: 50 on the first page, newest first, and a next page with the other 5 that keeps the filters."""
+    from datetime import timedelta
+
+    from sqlalchemy import select
+
+    from service.db import session_scope
+    from service.models import ApiKey, DeletionRequest, utcnow
+
+    t = make_tenant(world["settings"])
+    now = utcnow()
+    with session_scope(world["settings"]) as s:
+        key_id = s.execute(select(ApiKey.id).where(ApiKey.tenant_id == t.id)).scalars().first()
+        for i in range(55):
+            s.add(DeletionRequest(tenant_id=t.id, api_key_id=key_id, reason="r", method="rff", num_trajectories=1,
+                                  external_id=f"PAGE-{i:02d}", created_at=now - timedelta(minutes=55 - i),
+                                  received_at=now - timedelta(minutes=55 - i), due_at=now + timedelta(days=30)))
+    client = _fresh(world)
+    assert _sign_in(client, t.keys["auditor"]).status_code == 303
+    first = client.get("/dashboard/requests", params={"received_from": "2001-01-01"})
+    ids = re.findall(r">(PAGE-\d\d)</a>", first.text)
+    assert len(ids) == 50 and ids[0] == "PAGE-54" and ids[-1] == "PAGE-05"
+    link = re.search(r'<a href="([^"]+)" rel="next">', first.text)
+    assert link is not None and "received_from=2001-01-01" in html.unescape(link.group(1))
+    second = client.get(html.unescape(link.group(1)))
+    assert re.findall(r">(PAGE-\d\d)</a>", second.text) == [f"PAGE-{i:02d}" for i in range(4, -1, -1)]
+    assert 'rel="next"' not in second.text and "First page" in second.text
