@@ -158,6 +158,7 @@ def test_sign_in_and_find_a_request_by_external_id(page: Any, served: dict[str, 
     page.get_by_label("API key").fill(served["reader"])
     page.keyboard.press("Enter")  # the form submits from the keyboard
     page.wait_for_url("**/dashboard/requests")
+    _keyboard_and_labels(page)
     page.get_by_label("External ID or trajectory ID").fill("DSR-2026-0041")
     page.get_by_role("button", name="Apply").click()
     page.wait_for_url("**q=DSR-2026-0041**")
@@ -168,6 +169,19 @@ def test_sign_in_and_find_a_request_by_external_id(page: Any, served: dict[str, 
     rows.first.get_by_role("link", name="DSR-2026-0041").click()
     page.wait_for_url(f"**/dashboard/requests/{served['found']}")
     assert page.get_by_role("heading", level=1).inner_text() == "Request DSR-2026-0041"
+
+
+def _keyboard_and_labels(page: Any) -> None:
+    """The first Tab reaches the skip link, which moves the focus to the content; every visible form control has
+    a label; nothing is wider than the 1280-pixel window."""
+    page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.textContent") == "Skip to content"
+    page.keyboard.press("Enter")
+    assert page.evaluate("document.activeElement.id") == "main"
+    unlabelled = page.evaluate("""[...document.querySelectorAll('input:not([type=hidden]), select')]
+        .filter(el => !el.id || !document.querySelector(`label[for="${el.id}"]`)).length""")
+    assert unlabelled == 0
+    assert page.evaluate("document.documentElement.scrollWidth") <= 1280
 
 
 def test_the_job_goes_from_running_to_succeeded_without_a_reload(page: Any, unlearning: dict[str, Any]) -> None:
