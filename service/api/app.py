@@ -1,8 +1,9 @@
 """The FastAPI application factory of the RFF unlearning service.
 
 ``create_app(settings, enqueue=...)`` builds one app: the ``/v1`` routers, the unversioned operational
-endpoints (``/healthz``, ``/readyz``, ``/metrics``, ``/problems/{slug}``), problem+json handlers for every
-error, request-size limits and metrics middleware. ``enqueue`` (default: the Celery producer,
+endpoints (``/healthz``, ``/readyz``, ``/metrics``, ``/problems/{slug}``), the compliance dashboard
+(``/dashboard``, :mod:`service.dashboard`: HTML pages, which answer errors as pages), problem+json handlers for
+every other error, request-size limits and metrics middleware. ``enqueue`` (default: the Celery producer,
 :func:`service.queue.enqueue_jobs`, sending a commit's jobs as one batch, once their requests are answered) is
 what is called with each committed job ID; tests pass a recorder.
 

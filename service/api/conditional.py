@@ -1,5 +1,6 @@
-"""Conditional GET (RFC 9110 §8.8.3, §13.1.2, §15.4.5): a strong ``ETag`` on every ``/v1`` read, and
-``304 Not Modified`` when the caller's ``If-None-Match`` names it.
+"""Conditional GET (RFC 9110 §8.8.3, §13.1.2, §15.4.5): a strong ``ETag`` on every ``/v1`` read (and on the JSON
+the dashboard's request page polls, ``/dashboard/api/``), and ``304 Not Modified`` when the caller's
+``If-None-Match`` names it.
 
 The ETag is a digest of the exact bytes of the 200 answer (BLAKE2b, 128 bits), computed after the route built
 them: two answers share an ETag only when they are byte for byte the same representation, so a 304 is never
