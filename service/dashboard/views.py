@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from datetime import UTC, date, datetime, time, timedelta
 from typing import Annotated, Any
 from urllib.parse import urlencode
@@ -159,15 +159,6 @@ def _request_filter(session: Session, state: Any, tenant_id: str, q: str) -> Any
     return or_(DeletionRequest.external_id == q, DeletionRequest.id == q, DeletionRequest.id.in_(naming))
 
 
-def _jobs_by_request(session: Session, request_ids: Sequence[str]) -> dict[str, list[Job]]:
-    out: dict[str, list[Job]] = {r: [] for r in request_ids}
-    if request_ids:
-        for job in session.execute(select(Job).where(Job.deletion_request_id.in_(list(request_ids)))
-                                   .order_by(Job.created_at, Job.id)).scalars():
-            out[job.deletion_request_id or ""].append(job)
-    return out
-
-
 def _model_names(session: Session, tenant_id: str, model_ids: Iterable[str | None]) -> dict[str, str]:
     ids = sorted({m for m in model_ids if m})
     if not ids:
@@ -225,8 +216,8 @@ def requests_page(
     result = paginate(session, stmt, columns=[DeletionRequest.created_at, DeletionRequest.id],
                       scope=["dashboard-requests", principal.tenant_id, status, received_from, received_to, q, late],
                       codec=state.codec, page_size=_PAGE_SIZE, page_token=page_token or None, descending=True)
-    outs = [request_routes.request_out(session, r) for r in result.items]
-    jobs = _jobs_by_request(session, [o.id for o in outs])
+    jobs = request_routes.jobs_by_request(session, principal.tenant_id, result.items)
+    outs = request_routes.requests_out(session, result.items, principal.tenant_id, jobs=jobs)
     names = _model_names(session, principal.tenant_id,
                          [j.model_id for js in jobs.values() for j in js] + [o.model_id for o in outs])
     rows = []

@@ -75,8 +75,10 @@ def _median_run_s(session: Session, kind: str, method: str) -> float | None:
     return statistics.median(runs) if runs else None
 
 
-def expected_completion_at(session: Session, jobs: Sequence[Job], now: datetime) -> datetime | None:
-    """When the request with these jobs is expected to be done (module docstring); None with nothing to go on."""
+def expected_completion_at(session: Session, jobs: Sequence[Job], now: datetime, *,
+                           medians: dict[tuple[str, str], float | None] | None = None) -> datetime | None:
+    """When the request with these jobs is expected to be done (module docstring); None with nothing to go on.
+    ``medians`` caches the measured run time per (kind, method) across calls (a page of requests)."""
     counted = [j for j in jobs if j.status != JobStatus.RETRIED]
     if not counted:
         return None
@@ -86,7 +88,7 @@ def expected_completion_at(session: Session, jobs: Sequence[Job], now: datetime)
             return None  # waits for a person: no duration to measure
         ends = [j.finished_at for j in counted if j.finished_at is not None]
         return max(ends) if ends else None
-    medians: dict[tuple[str, str], float | None] = {}
+    medians = {} if medians is None else medians
     remaining: list[float] = []
     for job in unfinished:
         if job.status == JobStatus.RUNNING and job.eta_s is not None:

@@ -8,6 +8,7 @@ problem *before* anything is written; what it checks and writes, and how request
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 from datetime import datetime, timedelta
 from typing import Annotated, Any
@@ -66,7 +67,7 @@ from service.models import (
 from service.notify.signing import request_secret
 from service.problems import ProblemError
 
-__all__ = ["LIST_CAP", "overall_status", "request_out", "router"]
+__all__ = ["LIST_CAP", "jobs_by_request", "overall_status", "request_out", "requests_out", "router"]
 
 _DAY = timedelta(days=1)
 
@@ -123,9 +124,35 @@ def _jobs_of(session: Session, request: DeletionRequest) -> list[Job]:
                                 .order_by(Job.created_at, Job.id)).scalars())
 
 
-def request_out(session: Session, request: DeletionRequest, now: datetime | None = None) -> DeletionRequestOut:
+def jobs_by_request(session: Session, tenant_id: str, requests: Sequence[DeletionRequest]) -> dict[str, list[Job]]:
+    """The jobs of several requests in one query (each request's in :func:`_jobs_of`'s order): for a page of
+    requests, instead of a query per request."""
+    out: dict[str, list[Job]] = {r.id: [] for r in requests}
+    if out:
+        for job in session.execute(select(Job).where(Job.deletion_request_id.in_(list(out)),
+                                                      Job.tenant_id == tenant_id)
+                                   .order_by(Job.created_at, Job.id)).scalars():
+            out[job.deletion_request_id or ""].append(job)
+    return out
+
+
+def requests_out(session: Session, requests: Sequence[DeletionRequest], tenant_id: str,
+                 now: datetime | None = None, *, jobs: dict[str, list[Job]] | None = None) -> list[DeletionRequestOut]:
+    """A page of requests: their jobs read in one query (or given, from :func:`jobs_by_request`), and the measured
+    run times that pending jobs' expected completion needs read once per kind and method for the page."""
     now = now or utcnow()
-    jobs = _jobs_of(session, request)
+    jobs = jobs_by_request(session, tenant_id, requests) if jobs is None else jobs
+    medians: dict[tuple[str, str], float | None] = {}
+    return [request_out(session, r, now, jobs=jobs[r.id], medians=medians) for r in requests]
+
+
+def request_out(session: Session, request: DeletionRequest, now: datetime | None = None, *,
+                jobs: Sequence[Job] | None = None,
+                medians: dict[tuple[str, str], float | None] | None = None) -> DeletionRequestOut:
+    """The API's representation of a request (``jobs``: its jobs, when already read; ``medians``: a cache of
+    run times shared by the requests of one page, :func:`service.erasure.deadlines.expected_completion_at`)."""
+    now = now or utcnow()
+    jobs = _jobs_of(session, request) if jobs is None else list(jobs)
     counts: dict[str, int] = {}
     for j in jobs:
         counts[j.status] = counts.get(j.status, 0) + 1
@@ -148,7 +175,7 @@ def request_out(session: Session, request: DeletionRequest, now: datetime | None
         external_id=request.external_id, received_at=request.received_at, due_at=request.due_at,
         days_left=days_left, overdue=is_open and request.due_at is not None and request.due_at < now,
         extension_reason=request.extension_reason,
-        expected_completion_at=expected_completion_at(session, jobs, now))
+        expected_completion_at=expected_completion_at(session, jobs, now, medians=medians))
 
 
 @router.get("", response_model=PageOf[DeletionRequestOut], operation_id="listDeletionRequests",
@@ -173,7 +200,7 @@ def list_deletion_requests(
                       columns=[DeletionRequest.created_at, DeletionRequest.id],
                       scope=["deletion-requests", principal.tenant_id, external_id, overdue], codec=state.codec,
                       page_size=page.size, page_token=page.token, descending=True)
-    return PageOf[DeletionRequestOut](items=[request_out(session, r, now) for r in result.items],
+    return PageOf[DeletionRequestOut](items=requests_out(session, result.items, principal.tenant_id, now),
                                       next_page_token=result.next_page_token)
 
 
