@@ -1,8 +1,9 @@
 """The FastAPI application factory of the RFF unlearning service.
 
 ``create_app(settings, enqueue=...)`` builds one app: the ``/v1`` routers, the unversioned operational
-endpoints (``/healthz``, ``/readyz``, ``/metrics``, ``/problems/{slug}``), problem+json handlers for every
-error, request-size limits and metrics middleware. ``enqueue`` (default: the Celery producer,
+endpoints (``/healthz``, ``/readyz``, ``/metrics``, ``/problems/{slug}``), the compliance dashboard
+(``/dashboard``, :mod:`service.dashboard`: HTML pages, which answer errors as pages), problem+json handlers for
+every other error, request-size limits and metrics middleware. ``enqueue`` (default: the Celery producer,
 :func:`service.queue.enqueue_jobs`, sending a commit's jobs as one batch, once their requests are answered) is
 what is called with each committed job ID; tests pass a recorder.
 
@@ -60,6 +61,7 @@ from service.api.schemas import STORABLE_PATTERN
 from service.api.url_text import UrlTextMiddleware
 from service.audit_chainer import AuditChainer
 from service.batching import BatchRunner
+from service.dashboard import install as install_dashboard
 from service.db import dispose_engines
 from service.ledger.keys import log_signer
 from service.metrics import Metrics, MetricsMiddleware
@@ -289,9 +291,10 @@ def create_app(settings: Settings | None = None, *, enqueue: Enqueue | None = No
 
     for router in _ROUTERS:
         app.include_router(router)
+    install_dashboard(app, settings)
 
     # Added inner to outer: metrics sees every answer, the 413s of the body limit and the 304s included.
-    app.add_middleware(ConditionalGetMiddleware, prefix="/v1/")
+    app.add_middleware(ConditionalGetMiddleware, prefixes=("/v1/", "/dashboard/api/"))
     app.add_middleware(UrlTextMiddleware, routes=_api_routes())
     app.add_middleware(BodyLimitMiddleware, default_limit=settings.max_request_bytes,
                        upload_limit=settings.max_upload_bytes + MULTIPART_OVERHEAD, upload_routes=UPLOAD_ROUTES)

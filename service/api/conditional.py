@@ -1,5 +1,6 @@
-"""Conditional GET (RFC 9110 §8.8.3, §13.1.2, §15.4.5): a strong ``ETag`` on every ``/v1`` read, and
-``304 Not Modified`` when the caller's ``If-None-Match`` names it.
+"""Conditional GET (RFC 9110 §8.8.3, §13.1.2, §15.4.5): a strong ``ETag`` on every ``/v1`` read (and on the JSON
+the dashboard's request page polls, ``/dashboard/api/``), and ``304 Not Modified`` when the caller's
+``If-None-Match`` names it.
 
 The ETag is a digest of the exact bytes of the 200 answer (BLAKE2b, 128 bits), computed after the route built
 them: two answers share an ETag only when they are byte for byte the same representation, so a 304 is never
@@ -49,14 +50,15 @@ def matches(if_none_match: list[bytes], etag: bytes) -> bool:
 
 
 class ConditionalGetMiddleware:
-    """Pure ASGI middleware: ETags on the 200 answers of GET requests under ``prefix``, 304 on a match."""
+    """Pure ASGI middleware: ETags on the 200 answers of GET requests under ``prefixes`` (the API, and the JSON
+    the dashboard's request page polls), 304 on a match."""
 
-    def __init__(self, app: ASGIApp, prefix: str = "/v1/") -> None:
+    def __init__(self, app: ASGIApp, prefixes: tuple[str, ...] = ("/v1/",)) -> None:
         self.app = app
-        self.prefix = prefix
+        self.prefixes = prefixes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["method"] != "GET" or not scope["path"].startswith(self.prefix):
+        if scope["type"] != "http" or scope["method"] != "GET" or not scope["path"].startswith(self.prefixes):
             await self.app(scope, receive, send)
             return
         conditions = [value for name, value in scope["headers"] if name == b"if-none-match"]
