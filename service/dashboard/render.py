@@ -29,6 +29,7 @@ from jinja2 import Environment, FileSystemLoader, StrictUndefined, select_autoes
 
 from service.api.schemas import DeletionRequestOut, JobOut
 from service.dashboard import svg
+from service.evidence import plot_digests
 
 __all__ = ["SECURITY_HEADERS", "deadline", "environment", "flatten", "job_live", "outcome", "page"]
 
@@ -111,10 +112,9 @@ def flatten(value: Any, prefix: str = "", depth: int = 0) -> list[tuple[str, str
     return [(prefix, number(value))]
 
 
-def outcome(job: JobOut, *, pictures: bool) -> dict[str, Any]:
+def outcome(job: JobOut) -> dict[str, Any]:
     """What the request page shows of a finished job's result: the verdict's headline, its numbers and intervals,
-    the controls and utility gate, and which evidence plots exist (none unless ``pictures``: this build can serve
-    them)."""
+    the controls and utility gate, and which evidence plots exist (:func:`service.evidence.plot_digests`)."""
     result = job.result or {}
     verdict = result.get("verdict") if isinstance(result.get("verdict"), dict) else {}
     membership = verdict.get("membership") if isinstance(verdict.get("membership"), dict) else None
@@ -143,11 +143,10 @@ def outcome(job: JobOut, *, pictures: bool) -> dict[str, Any]:
             numbers.append(("its bootstrap 95 % interval", f"[{number(power['ci'][0])}, {number(power['ci'][1])}]"))
     controls = {k: v for k, v in verdict.items() if "control" in k}
     rest = {k: v for k, v in verdict.items() if k != "membership" and "control" not in k}
-    plots = result.get("plots") if pictures and isinstance(result.get("plots"), dict) else {}
     return {"job": job, "headline": (membership or {}).get("label") or verdict.get("reason") or "no verdict",
             "decision": (membership or {}).get("verdict"), "reason": (membership or {}).get("reason"),
             "numbers": numbers, "interval_svg": picture, "controls": flatten(controls), "other": flatten(rest),
-            "plots": sorted(plots)}
+            "plots": list(plot_digests(result))}
 
 
 def _when(value: datetime | str | None) -> str:

@@ -45,6 +45,7 @@ from service.dashboard.signin import SignedIn, current, require_page_scope
 from service.dashboard.svg import lineage_svg
 from service.erasure.status import open_request, with_opendsr_status
 from service.erasure.whereabouts import find_rows
+from service.evidence import PLOT_NAMES, read_plot
 from service.ledger.certificate import verify_document
 from service.ledger.checkpoint import open_checkpoint
 from service.ledger.keys import log_signer
@@ -61,12 +62,10 @@ from service.models import (
 )
 from service.problems import ProblemError
 
-__all__ = ["PLOT_NAMES", "router"]
+__all__ = ["router"]
 
 router = APIRouter(prefix="/dashboard", include_in_schema=False)
 
-PLOT_NAMES = ("membership", "returns", "fisher", "visitation")
-"""The evidence pictures a finished unlearning job may carry (``result["plots"]``: name → SHA-256)."""
 STATUS_FILTERS = ("pending", "in_progress", "completed", "cancelled")
 _PAGE_SIZE = 50
 _EVENTS_SHOWN = 200
@@ -277,7 +276,7 @@ def request_page(request: Request, request_id: str, signed: Page, session: Sessi
     return page(request, "request.html", title=f"Request {out.external_id or out.id}", signed_in=signed, out=out,
                 deadline=render.deadline(out), jobs=[(j, render.job_live(j)) for j in jobs], model_names=names,
                 trajectory_ids=raw_ids, events=events,
-                outcomes=[render.outcome(j, pictures=_plot_reader() is not None) for j in jobs if j.result],
+                outcomes=[render.outcome(j) for j in jobs if j.result],
                 certificates=certificates, poll_s=state.settings.dashboard_poll_s, plot_names=PLOT_NAMES)
 
 
@@ -314,31 +313,13 @@ def certificate_download(certificate_id: str, signed: Page, session: SessionDep,
 # ---------------------------------------------------------------------------------------------- evidence
 @router.get("/jobs/{job_id}/plots/{name}.png")
 def plot(job_id: str, name: str, signed: Page, session: SessionDep) -> Response:
-    """An evidence picture of a job, through :func:`service.evidence.read_plot` (404 when the job has none, or
-    this build renders none)."""
+    """An evidence picture of a job, through :func:`service.evidence.read_plot` (404 when the job has none)."""
     principal = signed.principal
     job = get_owned(session, Job, job_id, principal.tenant_id, "job")
     data = read_plot(session, principal.tenant_id, job.id, name) if name in PLOT_NAMES else None
     if data is None:
         raise ProblemError(404, "not-found", f"Job {job.id} has no {name!r} plot.", resource="plot", id=name)
     return Response(data, media_type="image/png", headers={"Cache-Control": "private, max-age=3600"})
-
-
-def _plot_reader() -> Any:
-    """:func:`service.evidence.read_plot`, or None in a build without the evidence renderer (then the pages show
-    the numbers alone)."""
-    try:
-        from service.evidence import read_plot as read  # type: ignore[import-not-found,unused-ignore]
-    except ImportError:
-        return None
-    return read
-
-
-def read_plot(session: Session, tenant_id: str, job_id: str, name: str) -> bytes | None:
-    """The stored PNG of one evidence plot, or None (also when this build has no :mod:`service.evidence`)."""
-    read = _plot_reader()
-    data = None if read is None else read(session, tenant_id, job_id, name)
-    return data if isinstance(data, bytes) else None
 
 
 # ---------------------------------------------------------------------------------------------- trajectories

@@ -202,6 +202,11 @@ def test_the_job_goes_from_running_to_succeeded_without_a_reload(page: Any, unle
     # once finished, the outcome section was swapped in: the verdict and the certificate link, still no reload
     page.locator("#certificate-link").wait_for(timeout=30_000)
     assert page.locator("#outcome .verdict").count() >= 1
+    # the worker's evidence pictures, served from the artifact store, decoded by the browser
+    picture = page.locator('#outcome img[alt^="membership evidence plot"]')
+    picture.scroll_into_view_if_needed()
+    page.wait_for_function("img => img.complete && img.naturalWidth > 100", arg=picture.element_handle(),
+                           timeout=30_000)
     assert page.evaluate("window.__rffNoReload === true")
 
 

@@ -247,59 +247,63 @@ def test_days_left_has_a_class_and_words(opendsr, days_left, overdue, expected) 
     assert deadline(out) == expected  # type: ignore[arg-type]
 
 
-def test_evidence_pictures_go_through_service_evidence(world, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
-    """A finished job whose result names plots shows them as images served through
-    ``service.evidence.read_plot`` (a stand-in module here: the renderer is another part of the service); without
-    that module the page says there are no pictures and the image answers 404."""
-    import sys
-    import types
+def test_evidence_pictures_are_served_from_the_artifact_store(world) -> None:  # type: ignore[no-untyped-def]
+    """A finished job whose result names plots shows them as images, read through ``service.evidence.read_plot``
+    from the artifact store; a named plot whose blob is not a stored PNG, and a name that is no plot, answer 404;
+    a job without plots says so."""
+    import io
 
+    from matplotlib.figure import Figure
     from sqlalchemy import update
 
     from service.db import session_scope
     from service.models import Job
+    from service.storage import ArtifactStore
 
     t = make_tenant(world["settings"])
     client, _ = make_client(world["settings"])
     tmp = world["settings"].data_dir
-    ds = upload_npz(client, t, tmp, "plots", ["p-1", "p-2"])
-    r = client.post("/v1/deletion-requests", headers=t.headers("requester"),
-                    json={"trajectory_ids": ["p-1"], "reason": "r", "external_id": "DSR-PLOTS"})
-    assert r.status_code == 202, r.text
-    request_id, job_id = r.json()["request_id"], r.json()["jobs"][0]["id"]
+    upload_npz(client, t, tmp, "plots", ["p-1", "p-2", "p-3"])
+    jobs = []
+    for trajectory in ("p-1", "p-2"):
+        r = client.post("/v1/deletion-requests", headers=t.headers("requester"),
+                        json={"trajectory_ids": [trajectory], "reason": "r", "external_id": f"DSR-{trajectory}"})
+        assert r.status_code == 202, r.text
+        jobs.append((r.json()["request_id"], r.json()["jobs"][0]["id"]))
+    figure = Figure(figsize=(2, 1))
+    figure.add_subplot().plot([0, 1], [0, 1])
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png")
+    png = buffer.getvalue()
+    digest = ArtifactStore.from_settings(world["settings"]).put_png(png)
     verdict = {"membership": {"verdict": "forgotten", "label": "forgotten (indistinguishable from never seen)",
                               "reason": "r", "test": {"auc": 0.52, "low": 0.44, "high": 0.58, "margin": 0.1,
                                                       "alpha": 0.05, "se": 0.03, "n": 12, "n_holdout": 30,
                                                       "expected_power": 0.7}}}
+    (request_id, job_id), (bare_request_id, bare_job_id) = jobs
     with session_scope(world["settings"]) as s:
         s.execute(update(Job).where(Job.id == job_id).values(
             status="succeeded", phase="completed", progress=1.0,
-            result={"verdict": verdict, "plots": {"membership": "0" * 64, "returns": "1" * 64}}))
-    png = b"\x89PNG\r\n\x1a\n" + b"stand-in"
-    calls = []
-
-    def read_plot(session, tenant_id: str, job: str, name: str) -> bytes | None:  # type: ignore[no-untyped-def]
-        calls.append((tenant_id, job, name))
-        return png if name == "membership" else None
+            result={"verdict": verdict, "plots": {"membership": digest, "returns": "1" * 64}}))
+        s.execute(update(Job).where(Job.id == bare_job_id).values(
+            status="succeeded", phase="completed", progress=1.0, result={"verdict": verdict}))
 
     session = _fresh(world)
     assert _sign_in(session, t.keys["requester"]).status_code == 303
-    monkeypatch.setitem(sys.modules, "service.evidence", None)  # a build without the renderer: ImportError
-    without = session.get(f"/dashboard/requests/{request_id}")
-    assert "forgotten (indistinguishable from never seen)" in without.text and "[0.44, 0.58]" in without.text
-    assert "plots/membership.png" not in without.text and "No evidence pictures" in without.text
-    assert session.get(f"/dashboard/jobs/{job_id}/plots/membership.png").status_code == 404  # no renderer
-
-    monkeypatch.setitem(sys.modules, "service.evidence", types.SimpleNamespace(read_plot=read_plot))
     pictured = session.get(f"/dashboard/requests/{request_id}")
+    assert "forgotten (indistinguishable from never seen)" in pictured.text and "[0.44, 0.58]" in pictured.text
     assert f'src="/dashboard/jobs/{job_id}/plots/membership.png"' in pictured.text
     assert 'alt="membership evidence plot' in pictured.text
     image = session.get(f"/dashboard/jobs/{job_id}/plots/membership.png")
     assert image.status_code == 200 and image.headers["content-type"] == "image/png" and image.content == png
-    assert calls == [(t.id, job_id, "membership")]
     assert session.get(f"/dashboard/jobs/{job_id}/plots/returns.png").status_code == 404  # named, not stored
     assert session.get(f"/dashboard/jobs/{job_id}/plots/secret.png").status_code == 404  # not a plot name
-    assert len(calls) == 2 and ds["latest_version"]["id"]
+    bare = session.get(f"/dashboard/requests/{bare_request_id}")
+    assert "plots/membership.png" not in bare.text and "No evidence pictures" in bare.text
+    other = make_tenant(world["settings"])  # another tenant's picture is not found
+    stranger = _fresh(world)
+    assert _sign_in(stranger, other.keys["requester"]).status_code == 303
+    assert stranger.get(f"/dashboard/jobs/{job_id}/plots/membership.png").status_code == 404
 
 
 def test_the_request_list_is_paginated(world) -> None:  # type: ignore[no-untyped-def]
