@@ -276,6 +276,22 @@ def _poll(client: httpx.Client, location: str, logs: list[Path]) -> dict:
     return _wait(done, f"job {location}", JOB_TIMEOUT_S, logs)  # type: ignore[no-any-return]
 
 
+def _open_follow_ups(db_url: str) -> int:
+    """Reference-set follow-ups not yet finished."""
+    from sqlalchemy import create_engine, select
+    from sqlalchemy.orm import Session
+
+    from service.models import Job
+
+    engine = create_engine(db_url)
+    try:
+        with Session(engine) as s:
+            return len(s.execute(select(Job.id).where(Job.kind == "references",
+                                                      Job.status.in_(("pending", "running")))).all())
+    finally:
+        engine.dispose()
+
+
 def test_api_and_two_workers_on_separate_hosts_share_only_the_network_services(tmp_path: Path) -> None:
     started = time.monotonic()
     logs = tmp_path / "logs"
@@ -390,6 +406,8 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
             gone = client.get(f"/v1/datasets/{datasets[name]['id']}/trajectories/{name}/run-{k}")
             assert gone.status_code == 410, gone.text
         assert client.get("/v1/audit/verify").json()["ok"] is True
+        # the newest versions' reference-set follow-ups run after their requests ended: let the workers finish them
+        _wait(lambda: _open_follow_ups(storage["db"]) == 0, "the reference-set follow-ups", JOB_TIMEOUT_S, all_logs)
 
     engine = create_engine(storage["db"])
     try:
@@ -402,7 +420,8 @@ def _run(lab: Lab, storage: dict[str, str], endpoint: str, logs: Path, started: 
     referenced = _bundle_digests(storage["db"])
     # every job succeeded; a reference-set follow-up may instead have been superseded by the next request
     assert all(j.status == "succeeded" or (j.kind == "references" and j.phase == "superseded") for j in jobs), [
-        (j.kind, j.status, j.error) for j in jobs]
+        (j.id, j.kind, j.status, j.phase, j.error, j.base_version_id, j.attempts)
+        for j in sorted(jobs, key=lambda j: j.created_at)]
     host_of = {j.id: (j.lease_owner or "").split(":")[0] for j in jobs}
     by_kind: dict[str, dict[str, int]] = {}
     for j in jobs:
