@@ -75,7 +75,13 @@ from worker.results import (
     write_train_results,
     write_unlearn_results,
 )
-from worker.specs import reference_options, train_options, unlearn_options, version_shadow_options
+from worker.specs import (
+    reference_job_options,
+    reference_options,
+    train_options,
+    unlearn_options,
+    version_shadow_options,
+)
 
 __all__ = ["Outcome", "run_claimed", "run_job"]
 
@@ -302,10 +308,9 @@ def _compute_references(settings: Settings, store: ArtifactStore, plan: RunPlan,
     with ExitStack() as stack:
         checkpoint = stack.enter_context(materialize_model_version(store, plan.base_version))
         data = stack.enter_context(materialize_dataset_version(store, plan.dataset_version))
-        config = dict(plan.config)
-        shadows = config.pop("shadows", None)  # TrajAuditor's version shadows (worker.references)
+        references, shadows = reference_job_options(plan.config)
         spec = ReferenceJobSpec(checkpoint_dir=checkpoint, dataset_dir=data, out_dir=work / "out",
-                                references=config, device=settings.device, threads=settings.worker_threads,
+                                references=references, device=settings.device, threads=settings.worker_threads,
                                 shadows=shadows, holdout_ids=plan.holdout_ids)
         return reference_set_job(spec, progress=recorder)
 

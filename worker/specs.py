@@ -30,8 +30,8 @@ from typing import Any
 from rff_core.data.dataset import HOLDOUT_STRATEGIES
 from service.settings import Settings
 
-__all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "reference_options", "train_options", "unlearn_options",
-           "version_shadow_options"]
+__all__ = ["JobConfigError", "TrainOptions", "UnlearnOptions", "reference_job_options", "reference_options",
+           "train_options", "unlearn_options", "version_shadow_options"]
 
 _UNLEARN_KEYS = ("method_config", "seed", "audit", "audit_overrides", "eval_episodes")
 _TRAIN_KEYS = ("steps", "seed", "holdout", "holdout_strategy", "holdout_seed", "agent_overrides", "eval_episodes")
@@ -94,6 +94,14 @@ def reference_options(settings: Settings) -> dict[str, int] | None:
     if not settings.audit_membership:
         return None
     return {"count": settings.audit_reference_count, "steps": settings.audit_reference_steps}
+
+
+def reference_job_options(config: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """A ``references`` job's config split into the reference set's fields and TrajAuditor's version shadows
+    (``config["shadows"]``, :func:`version_shadow_options`; None when the job builds none)."""
+    references = dict(config)
+    shadows = references.pop("shadows", None)
+    return references, (dict(shadows) if shadows is not None else None)
 
 
 def version_shadow_options(settings: Settings) -> dict[str, int] | None:

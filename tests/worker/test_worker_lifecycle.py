@@ -165,7 +165,10 @@ def test_train_then_unlearn_end_to_end(pg_settings, tmp_path: Path) -> None:  # 
             assert purged_blobs and wait_for(lambda: not purged_blobs & store_blobs(settings), timeout=30,
                                              what="the purged blobs to be deleted", on_timeout=worker.log_tail)
             assert live_blobs <= store_blobs(settings)
-            assert store_blobs(settings) - blobs_before <= live_blobs
+            # what else the job stored: its evidence pictures, named by its result
+            plots = set(s.get(Job, job_id).result["plots"].values())
+            assert plots and plots <= store_blobs(settings)
+            assert store_blobs(settings) - blobs_before <= live_blobs | plots
             # evidence
             fisher = s.execute(select(FisherStat).where(FisherStat.job_id == job_id)).scalars().all()
             assert fisher and all(f.model_version_id == v2.id and "forget" in f.stats for f in fisher)

@@ -39,6 +39,7 @@ from worker.claim import claim_job
 from worker.lease import LeaseLost
 from worker.references import METHOD, REFERENCES, write_reference_results
 from worker.runner import run_job
+from worker.specs import reference_job_options
 from worker.sweeper import sweep
 
 
@@ -226,8 +227,10 @@ def test_a_superseded_or_purged_version_never_gets_its_set(settings) -> None:  #
     work = Path(tempfile.mkdtemp(dir=tmp_dir(settings)))
     with materialize_model_version(store, claim.plan.base_version) as checkpoint, \
             materialize_dataset_version(store, claim.plan.dataset_version) as data:
+        references, shadows = reference_job_options(claim.plan.config)
         built = reference_set_job(ReferenceJobSpec(checkpoint_dir=checkpoint, dataset_dir=data, out_dir=work,
-                                                   references=claim.plan.config, device="cpu"))
+                                                   references=references, shadows=shadows,
+                                                   holdout_ids=claim.plan.holdout_ids, device="cpu"))
     # ... meanwhile a request that does not wait (no membership audit) supersedes and purges version 2
     _, second = add_unlearn_job(settings, seeded, ["traj-02"],
                                 config=unlearn_config(audit_overrides={"membership": False}))
