@@ -18,14 +18,15 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Mapping, Sequence
+from datetime import datetime
 from typing import Any
 
 import rfc8785
 
 from service.security import canonical_json
 
-__all__ = ["CERTIFICATE_FORMAT", "auditor_summary", "body_sha256", "evaluation_summary", "fisher_summary",
-           "normalise"]
+__all__ = ["CERTIFICATE_FORMAT", "auditor_summary", "body_sha256", "certificate_head", "evaluation_summary",
+           "fisher_summary", "normalise"]
 
 CERTIFICATE_FORMAT = "rff-deletion-certificate/2"
 """/2: the body is hashed as RFC 8785 JSON and the audit event commits to that hash (/1: Python's sorted JSON,
@@ -33,6 +34,23 @@ and the body named the event)."""
 
 _EVAL_KEYS = ("suite", "episodes", "mean_return", "std_return", "mean_normalized", "ci95_mean_return",
               "ci95_mean_normalized", "reused", "evaluated_by_job_id")
+
+
+def certificate_head(certificate_id: str, issued_at: datetime, job: Any, request: Any | None, *, run_job_id: str,
+                     merged_into_job_id: str | None) -> dict[str, Any]:
+    """The fields every certificate body opens with (unlearning and purge alike): its identity, the tenant, the
+    deletion request it answers (None for an operator's purge) and the job that did the work."""
+    return {
+        "format": CERTIFICATE_FORMAT,
+        "certificate_id": certificate_id,
+        "issued_at": issued_at.isoformat(),
+        "tenant_id": job.tenant_id,
+        "deletion_request": None if request is None else {
+            "id": request.id, "reason": request.reason, "selector": request.selector,
+            "created_at": request.created_at.isoformat()},
+        "job": {"id": job.id, "run_job_id": run_job_id, "merged_into_job_id": merged_into_job_id,
+                "attempts": job.attempts},
+    }
 
 
 def normalise(value: Any) -> Any:

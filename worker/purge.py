@@ -54,7 +54,7 @@ from service.models import (
 from service.notify.outbox import request_changed
 from service.settings import Settings
 from service.storage import ArtifactStore
-from worker.certificate import CERTIFICATE_FORMAT, body_sha256, normalise
+from worker.certificate import body_sha256, certificate_head, normalise
 from worker.claim import defer_delay_s, fail_in_session, job_actor, lock_jobs
 from worker.problems import problem, problem_for_exception
 from worker.results import KEY_SCHEME, discard_written
@@ -99,15 +99,8 @@ def _certify(session: Session, job: Job, dataset: Dataset, rows: list[Trajectory
                "dataset_purged_whole": purged is not None and purged.dataset_version_after is None}
     certificate_id = new_id()
     body = normalise({
-        "format": CERTIFICATE_FORMAT,
+        **certificate_head(certificate_id, now, job, request, run_job_id=job.id, merged_into_job_id=None),
         "kind": PURGE,
-        "certificate_id": certificate_id,
-        "issued_at": now.isoformat(),
-        "tenant_id": job.tenant_id,
-        "deletion_request": None if request is None else {
-            "id": request.id, "reason": request.reason, "selector": request.selector,
-            "created_at": request.created_at.isoformat()},
-        "job": {"id": job.id, "run_job_id": job.id, "merged_into_job_id": None, "attempts": job.attempts},
         "trajectories": {"dataset_id": dataset.id, "key_scheme": KEY_SCHEME,
                          "keyed_hashes": sorted(t.id_key for t in rows), "erased_by_this_job": erased,
                          "erased_earlier": earlier},

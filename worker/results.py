@@ -84,9 +84,9 @@ from service.security import trajectory_key
 from service.settings import Settings
 from service.storage import ArtifactError, ArtifactStore
 from worker.certificate import (
-    CERTIFICATE_FORMAT,
     auditor_summary,
     body_sha256,
+    certificate_head,
     evaluation_summary,
     fisher_summary,
     normalise,
@@ -184,15 +184,8 @@ def _certify(session: Session, *, job: Job, run_job_id: str, now: datetime, mode
     request = session.get(DeletionRequest, job.deletion_request_id) if job.deletion_request_id else None
     certificate_id = new_id()
     body = normalise({
-        "format": CERTIFICATE_FORMAT,
-        "certificate_id": certificate_id,
-        "issued_at": now.isoformat(),
-        "tenant_id": job.tenant_id,
-        "deletion_request": None if request is None else {
-            "id": request.id, "reason": request.reason, "selector": request.selector,
-            "created_at": request.created_at.isoformat()},
-        "job": {"id": job.id, "run_job_id": run_job_id, "merged_into_job_id": job.merged_into_job_id,
-                "attempts": job.attempts},
+        **certificate_head(certificate_id, now, job, request, run_job_id=run_job_id,
+                           merged_into_job_id=job.merged_into_job_id),
         "trajectories": {"dataset_id": dataset.id, "key_scheme": KEY_SCHEME, "keyed_hashes": sorted(all_keys),
                          "erased_by_this_job": sorted(erased_keys), "erased_earlier": sorted(earlier_keys)},
         "model": {"id": model.id, "name": model.name, "before": _version_ref(before), "after": _version_ref(after)},
