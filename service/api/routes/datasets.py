@@ -62,6 +62,10 @@ from service.storage import ArtifactError, ArtifactStore
 
 __all__ = ["EXPORT_MEDIA_TYPE", "UNPACK_FACTOR", "router"]
 
+TrajectoryIdPath = Annotated[str, Path(min_length=1, max_length=500,
+                                       description="The trajectory's ID (may hold slashes).")]
+"""A trajectory ID as the last path segments of a dataset's trajectory routes."""
+
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 
 UNPACK_FACTOR = 8
@@ -344,8 +348,7 @@ def _row_by_id(session: Session, state: StateDep, ds: Dataset, trajectory_id: st
             responses=problems(401, 403, 404, 410))
 def get_trajectory(
     dataset_id: str, principal: Reader, session: SessionDep, state: StateDep,
-    trajectory_id: Annotated[str, Path(min_length=1, max_length=500, description="The trajectory's ID (may hold "
-                                                                                "slashes).")],
+    trajectory_id: TrajectoryIdPath,
 ) -> TrajectoryOut:
     ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
     row = _row_by_id(session, state, ds, trajectory_id)
@@ -430,8 +433,7 @@ def delete_dataset(dataset_id: str, principal: Operator, session: SessionDep, st
                responses=problems(401, 403, 404, 409, 410))
 def delete_trajectory(
     dataset_id: str, principal: Operator, session: SessionDep, state: StateDep,
-    trajectory_id: Annotated[str, Path(min_length=1, max_length=500, description="The trajectory's ID (may hold "
-                                                                                "slashes).")],
+    trajectory_id: TrajectoryIdPath,
 ) -> PurgeOut:
     ds = get_owned(session, Dataset, dataset_id, principal.tenant_id, "dataset")
     lineage.newest_dataset_version(session, ds.id, lock=True)  # one purge or derivation of the line at a time
